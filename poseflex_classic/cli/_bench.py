@@ -1,0 +1,50 @@
+"""``poseflex bench``: every registered estimator on the built-in synthetic data.
+
+Sections are looked up in ``BENCH_SECTIONS`` (name -> ``"module:function"``); each function takes
+keyword arguments ``n`` (frames per group, None for its default), ``seed``, ``quick`` and
+``progress`` and returns the text it prints (paper-style tables). Later issues add sections.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+import time
+
+BENCH_SECTIONS: dict[str, str] = {
+    "flex": "poseflex_classic.bench:flex_section",
+}
+
+
+def register(top, groups) -> None:
+    p = top.add_parser(
+        "bench",
+        help="run every registered estimator on built-in synthetic data and print the tables",
+        description="Run every registered estimator on built-in synthetic data (G1, G2, G3 for "
+        "the flexible arm; the marker experiments for the serial arm) and print paper-style tables.",
+    )
+    p.add_argument("--only", default=",".join(BENCH_SECTIONS), help="comma-separated sections (default: all)")
+    p.add_argument("--n", type=int, default=None, help="frames per group (default: each section's own)")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the synthetic data")
+    p.add_argument("--quick", action="store_true", help="a small, fast run")
+    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from . import UsageError
+
+    names = [s.strip() for s in args.only.split(",") if s.strip()]
+    unknown = [s for s in names if s not in BENCH_SECTIONS]
+    if unknown:
+        raise UsageError(f"unknown bench section(s) {', '.join(unknown)} (known: {', '.join(BENCH_SECTIONS)})")
+    if args.n is not None and args.n < 1:
+        raise UsageError(f"--n must be >= 1, got {args.n}")
+    for name in names:
+        module, _, attr = BENCH_SECTIONS[name].partition(":")
+        fn = getattr(importlib.import_module(module), attr)
+        t0 = time.perf_counter()
+        text = fn(n=args.n, seed=args.seed, quick=args.quick, progress=not args.no_progress)
+        print(text)
+        print(f"[{name}: {time.perf_counter() - t0:.1f} s]", file=sys.stderr)
+    return 0

@@ -1,0 +1,151 @@
+"""One interface and one registry for every estimator.
+
+A flexible-arm estimator is built once per scene, ``Estimator(scene, **options)``, and then
+called per frame, ``estimate(frame) -> FlexResult``, or per sequence,
+``estimate_sequence(frames) -> iterator of FlexResult`` (the default just loops; trackers
+override it). The CLI, the benchmark and the notebooks only ever go through :func:`get_flex`,
+so a new method needs one line in ``FLEX_METHODS`` and nothing else.
+
+Marker (serial-arm) methods use their own table, ``MARKER_METHODS``, with the same rules.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .arm import PCCPose
+
+__all__ = [
+    "FLEX_METHODS",
+    "MARKER_METHODS",
+    "FlexEstimator",
+    "FlexFrame",
+    "FlexResult",
+    "available",
+    "get_flex",
+    "get_markers",
+    "register",
+]
+
+# name -> "module:Class"; imported only when asked for, so the CLI stays light.
+FLEX_METHODS: dict[str, str] = {}
+MARKER_METHODS: dict[str, str] = {}
+_TABLES = {"flex": FLEX_METHODS, "markers": MARKER_METHODS}
+
+
+@dataclass(frozen=True, eq=False)
+class FlexFrame:
+    """One observation of the flexible arm.
+
+    Parameters
+    ----------
+    name : str
+        The frame's stem, as in the dataset.
+    mask : (H, W) bool ndarray, optional
+        The robot mask (True on the robot).
+    image : (H, W, 3) uint8 ndarray, optional
+        The colour image (RGB).
+    error : str, optional
+        Why the frame could not be loaded; estimators return a failed result with it.
+    """
+
+    name: str
+    mask: np.ndarray | None = None
+    image: np.ndarray | None = None
+    error: str | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class FlexResult:
+    """What every flexible-arm estimator returns for one frame.
+
+    ``pose`` is canonical (SPEC section 3) or None when the frame failed; ``std`` holds the
+    one-sigma of ``pose.as_array()`` where the method gives one; ``status`` is ``"ok"`` or a short
+    reason; ``extras`` carries method-specific results for plots (curves, residuals, ...).
+    """
+
+    pose: PCCPose | None
+    status: str = "ok"
+    cost: float = float("nan")
+    std: np.ndarray | None = None
+    extras: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        """True when the estimate is usable (status ``ok`` or a tracker's ``predicted``)."""
+        return self.pose is not None and self.status in ("ok", "predicted")
+
+    def __bool__(self) -> bool:
+        return self.ok
+
+    @classmethod
+    def failed(cls, status: str, cost: float = float("nan"), **extras) -> FlexResult:
+        """A failed result carrying its reason."""
+        return cls(None, status=status, cost=cost, extras=extras)
+
+
+class FlexEstimator:
+    """Base class: holds the scene; subclasses implement :meth:`estimate`."""
+
+    name = "base"
+
+    def __init__(self, scene, **options) -> None:
+        self.scene = scene
+        self.options = options
+
+    def estimate(self, frame: FlexFrame) -> FlexResult:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def estimate_sequence(self, frames: Iterable[FlexFrame]) -> Iterator[FlexResult]:
+        """Per-frame estimates; a frame that raises becomes a failed result, never a lost row."""
+        for frame in frames:
+            yield self.safe_estimate(frame)
+
+    def safe_estimate(self, frame: FlexFrame) -> FlexResult:
+        if frame.error:
+            return FlexResult.failed(frame.error)
+        try:
+            return self.estimate(frame)
+        except (ValueError, ArithmeticError, RuntimeError) as exc:  # a bad frame, not a bug
+            reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            return FlexResult.failed(f"error: {reason}"[:80])
+
+
+def register(kind: str, name: str, target: str | type) -> None:
+    """Add an estimator: ``target`` is a class or a ``"module:Class"`` string."""
+    if kind not in _TABLES:
+        raise ValueError(f"kind must be one of {sorted(_TABLES)}, got {kind!r}")
+    _TABLES[kind][name] = target
+
+
+def available(kind: str = "flex") -> list[str]:
+    """Names of the registered estimators of a kind, in registration order."""
+    if kind not in _TABLES:
+        raise ValueError(f"kind must be one of {sorted(_TABLES)}, got {kind!r}")
+    return list(_TABLES[kind])
+
+
+def _resolve(kind: str, name: str):
+    table = _TABLES[kind]
+    if name not in table:
+        known = ", ".join(table) or "none registered"
+        raise ValueError(f"unknown {kind} method {name!r} (known: {known})")
+    target = table[name]
+    if isinstance(target, str):
+        module, _, attr = target.partition(":")
+        target = getattr(importlib.import_module(module), attr)
+    return target
+
+
+def get_flex(name: str):
+    """The flexible-arm estimator class registered as ``name``."""
+    return _resolve("flex", name)
+
+
+def get_markers(name: str):
+    """The serial-arm (marker) estimator class registered as ``name``."""
+    return _resolve("markers", name)
