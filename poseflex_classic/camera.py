@@ -248,7 +248,7 @@ def undistort_points(camera: Camera, uv_px) -> np.ndarray:
     if uv.shape[0] == 0:
         return np.zeros((0, 2))
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)
-    xy = cv2.undistortPointsIter(uv.reshape(-1, 1, 2), camera.K, camera.dist, None, None, crit)
+    xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), camera.K, camera.dist, None, None, None, crit)
     return xy.reshape(-1, 2)
 
 
@@ -262,7 +262,7 @@ def _provenance_lines(provenance: dict | None) -> list[str]:
     }
     if provenance:
         info.update(provenance)
-    return [f"# {k}: {v}" for k, v in info.items()]
+    return [f"# {k}: {v}" for k, v in info.items() if v is not None]
 
 
 def _ros_matrix(a: np.ndarray) -> dict:
@@ -280,7 +280,8 @@ def write_camera(path, camera: Camera, *, format: str = "ros", provenance: dict 
     format : {'ros', 'opencv'}
         ROS ``camera_info`` YAML (default) or OpenCV FileStorage YAML.
     provenance : dict, optional
-        Extra ``key: value`` facts recorded as comments (the tool version and date always are).
+        Extra ``key: value`` facts recorded as comments; the tool version and the date are
+        recorded unless given as None (reproducible outputs pass ``{"date": None}``).
     """
     path = Path(path)
     if format == "ros":

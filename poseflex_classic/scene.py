@@ -84,7 +84,7 @@ def write_scene(path, scene: Scene, *, camera_file: str = "camera.yaml", provena
     a = scene.arm
     lines = []
     if provenance:
-        lines += [f"# {k}: {v}" for k, v in provenance.items()]
+        lines += [f"# {k}: {v}" for k, v in provenance.items() if v is not None]
     lines += [
         f"camera: {camera_file}",
         f"T_cam_robot: [{rows}]",

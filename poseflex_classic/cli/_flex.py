@@ -2,6 +2,102 @@
 
 from __future__ import annotations
 
+import sys
+
 
 def register(top, groups) -> None:
-    pass
+    p = groups["simulate"].add_parser(
+        "flex",
+        help="render a flexible-arm dataset with ground truth",
+        description="Render a SPEC flexible-arm dataset (scene.yaml, camera.yaml, masks/, images/, "
+        "depth/, poses.csv). Groups: G1 only roll moves; G2 yaw and roll; G3 all four.",
+    )
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--group", default="G3", choices=["G1", "G2", "G3"], help="pose group (default G3)")
+    p.add_argument("--n", type=int, default=20, help="number of frames (default 20)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")
+    p.add_argument("--scene", default=None, help="scene.yaml to render (default: the built-in endoscope)")
+    p.add_argument(
+        "--corrupt",
+        default=None,
+        metavar="KIND[:S],...",
+        help="corruptions with strength S in [0, 1]: bright, dark, occlusion, blur, mask-noise",
+    )
+    p.add_argument(
+        "--variant",
+        default=None,
+        choices=["thick", "thin", "long", "short", "three-segment"],
+        help="arm variant of the paper's Table 4",
+    )
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.set_defaults(func=simulate_flex)
+
+    p = groups["estimate"].add_parser(
+        "flex",
+        help="estimate flexible-arm poses from a dataset",
+        description="Run a registered estimator on every frame of a dataset (sorted by frame) and "
+        "write the SPEC pose CSV. A frame that fails keeps its row with its status.",
+    )
+    p.add_argument("dataset", metavar="DATASET", help="dataset folder (scene.yaml, masks/ or images/)")
+    p.add_argument("--method", default="skeleton", help="estimator name (see --list)")
+    p.add_argument("--out", default=None, help="output CSV (default: standard output)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.set_defaults(func=estimate_flex)
+
+    p = groups["evaluate"].add_parser(
+        "flex",
+        help="score a pose CSV against ground truth",
+        description="Per-parameter mean, median, Acc5 and Acc10 (degrees) after canonical form, as in "
+        "the flexible-arm paper's Tables 1-3; failed frames counted.",
+    )
+    p.add_argument("--truth", required=True, help="ground-truth pose CSV")
+    p.add_argument("--pred", required=True, help="estimated pose CSV")
+    p.add_argument("--json", default=None, metavar="FILE", help="also write the figures as JSON")
+    p.set_defaults(func=evaluate_flex)
+
+
+def simulate_flex(args) -> int:
+    from ..corrupt import parse_corruptions, vary_arm
+    from ..scene import default_scene, read_scene
+    from ..simulate import write_dataset
+
+    if args.n < 1:
+        raise ValueError(f"--n must be >= 1, got {args.n}")
+    parse_corruptions(args.corrupt)
+    scene = read_scene(args.scene) if args.scene else default_scene()
+    if args.variant:
+        scene = scene.replace(arm=vary_arm(scene.arm, args.variant))
+    out = write_dataset(
+        args.out,
+        scene,
+        group=args.group,
+        n=args.n,
+        seed=args.seed,
+        corrupt=args.corrupt,
+        progress=not args.no_progress,
+    )
+    print(f"wrote {args.n} frames to {out}", file=sys.stderr)
+    return 0
+
+
+def estimate_flex(args) -> int:
+    from ..pipeline import estimate_dataset, write_meta
+
+    text = estimate_dataset(args.dataset, args.method, out=args.out, progress=not args.no_progress)
+    if args.out is None:
+        sys.stdout.write(text)
+    else:
+        write_meta(args.out, {"command": "poseflex " + " ".join(args.argv), "method": args.method})
+    return 0
+
+
+def evaluate_flex(args) -> int:
+    from pathlib import Path
+
+    from ..pipeline import evaluate_files
+
+    table, js = evaluate_files(args.truth, args.pred)
+    print(table)
+    if args.json:
+        Path(args.json).write_text(js + "\n")
+    return 0
