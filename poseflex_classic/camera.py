@@ -27,6 +27,7 @@ __all__ = [
     "as_transform",
     "invert_transform",
     "project_points",
+    "project_points_fast",
     "read_camera",
     "transform_points",
     "undistort_points",
@@ -238,6 +239,29 @@ def project_points(camera: Camera, points, T_cam_points=None) -> np.ndarray:
     uv = uv.reshape(-1, 2)
     uv[p[:, 2] <= 0] = np.nan
     return uv
+
+
+def project_points_fast(camera: Camera, points_cam) -> np.ndarray:
+    """The distortion model of ``cv2.projectPoints`` in numpy, for the renderer's hot loop.
+
+    Same result as :func:`project_points` (to rounding) for cameras with up to eight
+    coefficients ``k1, k2, p1, p2, k3, k4, k5, k6``, about ten times faster on many points
+    because it computes no Jacobians; other models fall back to OpenCV. Points need z > 0.
+    """
+    p = np.asarray(points_cam, dtype=float)
+    if camera.dist.size > 8:
+        return project_points(camera, p)
+    k = np.zeros(8)
+    k[: camera.dist.size] = camera.dist
+    k1, k2, p1, p2, k3, k4, k5, k6 = k
+    x = p[:, 0] / p[:, 2]
+    y = p[:, 1] / p[:, 2]
+    r2 = x * x + y * y
+    radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    K = camera.K
+    return np.column_stack([K[0, 0] * xd + K[0, 2], K[1, 1] * yd + K[1, 2]])  # OpenCV ignores skew
 
 
 def undistort_points(camera: Camera, uv_px) -> np.ndarray:

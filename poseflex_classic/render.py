@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from .arm import PCCPose, arm_frames
-from .camera import project_points, transform_points, undistort_points
+from .camera import project_points_fast, transform_points, undistort_points
 from .scene import Scene
 
 __all__ = [
@@ -65,7 +65,7 @@ def _rims(centres, frames, radius, n_rim):
     return centres[:, None, :] + rr * ring  # (K, n_rim, 3)
 
 
-def render_coverage(scene: Scene, pose, *, supersample: int = 4, n_rim: int = 48, step_mm: float = 0.25):
+def render_coverage(scene: Scene, pose, *, supersample: int = 4, n_rim: int | None = None, step_mm: float = 0.25):
     """Fraction of each pixel covered by the arm, shape ``(H, W)``, float32 in [0, 1].
 
     Parameters
@@ -74,8 +74,9 @@ def render_coverage(scene: Scene, pose, *, supersample: int = 4, n_rim: int = 48
     pose : PCCPose or (n + 2,) array_like
     supersample : int
         Sub-samples per pixel along each axis (4 gives boundaries to 1/8 px).
-    n_rim : int
-        Points on each disc rim.
+    n_rim : int, optional
+        Points on each disc rim; by default enough that the rim polygon stays within 0.05 px
+        of the circle at the largest projected radius.
     step_mm : float
         Spacing of the discs along the backbone.
     """
@@ -85,42 +86,48 @@ def render_coverage(scene: Scene, pose, *, supersample: int = 4, n_rim: int = 48
     if S < 1:
         raise ValueError(f"supersample must be >= 1, got {supersample}")
     centres, frames, _ = tube_discs(scene, pose, step_mm=step_mm)
-    rims = _rims(centres, frames, scene.arm.radius, n_rim)  # (K, n, 3)
-    K = rims.shape[0]
-    pts = rims.reshape(-1, 3)
+    K = len(centres)
+    r = scene.arm.radius
+    if n_rim is None:  # per disc: the rim polygon within 0.05 px of the circle
+        r_px = max(cam.fx, cam.fy) * r / np.maximum(centres[:, 2] - r, 0.5)
+        n_disc = np.clip(np.ceil(np.pi * np.sqrt(r_px / 0.1) / 8) * 8, 16, 160).astype(int)
+    else:
+        n_disc = np.full(K, int(n_rim))
+    offsets = np.concatenate([[0], np.cumsum(n_disc)])
+    pts = np.empty((offsets[-1], 3))
+    for n in np.unique(n_disc):
+        sel = np.nonzero(n_disc == n)[0]
+        ring = _rims(centres[sel], frames[sel], r, int(n)).reshape(-1, 3)
+        idx = (offsets[sel][:, None] + np.arange(n)[None, :]).ravel()
+        pts[idx] = ring
     z = pts[:, 2]
     r_valid = cam.max_valid_radius()
     with np.errstate(divide="ignore", invalid="ignore"):
         rn = np.hypot(pts[:, 0], pts[:, 1]) / z
     valid = (z > _NEAR_MM) & (rn < 0.98 * r_valid)
-    uv = np.full((pts.shape[0], 2), np.nan)
+    uv = np.zeros((pts.shape[0], 2))
     if valid.any():
-        uv[valid] = project_points(cam, pts[valid])
-    uv = uv.reshape(K, n_rim, 2)
-    ok_disc = np.all(valid.reshape(K, n_rim), axis=1)
+        uv[valid] = project_points_fast(cam, pts[valid])
+    ok_disc = np.logical_and.reduceat(valid, offsets[:-1])
     cov = np.zeros((H, W), np.float32)
-    good = uv[ok_disc].reshape(-1, 2)
-    if good.size == 0:
+    if not ok_disc.any():
         return cov
+    good = uv[np.repeat(ok_disc, n_disc)]
     margin = 2
-    u0 = int(max(np.floor(np.nanmin(good[:, 0])) - margin, 0))
-    v0 = int(max(np.floor(np.nanmin(good[:, 1])) - margin, 0))
-    u1 = int(min(np.ceil(np.nanmax(good[:, 0])) + margin, W))
-    v1 = int(min(np.ceil(np.nanmax(good[:, 1])) + margin, H))
+    u0 = int(max(np.floor(good[:, 0].min()) - margin, 0))
+    v0 = int(max(np.floor(good[:, 1].min()) - margin, 0))
+    u1 = int(min(np.ceil(good[:, 0].max()) + margin, W))
+    v1 = int(min(np.ceil(good[:, 1].max()) + margin, H))
     if u1 <= u0 or v1 <= v0:
         return cov
     canvas = np.zeros(((v1 - v0) * S, (u1 - u0) * S), np.uint8)
     # fine pixel centre j has coarse coordinate (j + 0.5) / S - 0.5
     fine = (uv - [u0, v0] + 0.5) * S - 0.5
-    fixed = np.round(fine * (1 << _SHIFT))
-    lim = float(1 << 28)
-    for k in range(K - 1):
-        if not (ok_disc[k] and ok_disc[k + 1]):
-            continue
-        piece = np.concatenate([fixed[k], fixed[k + 1]])
-        if np.any(np.abs(piece) > lim):
-            continue
-        hull = cv2.convexHull(piece.astype(np.int32))
+    lim = float(1 << (30 - _SHIFT))
+    ok_disc &= np.logical_and.reduceat(np.all(np.abs(fine) < lim, axis=1), offsets[:-1])
+    fixed = np.round(fine * (1 << _SHIFT)).astype(np.int32)
+    for k in np.nonzero(ok_disc[:-1] & ok_disc[1:])[0]:
+        hull = cv2.convexHull(fixed[offsets[k] : offsets[k + 2]])
         cv2.fillConvexPoly(canvas, hull, 255, lineType=cv2.LINE_8, shift=_SHIFT)
     small = cv2.resize(canvas, (u1 - u0, v1 - v0), interpolation=cv2.INTER_AREA)
     cov[v0:v1, u0:u1] = small.astype(np.float32) / 255.0
