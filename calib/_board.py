@@ -70,13 +70,16 @@ class Board:
         if int(self.cols) < minimum or int(self.rows) < minimum:
             what = "inner corners" if self.kind == "chessboard" else "squares"
             raise ValueError(
-                f"board size must be at least {minimum}x{minimum} {what}, got {self.cols}x{self.rows}"
+                f"board size must be at least {minimum}x{minimum} {what}, "
+                f"got {self.cols}x{self.rows}"
             )
         if not np.isfinite(self.square_mm) or self.square_mm <= 0:
             raise ValueError(f"board square_mm must be positive, got {self.square_mm}")
         if self.kind == "chessboard":
             if self.marker_mm is not None or self.dictionary is not None or self.legacy:
-                raise ValueError("board: a chessboard has no marker size, dictionary or legacy flag")
+                raise ValueError(
+                    "board: a chessboard has no marker size, dictionary or legacy flag"
+                )
         else:
             if self.marker_mm is None or not np.isfinite(self.marker_mm) or self.marker_mm <= 0:
                 raise ValueError(f"board marker_mm must be positive, got {self.marker_mm}")
@@ -141,7 +144,7 @@ class Board:
         return pts
 
     def outline_mm(self) -> np.ndarray:
-        """The four outermost inner corners ``(4, 3)``: first, last of row 0, last, first of last row."""
+        """Outermost corners ``(4, 3)``: row 0 first and last, then the last row last and first."""
         c, r = self.pattern_size
         obj = self.object_points()
         return obj[[0, c - 1, r * c - 1, (r - 1) * c]]
@@ -163,7 +166,8 @@ class Board:
         """The board spec string that :func:`parse_board` reads back."""
         if self.kind == "chessboard":
             return f"chessboard:{self.cols}x{self.rows}:{self.square_mm:g}"
-        s = f"charuco:{self.cols}x{self.rows}:{self.square_mm:g}:{self.marker_mm:g}:{self.dictionary}"
+        s = f"charuco:{self.cols}x{self.rows}:{self.square_mm:g}:{self.marker_mm:g}"
+        s += f":{self.dictionary}"
         return s + (":legacy" if self.legacy else "")
 
     def to_dict(self) -> dict:
@@ -220,7 +224,8 @@ def parse_board(spec: str) -> Board:
     if kind not in _KINDS:
         raise ValueError(
             f"board {spec!r}: kind must be 'chessboard' or 'charuco' "
-            "(chessboard:COLSxROWS:SQUARE_MM or charuco:COLSxROWS:SQUARE_MM:MARKER_MM:DICT[:legacy])"
+            "(chessboard:COLSxROWS:SQUARE_MM or "
+            "charuco:COLSxROWS:SQUARE_MM:MARKER_MM:DICT[:legacy])"
         )
     expected = (3,) if kind == "chessboard" else (5, 6)
     if len(parts) not in expected:

@@ -254,7 +254,15 @@ def _solve(obj, img, size, flags, *, release_object=False, fixed_point=-1):
     dist = dist[:8] if flags & cv2.CALIB_RATIONAL_MODEL else dist[:5]
     rvecs = [np.asarray(r, float).ravel() for r in rvecs]
     tvecs = [np.asarray(t, float).ravel() for t in tvecs]
-    return float(rms), np.asarray(K, float), dist, rvecs, tvecs, np.asarray(std_int).ravel(), new_obj
+    return (
+        float(rms),
+        np.asarray(K, float),
+        dist,
+        rvecs,
+        tvecs,
+        np.asarray(std_int).ravel(),
+        new_obj,
+    )
 
 
 def _residuals(obj, uv, K, dist, rvec, tvec) -> np.ndarray:
@@ -342,13 +350,14 @@ def select_model(
             try:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
-                    _, K, dist, *_ = _solve([obj[i] for i in train], [img[i] for i in train],
-                                            image_size, flags)
+                    _, K, dist, *_ = _solve(
+                        [obj[i] for i in train], [img[i] for i in train], image_size, flags
+                    )
                 for i in g:
                     r = _heldout_residuals(obj[i], img[i], K, dist)
                     sq += float(np.sum(r**2))
                     count += r.shape[0]
-            except Exception:  # noqa: BLE001 - a candidate that cannot be fitted loses
+            except Exception:
                 ok = False
                 break
         cv_rms = float(np.sqrt(sq / count)) if ok and count else float("inf")
@@ -427,7 +436,8 @@ def plausibility_warnings(camera: Camera, std: dict | None = None) -> list[str]:
     dx, dy = camera.cx - (w - 1) / 2, camera.cy - (h - 1) / 2
     if abs(dx) > 0.1 * w or abs(dy) > 0.1 * h:
         out.append(
-            f"principal point ({camera.cx:.1f}, {camera.cy:.1f}) is {abs(dx):.0f}, {abs(dy):.0f} px "
+            f"principal point ({camera.cx:.1f}, {camera.cy:.1f}) is "
+            f"{abs(dx):.0f}, {abs(dy):.0f} px "
             f"from the image centre (more than 10 % of the image)"
         )
     ratio = camera.fx / camera.fy
@@ -449,14 +459,14 @@ def plausibility_warnings(camera: Camera, std: dict | None = None) -> list[str]:
             "map the image corners; free fewer terms (model 'auto')"
         )
     elif abs(k3) > 10:
-        out.append(f"k3 = {k3:.3g} is very large: the model may extrapolate badly outside the board")
+        out.append(
+            f"k3 = {k3:.3g} is very large: the model may extrapolate badly outside the board"
+        )
     if std:
         values = {"fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy}
         names = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")
         values.update({n: float(v) for n, v in zip(names, camera.dist, strict=False)})
-        loose = [
-            n for n, s in std.items() if n in values and values[n] != 0 and s > abs(values[n])
-        ]
+        loose = [n for n, s in std.items() if n in values and values[n] != 0 and s > abs(values[n])]
         if loose:
             out.append(
                 "not determined by the data (one sigma larger than the value): " + ", ".join(loose)
@@ -601,7 +611,9 @@ def calibrate(
         mask = {}
         if not release_object:
             for d in kept:
-                bad_ids = {o.corner_id for o in outliers if o.kind == "point" and o.source == d.source}
+                bad_ids = {
+                    o.corner_id for o in outliers if o.kind == "point" and o.source == d.source
+                }
                 if bad_ids:
                     mask[d.source] = ~np.isin(d.ids, list(bad_ids))
         rejected.extend((o.source, "outlier: " + o.reason) for o in outliers if o.kind == "view")

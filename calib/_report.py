@@ -1,0 +1,216 @@
+"""Reading a calibration: a text summary and PNG plots.
+
+Coverage is reported two ways: the fraction of cells of a grid over the image that hold at
+least one detected corner (corners near the edges are what pin down distortion), and the four
+per-view quantities ROS ``camera_calibration`` shows while collecting views: X and Y (where the
+board sits, 0..1), size (the board's area relative to the image) and skew (how tilted it is),
+with the spread each reaches against ROS's targets (0.7, 0.7, 0.4, 0.5).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ._solve import Calibration
+
+__all__ = ["format_report", "grid_coverage", "plot_report", "ros_coverage", "view_params"]
+
+ROS_RANGES = {"X": 0.7, "Y": 0.7, "size": 0.4, "skew": 0.5}
+
+
+def grid_coverage(
+    uv_px: np.ndarray, image_size: tuple[int, int], grid: tuple[int, int] = (8, 6)
+) -> np.ndarray:
+    """Corner counts in a ``grid = (cols, rows)`` of cells over the image, shape ``(rows, cols)``.
+
+    Examples
+    --------
+    >>> grid_coverage(np.array([[1.0, 1.0], [99.0, 49.0]]), (100, 50), (2, 1)).tolist()
+    [[1, 1]]
+    """
+    uv = np.asarray(uv_px, float).reshape(-1, 2)
+    w, h = image_size
+    gx, gy = grid
+    if gx < 1 or gy < 1:
+        raise ValueError(f"grid must have positive cells, got {grid}")
+    cx = np.clip((uv[:, 0] / w * gx).astype(int), 0, gx - 1)
+    cy = np.clip((uv[:, 1] / h * gy).astype(int), 0, gy - 1)
+    counts = np.zeros((gy, gx), dtype=int)
+    np.add.at(counts, (cy, cx), 1)
+    return counts
+
+
+def _angle(a, b, c) -> float:
+    ab, cb = a - b, c - b
+    cos = np.dot(ab, cb) / (np.linalg.norm(ab) * np.linalg.norm(cb))
+    return float(np.arccos(np.clip(cos, -1, 1)))
+
+
+def view_params(outline_px: np.ndarray, image_size: tuple[int, int]) -> dict:
+    """ROS's X, Y, size, skew of one view from the board outline ``(4, 2)`` (TL, TR, BR, BL)."""
+    q = np.asarray(outline_px, float).reshape(4, 2)
+    w, h = image_size
+    a, b, c, d = q
+    area = 0.5 * abs(np.cross(b - a, c - a)) + 0.5 * abs(np.cross(c - a, d - a))
+    border = np.sqrt(area)
+    x = min(1.0, max(0.0, (q[:, 0].mean() - border / 2) / (w - border)))
+    y = min(1.0, max(0.0, (q[:, 1].mean() - border / 2) / (h - border)))
+    size = np.sqrt(area / (w * h))
+    skew = min(1.0, 2.0 * abs(np.pi / 2 - _angle(a, b, c)))
+    return {"X": float(x), "Y": float(y), "size": float(size), "skew": float(skew)}
+
+
+def _outline(cal: Calibration, view) -> np.ndarray:
+    """The board's outer corners in a view, mapped through the fitted pose and intrinsics."""
+    import cv2
+
+    obj = cal.board.outline_mm()
+    proj, _ = cv2.projectPoints(
+        obj.reshape(-1, 1, 3), view.rvec, view.tvec, cal.camera.K, cal.camera.dist
+    )
+    return proj.reshape(-1, 2)
+
+
+def ros_coverage(cal: Calibration) -> dict:
+    """Per-quantity ``(min, max, progress)`` over the views, progress as ROS computes it."""
+    params = [view_params(_outline(cal, v), cal.camera.size) for v in cal.views]
+    out = {}
+    for k, rng in ROS_RANGES.items():
+        vals = np.array([p[k] for p in params])
+        lo, hi = float(vals.min()), float(vals.max())
+        out[k] = (lo, hi, float(min(1.0, (hi - lo) / rng)))
+    return out
+
+
+def format_report(cal: Calibration, *, grid: tuple[int, int] = (8, 6)) -> str:
+    """A summary a person can read: intrinsics with one sigma, views, outliers, coverage."""
+    cam, std = cal.camera, cal.std
+    lines = [
+        f"calibration of {cam.width}x{cam.height} images, board {cal.board.spec}",
+        f"model: {cal.model_name} (OpenCV flags {cal.flags})"
+        + (", board points released" if cal.release_object else ""),
+        f"RMS reprojection error: {cal.rms_px:.4f} px over {len(cal.views)} views, "
+        f"{sum(v.ids.size for v in cal.views)} corners",
+        "",
+        "intrinsics (one sigma):",
+    ]
+    for n, v in (("fx", cam.fx), ("fy", cam.fy), ("cx", cam.cx), ("cy", cam.cy)):
+        lines.append(f"  {n:3s} = {v:10.4f} +- {std.get(n, float('nan')):.4f} px")
+    names = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")
+    for n, v in zip(names, cam.dist, strict=False):
+        s = std.get(n)
+        lines.append(f"  {n:3s} = {v:10.6f}" + (f" +- {s:.6f}" if s is not None else "  (fixed)"))
+    if cal.cv_scores:
+        lines += ["", "model selection (held-out RMS by cross-validation; training RMS):"]
+        for name, cv, tr in cal.cv_scores:
+            mark = "  <- chosen" if name == cal.model_name else ""
+            lines.append(f"  {name:28s} {cv:8.4f} px  {tr:8.4f} px{mark}")
+    lines += ["", "per-view RMS (px):"]
+    worst = cal.worst_view
+    for v in cal.views:
+        mark = "  <- worst" if v is worst else ""
+        lines.append(f"  {v.rms_px:7.4f}  {v.source}{mark}")
+    out_views = [o for o in cal.outliers if o.kind == "view"]
+    out_pts = [o for o in cal.outliers if o.kind == "point"]
+    if out_views or out_pts:
+        lines += ["", f"outliers: {len(out_views)} views, {len(out_pts)} corners"]
+        lines += [f"  {o.source}: {o.reason}" for o in out_views]
+        lines += [f"  {o.source}: {o.reason}" for o in out_pts[:20]]
+        if len(out_pts) > 20:
+            lines.append(f"  ... and {len(out_pts) - 20} more corners")
+    if cal.rejected:
+        lines += ["", f"images not used ({len(cal.rejected)}):"]
+        lines += [f"  {s}: {r}" for s, r in cal.rejected]
+    dets = [d for d in cal.detections if d.ok]
+    if dets:
+        by: dict[str, int] = {}
+        for d in dets:
+            by[d.detector] = by.get(d.detector, 0) + 1
+        lines += ["", "detectors: " + ", ".join(f"{k} {v}" for k, v in sorted(by.items()))]
+    uv = np.concatenate([v.uv_px for v in cal.views])
+    counts = grid_coverage(uv, cam.size, grid)
+    lines += [
+        "",
+        f"coverage: corners in {np.count_nonzero(counts)} of {counts.size} cells of a "
+        f"{grid[0]}x{grid[1]} grid ({100 * np.count_nonzero(counts) / counts.size:.0f} %)",
+    ]
+    for row in counts:
+        lines.append("  " + " ".join("#" if c else "." for c in row))
+    cov = ros_coverage(cal)
+    lines.append("ROS coverage (min..max, progress to ROS's target range):")
+    for k, (lo, hi, prog) in cov.items():
+        lines.append(f"  {k:5s} {lo:5.2f}..{hi:5.2f}  {100 * prog:3.0f} %")
+    if cal.warnings:
+        lines += ["", "warnings:"]
+        lines += [f"  {w}" for w in cal.warnings]
+    return "\n".join(lines) + "\n"
+
+
+def plot_report(cal: Calibration, out_dir, *, prefix: str = "calib") -> list[Path]:
+    """Write per-view errors, residual vectors and coverage plots as PNG; return their paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    w, h = cal.camera.size
+    flagged = {o.source for o in cal.outliers if o.kind == "view"}
+
+    fig, ax = plt.subplots(figsize=(max(6, 0.35 * len(cal.views)), 3.5))
+    names = [
+        Path(v.source.split("#")[0]).name + (v.source.split("#")[1:] or [""])[0] for v in cal.views
+    ]
+    colors = ["tab:red" if v.source in flagged else "tab:blue" for v in cal.views]
+    ax.bar(range(len(cal.views)), [v.rms_px for v in cal.views], color=colors)
+    ax.axhline(cal.rms_px, color="k", lw=1, ls="--", label=f"overall {cal.rms_px:.3f} px")
+    ax.set_xticks(range(len(cal.views)), names, rotation=70, fontsize=7)
+    ax.set_ylabel("view RMS (px)")
+    ax.set_title("per-view reprojection error (red: outlier)")
+    ax.legend()
+    fig.tight_layout()
+    paths.append(out_dir / f"{prefix}_view_errors.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(7, 7 * h / w))
+    uv = np.concatenate([v.uv_px for v in cal.views])
+    res = np.concatenate([v.residual_px for v in cal.views])
+    scale = 0.05 * w / max(float(np.percentile(np.linalg.norm(res, axis=1), 95)), 1e-9)
+    ax.quiver(
+        uv[:, 0],
+        uv[:, 1],
+        res[:, 0],
+        res[:, 1],
+        angles="xy",
+        scale_units="xy",
+        scale=1 / scale,
+        width=0.002,
+    )
+    ax.set_xlim(0, w)
+    ax.set_ylim(h, 0)
+    ax.set_aspect("equal")
+    ax.set_title(f"residuals (projected - detected), x{scale:.0f}")
+    fig.tight_layout()
+    paths.append(out_dir / f"{prefix}_residuals.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(7, 7 * h / w))
+    counts = grid_coverage(uv, (w, h))
+    ax.imshow(counts > 0, extent=(0, w, h, 0), cmap="Greens", alpha=0.35, vmin=0, vmax=1.5)
+    for v in cal.views:
+        ax.plot(v.uv_px[:, 0], v.uv_px[:, 1], ".", ms=2)
+    ax.set_xlim(0, w)
+    ax.set_ylim(h, 0)
+    ax.set_aspect("equal")
+    ax.set_title(f"coverage: {np.count_nonzero(counts)} of {counts.size} cells")
+    fig.tight_layout()
+    paths.append(out_dir / f"{prefix}_coverage.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+    return paths
