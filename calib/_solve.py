@@ -4,8 +4,9 @@ The solver is ``cv2.calibrateCameraExtended`` (Zhang 2000, with OpenCV's distort
 ``cv2.calibrateCameraROExtended`` (Strobl & Hirzinger 2011, "releasing" the board points for a
 board that is not perfectly flat). Around it:
 
-- outliers: a view whose RMS is far above the median view (``> max(2.5 median, median + 5
-  MAD)``), and single corners whose residual exceeds five robust sigmas of all residuals;
+- outliers: single corners whose residual exceeds five robust sigmas of all residuals, and views
+  whose other corners still fit far worse than the median view (``> max(2.5 median, median +
+  5 MAD)``);
 - model selection: which distortion terms to free is chosen by the reprojection error on views
   held out of the fit (k-fold cross-validation; the held-out view's pose is fitted with the
   trained intrinsics by ``solvePnP``), not by the training RMS, which always prefers more terms;
@@ -300,7 +301,7 @@ def select_model(
     candidates: Sequence[Sequence[str]] = MODELS,
     folds: int = 5,
     extra_flags: int = 0,
-    tolerance: float = 0.02,
+    tolerance: float = 0.005,
     rng=None,
 ) -> tuple[tuple[str, ...], list[tuple[str, float, float]]]:
     """Choose the distortion terms by cross-validated reprojection error.
@@ -377,33 +378,40 @@ def select_model(
 
 
 def find_outliers(views: Sequence[ViewResult]) -> list[Outlier]:
-    """Views far above the median view RMS, and corners far outside the residual spread."""
+    """Corners far outside the residual spread, and views far above the median view.
+
+    A corner is an outlier when its residual exceeds five robust sigmas of all residuals (and
+    0.5 px); a view when the RMS of its other corners exceeds ``max(2.5 median, median + 5 MAD)``
+    of those view RMS values, so one bad corner flags the corner, not its view.
+    """
     if not views:
         return []
-    rms = np.array([v.rms_px for v in views])
-    med = float(np.median(rms))
-    mad = 1.4826 * float(np.median(np.abs(rms - med)))
+    e_all = np.concatenate([np.linalg.norm(v.residual_px, axis=1) for v in views])
+    sigma = float(np.median(e_all)) / 1.1774  # median of a 2D Gaussian's norm is 1.1774 sigma
+    pthr = max(5.0 * sigma, 0.5)
+    norms = [np.linalg.norm(v.residual_px, axis=1) for v in views]
+    rms = np.array(
+        [
+            float(np.sqrt(np.mean(en[en <= pthr] ** 2))) if np.any(en <= pthr) else np.inf
+            for en in norms
+        ]
+    )
+    finite = rms[np.isfinite(rms)]
+    med = float(np.median(finite)) if finite.size else 0.0
+    mad = 1.4826 * float(np.median(np.abs(finite - med))) if finite.size else 0.0
     thr = max(2.5 * med, med + 5 * mad)
     out = []
-    bad_views = set()
-    for v, r in zip(views, rms, strict=True):
+    for v, r, en in zip(views, rms, norms, strict=True):
         if r > thr:
-            bad_views.add(v.source)
             out.append(
                 Outlier(
                     v.source,
                     "view",
-                    f"view RMS {r:.3f} px > {thr:.3f} px (median view {med:.3f} px; "
-                    "threshold max(2.5 median, median + 5 MAD))",
+                    f"view RMS {v.rms_px:.3f} px ({r:.3f} px without outlier corners) > "
+                    f"{thr:.3f} px (median view {med:.3f} px; max(2.5 median, median + 5 MAD))",
                 )
             )
-    e = np.concatenate([np.linalg.norm(v.residual_px, axis=1) for v in views])
-    sigma = float(np.median(e)) / 1.1774  # median of a 2D Gaussian's norm is 1.1774 sigma
-    pthr = max(5.0 * sigma, 0.5)
-    for v in views:
-        if v.source in bad_views:
             continue
-        en = np.linalg.norm(v.residual_px, axis=1)
         for j in np.nonzero(en > pthr)[0]:
             out.append(
                 Outlier(
