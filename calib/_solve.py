@@ -6,7 +6,7 @@ board that is not perfectly flat). Around it:
 
 - outliers: single corners whose residual exceeds five robust sigmas of all residuals, and views
   whose other corners still fit far worse than the median view (``> max(2.5 median, median +
-  5 MAD)``);
+  5 MAD)``) or with more than 20 % outlier corners;
 - model selection: which distortion terms to free is chosen by the reprojection error on views
   held out of the fit (k-fold cross-validation; the held-out view's pose is fitted with the
   trained intrinsics by ``solvePnP``), not by the training RMS, which always prefers more terms;
@@ -382,7 +382,8 @@ def find_outliers(views: Sequence[ViewResult]) -> list[Outlier]:
 
     A corner is an outlier when its residual exceeds five robust sigmas of all residuals (and
     0.5 px); a view when the RMS of its other corners exceeds ``max(2.5 median, median + 5 MAD)``
-    of those view RMS values, so one bad corner flags the corner, not its view.
+    of those view RMS values or more than 20 % of its corners are outliers, so one bad corner
+    flags the corner, not its view.
     """
     if not views:
         return []
@@ -402,15 +403,15 @@ def find_outliers(views: Sequence[ViewResult]) -> list[Outlier]:
     thr = max(2.5 * med, med + 5 * mad)
     out = []
     for v, r, en in zip(views, rms, norms, strict=True):
-        if r > thr:
-            out.append(
-                Outlier(
-                    v.source,
-                    "view",
-                    f"view RMS {v.rms_px:.3f} px ({r:.3f} px without outlier corners) > "
-                    f"{thr:.3f} px (median view {med:.3f} px; max(2.5 median, median + 5 MAD))",
-                )
+        frac = float(np.mean(en > pthr))
+        if r > thr or frac > 0.2:
+            why = (
+                f"{r:.3f} px without outlier corners > {thr:.3f} px (median view {med:.3f} px; "
+                "max(2.5 median, median + 5 MAD))"
+                if r > thr
+                else f"{100 * frac:.0f} % of its corners are outliers (> {pthr:.2f} px)"
             )
+            out.append(Outlier(v.source, "view", f"view RMS {v.rms_px:.3f} px: {why}"))
             continue
         for j in np.nonzero(en > pthr)[0]:
             out.append(
