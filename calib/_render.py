@@ -1,13 +1,14 @@
 """An exact renderer of a calibration board seen through a known distorted camera.
 
 For every sub-pixel sample the distorted pixel is mapped back to its ray through the inverse of
-OpenCV's distortion (``undistortPoints`` iterated to convergence, checked by re-distorting: samples where the lens
-model folds back are left as background), the ray is intersected with the board plane, and the
-board's pattern is looked up at the hit point: exact square parity for a chessboard, the
-``CharucoBoard.generateImage`` texture for ChArUco. Samples are averaged (anti-aliasing by
-supersampling, a box pixel footprint) and Gaussian sensor noise is added. Corners of such
-images sit where :func:`poseflex_classic.camera.project_points` puts them, up to detector bias,
-so calibrating on them must give back the camera.
+OpenCV's distortion (``undistortPoints`` iterated to convergence, checked by re-distorting;
+samples where the lens model folds back are left as background), the ray is intersected with
+the board plane, and the board's pattern is looked up at the hit point: exact square parity for
+a chessboard, the ``CharucoBoard.generateImage`` texture for ChArUco. Samples are averaged
+(anti-aliasing by supersampling, a box pixel footprint), blurred by a Gaussian point spread and
+Gaussian sensor noise is added. Corners of such images sit where
+:func:`poseflex_classic.camera.project_points` puts them, up to detector bias, so calibrating on
+them must give back the camera.
 """
 
 from __future__ import annotations
@@ -42,7 +43,10 @@ def _rays(key: tuple, supersample: int) -> tuple[np.ndarray, np.ndarray]:
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
     xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), K, dist, None, None, None, crit).reshape(-1, 2)
     back, _ = cv2.projectPoints(
-        np.hstack([xy, np.ones((xy.shape[0], 1))]).reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K,
+        np.hstack([xy, np.ones((xy.shape[0], 1))]).reshape(-1, 1, 3),
+        np.zeros(3),
+        np.zeros(3),
+        K,
         dist,
     )
     cam = Camera(K, dist, w, h)
@@ -114,7 +118,7 @@ def render_board_view(
     xy, valid = _rays(_camera_key(camera), s)
     R, t = T[:3, :3], T[:3, 3]
     n = R[:, 2]
-    d = np.concatenate([xy, np.ones(xy.shape[:2] + (1,))], axis=2)
+    d = np.concatenate([xy, np.ones((*xy.shape[:2], 1))], axis=2)
     denom = d @ n
     with np.errstate(divide="ignore", invalid="ignore"):
         lam = float(n @ t) / denom

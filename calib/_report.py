@@ -53,7 +53,11 @@ def view_params(outline_px: np.ndarray, image_size: tuple[int, int]) -> dict:
     q = np.asarray(outline_px, float).reshape(4, 2)
     w, h = image_size
     a, b, c, d = q
-    area = 0.5 * abs(np.cross(b - a, c - a)) + 0.5 * abs(np.cross(c - a, d - a))
+
+    def cross(p, q):
+        return p[0] * q[1] - p[1] * q[0]
+
+    area = 0.5 * abs(cross(b - a, c - a)) + 0.5 * abs(cross(c - a, d - a))
     border = np.sqrt(area)
     x = min(1.0, max(0.0, (q[:, 0].mean() - border / 2) / (w - border)))
     y = min(1.0, max(0.0, (q[:, 1].mean() - border / 2) / (h - border)))

@@ -25,7 +25,9 @@ def shared_data():
     def get(sub: str) -> Path:
         p = shared_data_dir() / sub
         if not p.is_dir():
-            pytest.skip(f"real test data {p} is absent (set POSEFLEX_SHARED_DATA or add ../shared/data)")
+            pytest.skip(
+                f"real test data {p} is absent (set POSEFLEX_SHARED_DATA or add ../shared/data)"
+            )
         return p
 
     return get
@@ -39,7 +41,9 @@ BOARD = calib.parse_board("chessboard:7x5:14")
 def mild_views():
     """16 rendered views of a 7x5 chessboard through a mildly distorted 320x240 camera."""
     poses = random_board_poses(MILD, BOARD, 16, rng=1, tilt=0.6, fill=0.6, spread=0.7)
-    images = [render_board_view(MILD, BOARD, T, rng=i, noise_sigma=1.0) for i, T in enumerate(poses)]
+    images = [
+        render_board_view(MILD, BOARD, T, rng=i, noise_sigma=1.0) for i, T in enumerate(poses)
+    ]
     return MILD, BOARD, poses, images
 
 
@@ -47,7 +51,7 @@ def mild_views():
 def mild_image_dir(tmp_path_factory, mild_views):
     import cv2
 
-    camera, board, _, images = mild_views
+    _camera, _board, _, images = mild_views
     d = tmp_path_factory.mktemp("mild")
     for i, im in enumerate(images[:10]):
         cv2.imwrite(str(d / f"view{i:02d}.png"), im)

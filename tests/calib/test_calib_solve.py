@@ -8,7 +8,7 @@ from calib._render import projection_difference
 
 @pytest.fixture(scope="module")
 def mild_detections(mild_views):
-    camera, board, _, images = mild_views
+    _camera, board, _, images = mild_views
     return [calib.detect_board(im, board, source=f"v{i}") for i, im in enumerate(images)]
 
 
@@ -40,12 +40,18 @@ def test_model_selection_scores_held_out_views_and_prefers_few_terms(mild_views,
 
 
 def test_outlier_view_is_flagged_and_dropped(mild_views, mild_detections):
-    camera, board, _, _ = mild_views
+    _camera, board, _, _ = mild_views
     dets = list(mild_detections)
     bad = dets[3]
     rng = np.random.default_rng(0)
-    dets[3] = Detection("bad-view", True, bad.image_size, bad.uv_px + rng.normal(0, 1.5, bad.uv_px.shape),
-                        bad.ids, bad.detector)
+    dets[3] = Detection(
+        "bad-view",
+        True,
+        bad.image_size,
+        bad.uv_px + rng.normal(0, 1.5, bad.uv_px.shape),
+        bad.ids,
+        bad.detector,
+    )
     cal = calibrate(dets, board)
     assert any(o.kind == "view" and o.source == "bad-view" for o in cal.outliers)
     assert cal.worst_view.source == "bad-view"
@@ -56,7 +62,7 @@ def test_outlier_view_is_flagged_and_dropped(mild_views, mild_detections):
 
 
 def test_point_outlier_is_named_with_its_corner(mild_views, mild_detections):
-    camera, board, _, _ = mild_views
+    _camera, board, _, _ = mild_views
     dets = list(mild_detections)
     d = dets[5]
     uv = d.uv_px.copy()
@@ -78,12 +84,14 @@ def test_release_object_runs_and_returns_board_points(mild_views, mild_detection
 
 
 def test_too_few_views_and_wrong_board_are_clear_errors(mild_views, mild_detections):
-    camera, board, _, images = mild_views
+    _camera, board, _, images = mild_views
     with pytest.raises(ValueError, match="too few usable views: 2 of 2"):
         calibrate(mild_detections[:2], board)
     wrong = calib.parse_board("chessboard:8x5:14")
     dets = [calib.detect_board(im, wrong) for im in images[:3]]
-    with pytest.raises(ValueError, match="board not found in any of 3 readable images.*inner corners"):
+    with pytest.raises(
+        ValueError, match=r"board not found in any of 3 readable images.*inner corners"
+    ):
         calibrate(dets, wrong)
 
 
@@ -98,7 +106,9 @@ def test_flags_and_model_parsing():
 def test_plausibility_warns_about_off_centre_and_folding_lens():
     from poseflex_classic.camera import Camera
 
-    cam = Camera(np.array([[500.0, 0, 20.0], [0, 400.0, 240.0], [0, 0, 1]]), (0, 0, 0, 0, 0), 640, 480)
+    cam = Camera(
+        np.array([[500.0, 0, 20.0], [0, 400.0, 240.0], [0, 0, 1]]), (0, 0, 0, 0, 0), 640, 480
+    )
     w = calib.plausibility_warnings(cam)
     assert any("principal point" in s for s in w) and any("fx/fy" in s for s in w)
     folding = Camera.from_focal(300.0, 640, 480, dist=(-0.5, 0, 0, 0, 0))
