@@ -114,3 +114,22 @@ def test_plausibility_warns_about_off_centre_and_folding_lens():
     folding = Camera.from_focal(300.0, 640, 480, dist=(-0.5, 0, 0, 0, 0))
     assert any("folds back" in s for s in calib.plausibility_warnings(folding))
     assert calib.plausibility_warnings(Camera.from_focal(500.0, 640, 480)) == []
+
+
+def test_model_selection_beats_all_free_on_a_strongly_distorted_lens():
+    from calib._render import random_board_poses, render_board_view
+    from poseflex_classic.camera import Camera
+
+    cam = Camera.from_focal(230.0, 320, 240, dist=(-0.30, 0.09, 0, 0, -0.012))
+    board = calib.parse_board("chessboard:6x4:12")
+    poses = random_board_poses(cam, board, 20, rng=1, tilt=0.5, fill=0.5, spread=0.9)
+    dets = [
+        calib.detect_board(render_board_view(cam, board, T, rng=i, noise_sigma=1.0), board)
+        for i, T in enumerate(poses)
+    ]
+    free = calibrate(dets, board, model="rational")
+    auto = calibrate(dets, board, model="auto", rng=0)
+    e_free = projection_difference(cam, free.camera).max()
+    e_auto = projection_difference(cam, auto.camera).max()
+    assert "k4" not in auto.model
+    assert e_auto < e_free
