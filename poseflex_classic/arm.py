@@ -309,7 +309,7 @@ def arm_frames(arm: ArmConfig, pose, s, *, yaw_model: str = "spec"):
     q, single = _as_batch(pose, arm.n_segments)
     s = np.clip(np.atleast_1d(np.asarray(s, dtype=float)), 0.0, arm.length)
     xy, heading = _planar(arm, q[:, :-2], s)
-    B, M = heading.shape
+    B, _M = heading.shape
     ch, sh = np.cos(heading), np.sin(heading)
     zeros = np.zeros_like(ch)
     P = np.concatenate([xy, zeros[..., None]], -1)  # (B, M, 3)

@@ -78,7 +78,7 @@ def _occlusion(image, mask, strength, rng):
         colour[:] = (0.85, 0.88, 0.9)
     # bubbles: some of them on the arm
     ys, xs = np.nonzero(mask)
-    n = int(round(4 + 16 * strength))
+    n = round(4 + 16 * strength)
     for _ in range(n):
         if ys.size and rng.random() < 0.6:
             i = rng.integers(ys.size)
@@ -128,12 +128,12 @@ def _mask_noise(mask, strength, rng):
     out = warped.copy()
     ys, xs = np.nonzero(warped)
     canvas = out.astype(np.uint8)
-    for _ in range(int(round(2 + 10 * strength))):  # holes inside the arm
+    for _ in range(round(2 + 10 * strength)):  # holes inside the arm
         if ys.size == 0:
             break
         i = rng.integers(ys.size)
         cv2.circle(canvas, (int(xs[i]), int(ys[i])), int(rng.integers(1, 3 + 3 * strength)), 0, -1)
-    for _ in range(int(round(1 + 5 * strength))):  # spurious blobs anywhere
+    for _ in range(round(1 + 5 * strength)):  # spurious blobs anywhere
         c = (int(rng.integers(W)), int(rng.integers(H)))
         cv2.circle(canvas, c, int(rng.integers(2, 6 + 8 * strength)), 1, -1)
     return canvas.astype(bool)

@@ -227,7 +227,7 @@ def _fractal_noise(shape, rng, octaves=(4, 8, 16, 48), weights=(1.0, 0.6, 0.35, 
     H, W = shape
     out = np.zeros(shape, np.float32)
     for o, w in zip(octaves, weights, strict=True):
-        h = max(2, int(round(o * H / W)))
+        h = max(2, round(o * H / W))
         g = rng.standard_normal((h, o)).astype(np.float32)
         out += w * cv2.resize(g, (W, H), interpolation=cv2.INTER_CUBIC)
     out -= out.mean()

@@ -39,7 +39,7 @@ BEND_RANGE = 1.0
 
 def home_bends(n: int) -> np.ndarray:
     """The home pose's bends: 0.6, 0.45, 0.3, ... rad."""
-    return np.maximum(0.6 - 0.15 * np.arange(n), 0.15)
+    return np.maximum(np.round(0.6 - 0.15 * np.arange(n), 6), 0.15)
 
 
 def sample_poses(group: str, n: int, n_segments: int = 2, rng=None) -> np.ndarray:

@@ -18,7 +18,7 @@ def _rz(a):
 
 def backbone_ref(proximal, segments, tip, q, s_values):
     bends, yaw, roll = q[:-2], q[-2], q[-1]
-    parts = [(proximal, 0.0)] + list(zip(segments, bends)) + [(tip, 0.0)]
+    parts = [(proximal, 0.0), *list(zip(segments, bends, strict=False)), (tip, 0.0)]
     pts, tans = [], []
     for s in s_values:
         R, t = np.eye(3), np.zeros(3)
@@ -30,7 +30,7 @@ def backbone_ref(proximal, segments, tip, q, s_values):
             else:
                 k = th / length
                 d, turn = np.array([np.sin(k * u) / k, (1 - np.cos(k * u)) / k, 0.0]), k * u
-            if rem <= length or length == parts[-1][0] and th == 0.0 and rem - length < 1e-9:
+            if rem <= length or (length == parts[-1][0] and th == 0.0 and rem - length < 1e-9):
                 pts.append(R @ d + t)
                 tans.append(R @ _rz(turn)[:, 0])
                 break

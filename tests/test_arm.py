@@ -22,7 +22,7 @@ def fk_by_transforms(arm, q, s_values):
     """Independent FK: march homogeneous transforms along the arm in small straight steps of
     exact arcs (the SPEC formula applied in each part's base frame)."""
     bends, yaw, roll = q[:-2], q[-2], q[-1]
-    parts = [(arm.proximal_length, 0.0)] + list(zip(arm.segment_lengths, bends)) + [(arm.tip_length, 0.0)]
+    parts = [(arm.proximal_length, 0.0), *list(zip(arm.segment_lengths, bends, strict=False)), (arm.tip_length, 0.0)]
     out = []
     for s in s_values:
         T = np.eye(4)
@@ -61,7 +61,7 @@ def test_straight_arm_is_a_line_of_the_right_length():
 
 def test_yaw_takes_x_to_e():
     g = 0.3
-    p, t = backbone(ARM, PCCPose((0.0, 0.0), g, 1.234), [ARM.length])
+    p, _t = backbone(ARM, PCCPose((0.0, 0.0), g, 1.234), [ARM.length])
     np.testing.assert_allclose(p[0], ARM.length * np.array([np.cos(g), 0, np.sin(g)]), atol=1e-12)
 
 

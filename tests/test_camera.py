@@ -90,7 +90,7 @@ def test_bad_camera_file_names_the_file(tmp_path, text, word):
 
 
 def test_missing_camera_file(tmp_path):
-    with pytest.raises(ValueError, match="nope.yaml"):
+    with pytest.raises(ValueError, match=r"nope\.yaml"):
         read_camera(tmp_path / "nope.yaml")
 
 

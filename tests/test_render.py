@@ -62,7 +62,7 @@ def test_depth_matches_geometry_on_the_straight_arm():
     from poseflex_classic.camera import project_points
 
     uv = project_points(cam, p)
-    d, n, s = cast_rays(SCENE, [0, 0, 0, 0], uv - [0, -0.01])
+    d, n, _s = cast_rays(SCENE, [0, 0, 0, 0], uv - [0, -0.01])
     assert d[0] == pytest.approx(z, abs=0.3)
     np.testing.assert_allclose(n[0], [0, -1, 0], atol=0.05)
 
