@@ -42,7 +42,7 @@ from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 from skimage.morphology import skeletonize
 
-from .arm import ArmConfig, PCCPose, arm_frames, canonical_array, wrap_angle
+from .arm import ArmConfig, PCCPose, canonical_array, wrap_angle
 from .bezier import BezierFit, fit_bezier
 from .camera import invert_transform, transform_points, undistort_points
 from .estimators import FlexEstimator, FlexFrame, FlexResult
@@ -84,11 +84,18 @@ def clean_mask(mask) -> tuple[np.ndarray, bool]:
     if m.ndim != 2:
         raise ValueError(f"mask must have shape (H, W), got {m.shape}")
     m8 = (m > 0).astype(np.uint8)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(m8, connectivity=8)
-    if n <= 1:
+    H, W = m8.shape
+    bx, by, bw, bh = cv2.boundingRect(m8)  # label only the box around the non-zero pixels
+    if bw == 0 or bh == 0:
         return np.zeros(m.shape, bool), False
-    border = np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])
-    counts = np.bincount(border, minlength=n)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(
+        m8[by : by + bh, bx : bx + bw], connectivity=8
+    )
+    edges = [labels[:, 0]] if bx == 0 else []
+    edges += [labels[:, -1]] if bx + bw == W else []
+    edges += [labels[0]] if by == 0 else []
+    edges += [labels[-1]] if by + bh == H else []
+    counts = np.bincount(np.concatenate(edges), minlength=n) if edges else np.zeros(n, int)
     counts[0] = 0
     if counts.max() > 0:
         k = int(np.argmax(counts))
@@ -102,7 +109,7 @@ def clean_mask(mask) -> tuple[np.ndarray, bool]:
     filled = np.zeros_like(comp)
     cv2.drawContours(filled, contours, -1, 1, thickness=-1)
     out = np.zeros(m.shape, bool)
-    out[y : y + h, x : x + w] = filled > 0
+    out[by + y : by + y + h, bx + x : bx + x + w] = filled > 0
     return out, on_border
 
 
@@ -292,7 +299,14 @@ def silhouette_contour(mask) -> tuple[np.ndarray, np.ndarray]:
 
 
 def lift_curve(
-    camera, radius: float, curve_uv_px, contour_uv_px, contour_on_border=None, *, k: int = 64
+    camera,
+    radius: float,
+    curve_uv_px,
+    contour_uv_px,
+    contour_on_border=None,
+    *,
+    k: int = 64,
+    edge_px: float = 0.5,
 ):
     """Lift image points of the arm's axis to 3D from the silhouette's local half-width.
 
@@ -362,7 +376,7 @@ def lift_curve(
     full = np.arccos(np.clip(np.einsum("ij,ij->i", ray_l, ray_r), -1.0, 1.0))
     w_px = 0.5 * np.linalg.norm(real[jl] - real[jr], axis=1)
     # contour pixel centres sit half a pixel inside the edge on each side
-    a = 0.5 * full * (w_px + 0.5) / np.maximum(w_px, 1e-9)
+    a = 0.5 * full * (w_px + edge_px) / np.maximum(w_px, 1e-9)
     with np.errstate(divide="ignore"):
         rho = radius / np.sin(np.maximum(a, 1e-9))
     pts = np.where(both[:, None], rho[:, None] * mid, np.nan)
@@ -440,9 +454,48 @@ def initial_pose(arm: ArmConfig, points_robot, s_points) -> np.ndarray:
     return canonical_array(q)
 
 
+class _Backbone:
+    """Backbone points at fixed arc lengths, fast for the repeated calls of a fit.
+
+    The same chain as :func:`poseflex_classic.arm.arm_frames` (SPEC section 3), with the part
+    of each sample precomputed; ``tests/test_skeleton.py`` checks it against ``arm_frames``.
+    """
+
+    def __init__(self, arm: ArmConfig, s) -> None:
+        self.lengths = arm.part_lengths
+        s = np.clip(np.asarray(s, dtype=float), 0.0, arm.length)
+        self.part = arm.part_of(s)
+        self.u = s - arm.part_starts[self.part]
+        self.n = arm.n_segments
+
+    def __call__(self, q) -> np.ndarray:
+        q = np.asarray(q, dtype=float)
+        theta = np.concatenate([[0.0], q[: self.n], [0.0]])
+        L = self.lengths
+        kappa = np.where(L > 0, theta / np.where(L > 0, L, 1.0), 0.0)
+        # base position and heading of every part
+        heads = np.concatenate([[0.0], np.cumsum(theta)[:-1]])
+        phi_end = theta
+        ex = L * np.sinc(phi_end / np.pi)
+        ey = L * 0.5 * phi_end * np.sinc(0.5 * phi_end / np.pi) ** 2
+        ch, sh = np.cos(heads), np.sin(heads)
+        bx = np.concatenate([[0.0], np.cumsum(ch * ex - sh * ey)[:-1]])
+        by = np.concatenate([[0.0], np.cumsum(sh * ex + ch * ey)[:-1]])
+        p = self.part
+        phi = kappa[p] * self.u
+        dx = self.u * np.sinc(phi / np.pi)
+        dy = self.u * 0.5 * phi * np.sinc(0.5 * phi / np.pi) ** 2
+        x = bx[p] + ch[p] * dx - sh[p] * dy
+        y = by[p] + sh[p] * dx + ch[p] * dy
+        from .arm import rotation_yaw_roll
+
+        R = rotation_yaw_roll(q[-2], q[-1])
+        return np.outer(x, R[:, 0]) + np.outer(y, R[:, 1])
+
+
 def _point_to_polyline(obs_xy, model_xy):
     """Closest point of a polyline to each observation: (index, fraction) of its segment."""
-    d2 = ((obs_xy[:, None, :] - model_xy[None, :, :]) ** 2).sum(-1)
+    d2 = (model_xy**2).sum(1)[None, :] - 2.0 * obs_xy @ model_xy.T
     j = np.argmin(d2, axis=1)
     K = len(model_xy)
     best_i = np.zeros(len(obs_xy), int)
@@ -490,8 +543,9 @@ def fit_pcc_to_points(
     tip_xy=None,
     tip_s: float | None = None,
     sigma_tip_px: float = 2.0,
-    s_step: float = 0.5,
-    max_nfev: int = 60,
+    range_scale: float = 1.0,
+    s_step: float = 0.75,
+    max_nfev: int = 30,
 ) -> PCCFit:
     """Refine a PCC pose against lifted 3D axis points by robust least squares.
 
@@ -523,15 +577,15 @@ def fit_pcc_to_points(
     O = np.asarray(points_cam, dtype=float)
     o_xy = O[:, :2] / O[:, 2:3]
     o_rho = np.linalg.norm(O, axis=1)
-    sig_rho = np.maximum(o_rho**2 * sigma_px / (f_px * arm.radius), 0.05)
+    sig_rho = np.maximum(o_rho**2 * sigma_px / (f_px * arm.radius), 0.05) * range_scale
     s = np.arange(0.0, arm.length + 1e-9, s_step)
     use_tip = tip_xy is not None and tip_s is not None
     s_all = np.append(s, tip_s) if use_tip else s
     R, t = T[:3, :3], T[:3, 3]
+    chain = _Backbone(arm, s_all)
 
     def fun(q):
-        P, _ = arm_frames(arm, q, s_all)
-        Pc = P @ R.T + t
+        Pc = chain(q) @ R.T + t
         z = np.maximum(Pc[:, 2], 1e-3)
         xy = Pc[:, :2] / z[:, None]
         mxy, mrho = xy[: len(s)], np.linalg.norm(Pc[: len(s)], axis=1)
@@ -585,6 +639,10 @@ class SkeletonEstimator(FlexEstimator):
     min_length_px : float
         Shorter skeleton paths fail with status ``too-short`` (default 15).
 
+    Statuses: ``ok``; ``no-input`` (neither mask nor image), ``mask-size``, ``empty-mask``,
+    ``too-short`` (skeleton shorter than ``min_length_px``), ``no-depth`` (fewer than four axis
+    points with an untruncated width on both sides: typically an arm curled back over itself).
+
     Notes
     -----
     ``extras`` of an ``ok`` result: ``skeleton_px`` (K, 2) main path, ``curve_px`` (M, 2) the
@@ -602,6 +660,9 @@ class SkeletonEstimator(FlexEstimator):
         self.refine = bool(options.get("refine", True))
         self.min_length_px = float(options.get("min_length_px", 15.0))
         self.tip_offset = float(options.get("tip_offset", 1.0))  # in radii, see _tip
+        self.tip_model_offset = float(options.get("tip_model_offset", 0.0))  # radii before the end
+        self.use_tip = bool(options.get("use_tip", True))
+        self.range_scale = float(options.get("range_scale", 1.0))
         self.T_robot_cam = invert_transform(scene.T_cam_robot)
 
     def _mask_of(self, frame: FlexFrame):
@@ -628,7 +689,9 @@ class SkeletonEstimator(FlexEstimator):
             return FlexResult.failed("too-short")
         uv = path.uv_px
         try:
-            bez: BezierFit = fit_bezier(uv, self.degree, f_scale=1.0)
+            step = max(1, len(uv) // 80)
+            sub = np.vstack([uv[::step], uv[-1:]]) if (len(uv) - 1) % step else uv[::step]
+            bez: BezierFit = fit_bezier(sub, self.degree, f_scale=1.0, n_refine=1)
         except ValueError:
             return FlexResult.failed("too-short")
         curve = bez.sample(self.n_samples)
@@ -648,7 +711,8 @@ class SkeletonEstimator(FlexEstimator):
             "mask_area": int(mask.sum()),
         }
         if valid.sum() < 4:
-            return FlexResult.failed("too-short", **extras)
+            # typically the arm curls back over itself and the mask is one blob
+            return FlexResult.failed("no-depth", **extras)
         P_cam = pts_cam[valid]
         P_rob = transform_points(self.T_robot_cam, P_cam)
         # arc lengths: 3D distances along the lifted curve, counted back from the tip
@@ -677,10 +741,17 @@ class SkeletonEstimator(FlexEstimator):
         cost = float("nan")
         if self.refine:
             tip_xy = None
-            if tip_ok and not path.tip_on_border:
+            if self.use_tip and tip_ok and not path.tip_on_border:
                 tip_xy = undistort_points(cam, tip_px[None])[0]
             fit = fit_pcc_to_points(
-                arm, self.scene.T_cam_robot, P_cam, q0, f_px=cam.fx, tip_xy=tip_xy, tip_s=arm.length
+                arm,
+                self.scene.T_cam_robot,
+                P_cam,
+                q0,
+                f_px=cam.fx,
+                tip_xy=tip_xy,
+                tip_s=arm.length - self.tip_model_offset * arm.radius,
+                range_scale=self.range_scale,
             )
             q, std, cost = fit.q, fit.std, fit.cost
             extras.update(fit_cost=fit.cost, fit_nfev=fit.nfev)

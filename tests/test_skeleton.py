@@ -1,0 +1,173 @@
+"""Tests of the skeleton estimator: path extraction, Bezier fit, lifting and PCC round trips.
+
+Masks come from the exact renderer at ``supersample=2`` (boundaries within about a quarter
+pixel). Pose tolerances are the skeleton baseline's own accuracy on well-conditioned views,
+where the lifted depth (about 3-8 % range error from the half-width) bounds the bends; they are
+loose on purpose and tight enough to catch a wrong sign, a swapped segment or a lost roll.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from poseflex_classic.arm import arm_frames
+from poseflex_classic.bezier import bezier_points, fit_bezier
+from poseflex_classic.camera import project_points, transform_points
+from poseflex_classic.estimators import FlexFrame, get_flex
+from poseflex_classic.metrics import flex_errors_deg
+from poseflex_classic.render import render_mask
+from poseflex_classic.scene import default_scene
+from poseflex_classic.skeleton import (
+    SkeletonEstimator,
+    _Backbone,
+    clean_mask,
+    lift_curve,
+    silhouette_contour,
+    skeleton_path,
+)
+
+SCENE = default_scene()
+
+
+@pytest.fixture(scope="module")
+def estimator():
+    return SkeletonEstimator(SCENE)
+
+
+def _estimate(estimator, q):
+    mask = render_mask(SCENE, q, supersample=2)
+    return estimator.estimate(FlexFrame("t", mask=mask))
+
+
+def _errors(q, res):
+    assert res.ok, res.status
+    return flex_errors_deg([q], [res.pose.as_array()])[0]
+
+
+def test_registered():
+    assert get_flex("skeleton") is SkeletonEstimator
+
+
+@pytest.mark.parametrize(
+    "q", [[0.6, -0.45, 0.1, 1.0], [0.0, 0.0, 0.2, -2.0], [1.2, 1.0, -0.3, 3.0]]
+)
+def test_fast_backbone_matches_arm_frames(q):
+    s = np.linspace(0.0, SCENE.arm.length, 50)
+    np.testing.assert_allclose(
+        _Backbone(SCENE.arm, s)(q), arm_frames(SCENE.arm, q, s)[0], atol=1e-9
+    )
+
+
+def test_bezier_exact_and_robust():
+    rng = np.random.default_rng(0)
+    ctrl = np.array([[0, 0], [30, 80], [90, 100], [140, 40]], float)
+    p = bezier_points(ctrl, np.linspace(0, 1, 120))
+    # chord-length parameters are refined by alternation, which converges slowly but surely
+    rms = [fit_bezier(p, degree=3, n_refine=n).rms for n in (0, 2, 10)]
+    assert rms[0] > rms[1] > rms[2] and rms[1] < 1.0 and rms[2] < 0.1, rms
+    noisy = p + rng.normal(0, 0.3, p.shape)
+    noisy[::15] += 25.0  # a few gross outliers (spur pixels)
+    fit = fit_bezier(noisy, degree=3, f_scale=1.0)
+    inlier = np.ones(len(p), bool)
+    inlier[::15] = False
+    assert np.median(fit.residual[inlier]) < 0.6
+    with pytest.raises(ValueError, match="points"):
+        fit_bezier(p[:3], degree=3)
+
+
+def test_skeleton_path_prunes_spur_and_survives_loop():
+    m = np.zeros((120, 100), bool)
+    m[30:120, 45:56] = True  # a bar entering from the bottom border
+    m[70:76, 56:72] = True  # a spur to the right, shorter than the way to the tip
+    path = skeleton_path(m)
+    assert path is not None and path.root_on_border and not path.tip_on_border
+    assert path.uv_px[0, 1] > 110 and path.uv_px[-1, 1] < 40  # root at the border, tip on top
+    assert np.all(path.uv_px[:, 0] < 60)  # never walks the spur
+    ring = m.copy()
+    ring[5:30, 35:66] = True
+    ring[12:23, 42:59] = False  # a loop at the top end
+    path = skeleton_path(clean_mask(ring)[0])
+    assert path is not None and len(path.uv_px) > 50
+    loop = np.zeros((60, 60), bool)
+    loop[10:50, 10:50] = True
+    loop[20:40, 20:40] = False  # a closed ring, no border, no ends
+    assert skeleton_path(loop) is None or len(skeleton_path(loop).uv_px) >= 2
+
+
+def test_clean_mask_keeps_border_component_and_fills_holes():
+    m = np.zeros((100, 100), bool)
+    m[50:100, 40:60] = True
+    m[70:75, 48:52] = False  # a hole
+    m[5:30, 5:35] = True  # a bigger blob that does not touch the border
+    out, on_border = clean_mask(m)
+    assert on_border and out[72, 50] and not out[10, 10]
+    assert not clean_mask(np.zeros((10, 10)))[0].any()
+
+
+def test_lift_curve_range_from_half_width():
+    """Lifted range within 10 % of the truth along a visible, untruncated stretch of the arm."""
+    q = [0.6, 0.45, 0.1, -0.8]
+    mask = render_mask(SCENE, q, supersample=2)
+    s = np.linspace(14.0, 32.0, 25)
+    P = transform_points(SCENE.T_cam_robot, arm_frames(SCENE.arm, q, s)[0])
+    uv = project_points(SCENE.camera, P)
+    contour, border = silhouette_contour(mask)
+    pts, _, valid, w_px = lift_curve(SCENE.camera, SCENE.arm.radius, uv, contour, border)
+    assert valid.sum() >= 15
+    rel = np.linalg.norm(pts[valid], axis=1) / np.linalg.norm(P[valid], axis=1) - 1.0
+    assert np.median(np.abs(rel)) < 0.1
+    assert np.all(w_px[valid] > 3)
+
+
+def test_round_trip_home_pose(estimator):
+    q = [0.6, 0.45, 0.1, -0.8]
+    e = _errors(q, _estimate(estimator, q))
+    assert np.all(e < [8.0, 8.0, 5.0, 6.0]), e
+
+
+def test_round_trip_reports_curve_extras(estimator):
+    res = _estimate(estimator, [0.6, 0.45, 0.1, -2.5])
+    assert res.ok
+    ex = res.extras
+    assert ex["curve_px"].shape == (estimator.n_samples, 2)
+    assert ex["points_robot"].shape == (estimator.n_samples, 3)
+    assert np.isfinite(ex["bezier_rms_px"]) and ex["bezier_rms_px"] < 3.0
+    assert np.isfinite(res.cost) and res.pose == res.pose.canonical()
+
+
+def test_straight_arm(estimator):
+    q = [0.0, 0.0, -0.25, 0.0]
+    e = _errors(q, _estimate(estimator, q))
+    # the roll of a straight arm is unobservable (NaN); the bends come out as a small S in the
+    # viewing direction (the depth-from-width bias), measured at about 7 and 14 degrees
+    assert np.isnan(e[3])
+    assert e[2] < 5.0 and e[0] < 10.0 and e[1] < 20.0, e
+
+
+def test_s_shaped_arm(estimator):
+    q = [0.6, -0.6, 0.1, -2.6]
+    res = _estimate(estimator, q)
+    e = _errors(q, res)
+    assert res.pose.bends[0] > 0 and res.pose.bends[1] < 0  # opposite signs recovered
+    assert e[0] < 8.0 and e[2] < 5.0 and e[3] < 15.0 and e[1] < 20.0, e
+
+
+def test_curl_back_returns_result_or_clear_failure(estimator):
+    res = _estimate(estimator, [1.2, 1.0, 0.0, 1.57])  # curls back down over its own root
+    if res.ok:
+        assert np.all(np.isfinite(res.pose.as_array()))
+    else:
+        assert res.status in ("too-short", "no-depth")
+
+
+def test_empty_and_missing_input_give_failed_rows(estimator):
+    res = estimator.safe_estimate(FlexFrame("e", mask=np.zeros(SCENE.camera.shape, bool)))
+    assert not res.ok and res.status == "empty-mask" and res.pose is None
+    assert estimator.safe_estimate(FlexFrame("n")).status == "no-input"
+    assert (
+        estimator.safe_estimate(FlexFrame("s", mask=np.ones((10, 10), bool))).status == "mask-size"
+    )
+    tiny = np.zeros(SCENE.camera.shape, bool)
+    tiny[470:480, 300:304] = True
+    assert estimator.safe_estimate(FlexFrame("t", mask=tiny)).status == "too-short"
