@@ -1,0 +1,89 @@
+"""Benchmark of the skeleton estimator and the colour segmenter (issue 3's targets).
+
+Run from the repository root (one core, so ms/frame is comparable):
+
+    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/bench_skeleton.py --n 30
+
+Pose accuracy on the conditions of ``poseflex bench`` (same seeds), on the given masks; then
+the same G3 frames estimated from colour images through the segmenter; then the segmenter's
+IoU against the renderer's ground-truth masks, clean and corrupted. Not run by the tests.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import cv2
+import numpy as np
+
+from poseflex_classic.bench import CONDITIONS, PAPER_SKL_MEAN_DEG
+from poseflex_classic.estimators import FlexFrame
+from poseflex_classic.metrics import format_flex_table, summarize_flex
+from poseflex_classic.scene import default_scene
+from poseflex_classic.segment import iou, segment_arm
+from poseflex_classic.simulate import simulate_frames
+from poseflex_classic.skeleton import SkeletonEstimator
+
+SEG_CONDITIONS = ("clean", "occlusion:0.5", "blur:0.5", "dark:0.5", "bright:0.5")
+
+
+def run(estimator, frames, use_image=False):
+    truth, pred, statuses = [], [], {}
+    t0 = time.perf_counter()
+    for f in frames:
+        ff = FlexFrame(f.name, image=f.image) if use_image else FlexFrame(f.name, mask=f.mask)
+        r = estimator.safe_estimate(ff)
+        statuses[r.status] = statuses.get(r.status, 0) + 1
+        pred.append(r.pose.as_array() if r.ok else [np.nan] * len(f.pose.as_array()))
+        truth.append(f.pose.as_array())
+    ms = 1000.0 * (time.perf_counter() - t0) / max(len(frames), 1)
+    return summarize_flex(truth, pred), ms, statuses
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=30)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    cv2.setNumThreads(1)
+    scene = default_scene()
+    est = SkeletonEstimator(scene)
+    g3 = None
+    for k, (label, group, corrupt) in enumerate(CONDITIONS):
+        frames = list(
+            simulate_frames(scene, group=group, n=args.n, seed=args.seed + k, corrupt=corrupt)
+        )
+        if label == "G3":
+            g3 = frames
+        stats, ms, st = run(est, frames)
+        print(
+            format_flex_table(
+                stats, title=f"-- skeleton, {label}: {ms:.1f} ms/frame, status {st} --"
+            )
+        )
+        if label in PAPER_SKL_MEAN_DEG:
+            quoted = ", ".join(f"{a} {v:.2f}" for a, v in PAPER_SKL_MEAN_DEG[label].items())
+            print(f"paper SKL on its real data (mean, deg): {quoted}")
+        print()
+    stats, ms, st = run(est, g3, use_image=True)
+    print(
+        format_flex_table(
+            stats, title=f"-- skeleton, G3 from colour (segmenter): {ms:.1f} ms/frame, {st} --"
+        )
+    )
+    print()
+    print("segmenter IoU vs the renderer's mask (G3 poses):")
+    print(f"{'condition':>16} {'mean':>7} {'median':>7} {'min':>7} {'ms':>6}")
+    for j, cond in enumerate(SEG_CONDITIONS):
+        corrupt = None if cond == "clean" else cond
+        frames = list(simulate_frames(scene, group="G3", n=args.n, seed=100 + j, corrupt=corrupt))
+        t0 = time.perf_counter()
+        masks = [segment_arm(f.image) for f in frames]
+        ms = 1000.0 * (time.perf_counter() - t0) / len(frames)
+        v = np.array([iou(m, f.clean_mask) for m, f in zip(masks, frames, strict=True)])
+        print(f"{cond:>16} {v.mean():7.3f} {np.median(v):7.3f} {v.min():7.3f} {ms:6.1f}")
+
+
+if __name__ == "__main__":
+    main()
