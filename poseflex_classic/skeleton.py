@@ -721,9 +721,7 @@ class SkeletonEstimator(FlexEstimator):
         tip_s = arm.length - self.tip_offset * arm.radius
         if tip_ok and not path.tip_on_border:
             # distance from the last valid point to the tip, at that point's depth
-            gap = np.linalg.norm(P_rob[-1]) * 0 + np.linalg.norm(P_cam[-1]) * (
-                np.linalg.norm(tip_px - curve[valid][-1]) / cam.fx
-            )
+            gap = np.linalg.norm(P_cam[-1]) * (np.linalg.norm(tip_px - curve[valid][-1]) / cam.fx)
             s_pts = tip_s - (cum[-1] - cum) - gap
         else:
             s_pts = arm.length - (cum[-1] - cum) - arm.tip_length
