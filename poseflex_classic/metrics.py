@@ -125,26 +125,26 @@ def format_flex_table(stats: list[ParamStats], title: str = "") -> str:
 
 
 def format_side_by_side(results: dict[str, list[ParamStats]], title: str = "", extra: dict | None = None) -> str:
-    """One column per method, rows (parameter, metric); ``extra`` adds rows such as ms/frame."""
+    """One column per method, one row per parameter; ``extra`` adds rows such as ms/frame.
+
+    Each cell reads ``mean median Acc5 Acc10`` (degrees, degrees, %, %).
+    """
     methods = list(results)
-    w = max(12, *(len(m) + 2 for m in methods)) if methods else 12
+
+    def cell(s: ParamStats) -> str:
+        return f"{_cell(s.mean_deg):>6} {_cell(s.median_deg):>6} {_cell(s.acc5, True):>5} {_cell(s.acc10, True):>5}"
+
+    w = 26
     lines = [title] if title else []
-    lines.append("".ljust(20) + "".join(m.rjust(w) for m in methods))
+    lines.append("".ljust(10) + "".join(m.rjust(w) for m in methods))
+    lines.append("".ljust(10) + "".join("mean    med  Acc5 Acc10".rjust(w) for _ in methods))
     if not methods:
         return "\n".join([*lines, "(no methods)"])
-    names = [s.name for s in results[methods[0]]]
-    for j, name in enumerate(names):
-        for label, key, pct in (
-            ("mean", "mean_deg", False),
-            ("median", "median_deg", False),
-            ("Acc5 %", "acc5", True),
-            ("Acc10 %", "acc10", True),
-        ):
-            cells = [_cell(getattr(results[m][j], key), pct) for m in methods]
-            lines.append(f"{name} {label}".ljust(20) + "".join(c.rjust(w) for c in cells))
-    lines.append("failed".ljust(20) + "".join(str(max(s.failed for s in results[m])).rjust(w) for m in methods))
-    for label, values in (extra or {}).items():
-        lines.append(label.ljust(20) + "".join(str(values.get(m, "-")).rjust(w) for m in methods))
+    for j, s0 in enumerate(results[methods[0]]):
+        lines.append(s0.name.ljust(10) + "".join(cell(results[m][j]).rjust(w) for m in methods))
+    failed = {m: f"{max(s.failed for s in results[m])} / {max(s.frames for s in results[m])}" for m in methods}
+    for label, values in {"failed": failed, **(extra or {})}.items():
+        lines.append(label.ljust(10) + "".join(str(values.get(m, "-")).rjust(w) for m in methods))
     return "\n".join(lines)
 
 

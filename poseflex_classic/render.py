@@ -244,9 +244,12 @@ def tissue_image(shape, rng) -> np.ndarray:
     img = base[None, None, :] * (1.0 + 0.12 * n[..., None] + 0.04 * fine[..., None])
     img[..., 1] *= 1.0 - 0.08 * n
     vessels = np.zeros(shape, np.float32)
-    for _ in range(int(rng.integers(4, 9))):
-        m = int(rng.integers(4, 8))
-        pts = np.cumsum(rng.normal(0, [W / 6, H / 6], (m, 2)), axis=0) + rng.uniform([0, 0], [W, H])
+    for _ in range(int(rng.integers(4, 9))):  # meandering vessels: a smoothed random walk
+        steps = int(rng.integers(40, 90))
+        heading = rng.uniform(0, 2 * np.pi) + np.cumsum(rng.normal(0, 0.12, steps))
+        step = rng.uniform(4, 9)
+        pts = np.cumsum(np.column_stack([np.cos(heading), np.sin(heading)]) * step, axis=0)
+        pts += rng.uniform([0, 0], [W, H])
         thick = int(rng.integers(1, 4))
         cv2.polylines(vessels, [np.round(pts).astype(np.int32)], False, 1.0, thick, cv2.LINE_AA)
     vessels = cv2.GaussianBlur(vessels, (0, 0), 1.5)

@@ -6,7 +6,13 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from poseflex_classic.arm import PCCPose
-from poseflex_classic.metrics import flex_errors_deg, format_flex_table, format_side_by_side, stats_to_json, summarize_flex
+from poseflex_classic.metrics import (
+    flex_errors_deg,
+    format_flex_table,
+    format_side_by_side,
+    stats_to_json,
+    summarize_flex,
+)
 
 angle = st.floats(-2.0, 2.0)
 
@@ -50,7 +56,7 @@ def test_tables_and_json_show_the_figures():
     table = format_flex_table(stats, title="demo")
     assert "alpha" in table and "delta" in table and "4.00" in table and "failed: 0" in table
     side = format_side_by_side({"a": stats, "b": stats}, extra={"ms/frame": {"a": "1.0", "b": "2.0"}})
-    assert "beta median" in side and "ms/frame" in side
+    assert "beta" in side and "Acc10" in side and "ms/frame" in side and "0 / 2" in side
     doc = json.loads(stats_to_json(stats, method="x"))
     assert doc["parameters"][2]["mean_deg"] == pytest.approx(3.0)
 

@@ -97,8 +97,8 @@ def test_shape_prior_labels_and_radius():
 
 
 def test_shear_prior_is_longer():
-    a, _, ca = shape_prior(SCENE.arm, [0.0, 0.0, 0.4, 0.0], n_control=0, rng=0)
-    b, _, cb = shape_prior(SCENE.arm, [0.0, 0.0, 0.4, 0.0], n_control=0, rng=0, yaw_model="shear")
+    _a, _, ca = shape_prior(SCENE.arm, [0.0, 0.0, 0.4, 0.0], n_control=0, rng=0)
+    _b, _, cb = shape_prior(SCENE.arm, [0.0, 0.0, 0.4, 0.0], n_control=0, rng=0, yaw_model="shear")
     assert np.linalg.norm(cb[-1]) > np.linalg.norm(ca[-1]) * 1.05
 
 
