@@ -32,7 +32,9 @@ __all__ = [
 ]
 
 # name -> "module:Class"; imported only when asked for, so the CLI stays light.
-FLEX_METHODS: dict[str, str] = {}
+FLEX_METHODS: dict[str, str] = {
+    "fit": "poseflex_classic.silhouette_fit:SilhouetteFitEstimator",
+}
 MARKER_METHODS: dict[str, str] = {}
 _TABLES = {"flex": FLEX_METHODS, "markers": MARKER_METHODS}
 

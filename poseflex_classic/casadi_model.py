@@ -1,0 +1,224 @@
+"""CasADi-symbolic twin of the PCC arm and the camera: the model side of the silhouette fit.
+
+The forward model of :mod:`poseflex_classic.arm` (SPEC section 3, the paper's Eq. 8-10 with the
+length-preserving yaw) is rebuilt here in CasADi so that its Jacobians come from automatic
+differentiation:
+
+1. the planar chain at fixed arc lengths (the local length inside each part is then a constant,
+   so every part contributes ``u sinc(phi)`` and ``u (phi / 2) sinc^2(phi / 2)`` with
+   ``phi = theta u / l``; ``sinc`` is a Taylor series near 0 and ``sin(x) / x`` on a guarded
+   argument elsewhere, so neither branch can produce a NaN and gradients are exact through
+   ``theta = 0``);
+2. ``R_e(delta) R_y(-gamma)`` (Rodrigues) and ``T_cam_robot``;
+3. the silhouette of the tube: at each backbone sample the two points where rays from the
+   camera graze the tube (exact for a straight cylinder: the tangent points of the cross-section
+   circle seen from the camera), and at the tip the rim point of the end disc that reaches
+   farthest along the arm's image direction;
+4. OpenCV's distortion model (k1, k2, p1, p2, k3 and the rational k4..k6), applied symbolically.
+
+:func:`build_silhouette_model` returns a compiled CasADi function of the pose: pixels and their
+Jacobian, compiled once per scene and reused for every frame; the data side (the mask's
+signed-distance image) is looked up outside CasADi, see :mod:`poseflex_classic.silhouette_fit`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from .scene import Scene
+
+__all__ = ["SilhouetteModel", "build_silhouette_model", "ca_sinc"]
+
+_SINC_SWITCH = 1e-3
+
+
+def ca_sinc(x):
+    """``sin(x) / x`` for CasADi expressions, smooth through 0 (no NaN in either branch)."""
+    small = ca.fabs(x) < _SINC_SWITCH
+    x_safe = ca.if_else(small, 1.0, x)
+    x2 = x * x
+    return ca.if_else(small, 1.0 - x2 / 6.0 + x2 * x2 / 120.0, ca.sin(x_safe) / x_safe)
+
+
+def _safe_norm(v, eps=1e-9):
+    return ca.sqrt(ca.sumsqr(v) + eps)
+
+
+def _rotation_yaw_roll(yaw, roll):
+    cg, sg = ca.cos(yaw), ca.sin(yaw)
+    Ry = ca.vertcat(ca.horzcat(cg, 0, -sg), ca.horzcat(0, 1, 0), ca.horzcat(sg, 0, cg))
+    e = ca.vertcat(cg, 0, sg)
+    ex = ca.vertcat(ca.horzcat(0, -e[2], e[1]), ca.horzcat(e[2], 0, -e[0]), ca.horzcat(-e[1], e[0], 0))
+    cd, sd = ca.cos(roll), ca.sin(roll)
+    Re = cd * ca.SX.eye(3) + sd * ex + (1 - cd) * (e @ e.T)
+    return Re @ Ry
+
+
+def arm_points_symbolic(arm, q, s):
+    """Backbone points and unit tangents (robot frame) at fixed arc lengths ``s``.
+
+    Parameters
+    ----------
+    arm : ArmConfig
+    q : (n + 2, 1) casadi.SX
+        Bends, yaw, roll.
+    s : (M,) ndarray
+        Arc lengths (mm), numeric.
+
+    Returns
+    -------
+    points, tangents : list of (3, 1) casadi.SX
+    """
+    n = arm.n_segments
+    lengths = arm.part_lengths
+    starts = arm.part_starts
+    theta = [0.0, *[q[j] for j in range(n)], 0.0]
+    R = _rotation_yaw_roll(q[n], q[n + 1])
+    pts, tans = [], []
+    for sk in np.asarray(s, dtype=float):
+        x, y, heading = 0.0, 0.0, 0.0
+        for p, (lp, sp) in enumerate(zip(lengths, starts, strict=True)):
+            u = float(np.clip(sk - sp, 0.0, lp))
+            if u <= 0.0:
+                continue
+            phi = theta[p] * (u / lp)
+            dx = u * ca_sinc(phi)
+            dy = u * 0.5 * phi * ca_sinc(0.5 * phi) ** 2
+            ch, sh = ca.cos(heading), ca.sin(heading)
+            x = x + ch * dx - sh * dy
+            y = y + sh * dx + ch * dy
+            heading = heading + phi
+        pts.append(R @ ca.vertcat(x, y, 0))
+        tans.append(R @ ca.vertcat(ca.cos(heading), ca.sin(heading), 0))
+    return pts, tans
+
+
+def _distort(camera, X):
+    """Pixel of camera-frame point ``X`` (3, 1) through OpenCV's model; also r^2 and z."""
+    k = np.zeros(8)
+    d = camera.dist
+    k[: min(8, d.size)] = d[:8]
+    k1, k2, p1, p2, k3, k4, k5, k6 = (float(v) for v in k)
+    z = ca.fmax(X[2], 1e-3)
+    x, y = X[0] / z, X[1] / z
+    r2_raw = x * x + y * y
+    r2max = camera.max_valid_radius() ** 2
+    # beyond the monotonic range OpenCV's polynomial folds back into the image; saturate there
+    scale = ca.if_else(r2_raw > r2max, ca.sqrt(r2max / ca.fmax(r2_raw, 1e-12)), 1.0)
+    x, y = x * scale, y * scale
+    r2 = x * x + y * y
+    radial = (1 + k1 * r2 + k2 * r2**2 + k3 * r2**3) / (1 + k4 * r2 + k5 * r2**2 + k6 * r2**3)
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    if d.size > 8:
+        s1, s2, s3, s4 = (float(v) for v in d[8:12])
+        xd = xd + s1 * r2 + s2 * r2**2
+        yd = yd + s3 * r2 + s4 * r2**2
+    K = camera.K
+    u = K[0, 0] * xd + K[0, 1] * yd + K[0, 2]
+    v = K[1, 1] * yd + K[1, 2]
+    return ca.vertcat(u, v), r2_raw, X[2]
+
+
+@dataclass(frozen=True, eq=False)
+class SilhouetteModel:
+    """The compiled model of one scene (built once, reused for every frame).
+
+    Attributes
+    ----------
+    s : (M,) ndarray
+        Arc lengths of the backbone samples (mm).
+    n_samples : int
+        ``M``.
+    n_points : int
+        Points per pose, ``P = 3 M + 1``: ``M`` centres, ``M`` left and ``M`` right edge points,
+        then the tip-cap point.
+    silhouette : casadi.Function
+        ``q -> (uv (2, P), J_uv (2 P, n + 2), half (M, 1), J_half (M, n + 2), r2 (P, 1), z (P, 1))``:
+        the pixels of every point and their Jacobian (rows ``u_0, v_0, u_1, ...``), the projected
+        tube half-width at each sample and its Jacobian, and each point's normalised squared
+        radius and depth (for validity).
+    silhouette_batch : casadi.Function
+        ``Q (n + 2, B) -> (uv (2 P, B), half (M, B))`` without Jacobians, to score many starts.
+    n_batch : int
+        ``B``.
+    """
+
+    s: np.ndarray
+    n_samples: int
+    n_points: int
+    silhouette: ca.Function
+    silhouette_batch: ca.Function
+    n_batch: int
+
+
+def build_silhouette_model(scene: Scene, *, n_samples: int = 40, n_batch: int = 64) -> SilhouetteModel:
+    """Build the symbolic silhouette model of a scene once (about a second).
+
+    Parameters
+    ----------
+    scene : Scene
+    n_samples : int
+        Backbone samples, evenly spaced over the whole arm (both ends included).
+    n_batch : int
+        Width of the batched residual function used to score coarse starts.
+    """
+    if n_samples < 4:
+        raise ValueError(f"n_samples must be >= 4, got {n_samples}")
+    arm, cam = scene.arm, scene.camera
+    n = arm.n_segments
+    s = np.linspace(0.0, arm.length, n_samples)
+    q = ca.SX.sym("q", n + 2)
+    pts, tans = arm_points_symbolic(arm, q, s)
+    Rc = ca.DM(scene.T_cam_robot[:3, :3])
+    tc = ca.DM(scene.T_cam_robot[:3, 3])
+    r = arm.radius
+    centres, lefts, rights = [], [], []
+    for p, t in zip(pts, tans, strict=True):
+        c = Rc @ p + tc
+        tt = Rc @ t
+        e = -c + tt * ca.dot(tt, c)  # camera centre seen in the cross-section plane
+        dist = ca.fmax(_safe_norm(e), 1.05 * r)
+        eh = e / dist
+        w = ca.cross(tt, eh)
+        cphi = r / dist
+        sphi = ca.sqrt(1 - cphi * cphi)
+        centres.append(c)
+        lefts.append(c + r * (cphi * eh + sphi * w))
+        rights.append(c + r * (cphi * eh - sphi * w))
+    # tip cap: the end-disc rim point farthest along the arm's image direction
+    c_tip = centres[-1]
+    t_tip = Rc @ tans[-1]
+    uv_tip, _, _ = _distort(cam, c_tip)
+    uv_back, _, _ = _distort(cam, c_tip - 1.0 * t_tip)
+    tau = uv_tip - uv_back
+    tau = tau / _safe_norm(tau)
+    zt = ca.fmax(c_tip[2], 1e-3)
+    g = ca.vertcat(tau[0], tau[1], -(tau[0] * c_tip[0] + tau[1] * c_tip[1]) / zt)
+    g = g - t_tip * ca.dot(t_tip, g)
+    cap = c_tip + r * g / _safe_norm(g)
+    points3 = [*centres, *lefts, *rights, cap]
+    uv, r2, z = [], [], []
+    for X in points3:
+        a, b, c_ = _distort(cam, X)
+        uv.append(a)
+        r2.append(b)
+        z.append(c_)
+    UV = ca.horzcat(*uv)  # (2, P)
+    M = n_samples
+    half = 0.5 * ca.sqrt(ca.sum1((UV[:, M : 2 * M] - UV[:, 2 * M : 3 * M]) ** 2).T + 1e-9)
+    geometry = ca.Function("geometry", [q], [UV, half, ca.vertcat(*r2), ca.vertcat(*z)], ["q"], ["uv", "half", "r2", "z"])
+
+    q_b = ca.SX.sym("q", n + 2)
+    uv_b, half_b, _, _ = geometry(q_b)
+    J_uv = ca.jacobian(ca.vec(UV), q)  # (2 P, n + 2), u and v interleaved per point
+    J_half = ca.jacobian(half, q)
+    with_jac = ca.Function(
+        "silhouette", [q], [UV, J_uv, half, J_half, ca.vertcat(*r2), ca.vertcat(*z)],
+        ["q"], ["uv", "J_uv", "half", "J_half", "r2", "z"],
+    )
+    batch = ca.Function("silhouette_b", [q_b], [ca.vec(uv_b), half_b]).map(n_batch, "serial")
+    return SilhouetteModel(s, n_samples, len(points3), with_jac, batch, n_batch)

@@ -1,0 +1,460 @@
+"""Silhouette fit of the PCC arm (render-and-compare), with a calibrated one-sigma per parameter.
+
+The pose ``q = (theta_1..theta_n, gamma, delta)`` (SPEC section 3) is fitted so that the tube, as
+the camera would see it, lies on the observed mask's outline. The model side is the CasADi twin of
+the kinematics and the distorting camera (:mod:`poseflex_classic.casadi_model`), compiled once per
+scene with its Jacobian; the data side is the mask's signed distance image (outside > 0, inside
+< 0, in pixels), looked up bilinearly per frame, so nothing is rebuilt per frame.
+
+Residuals (pixels), for backbone samples ``i`` that project into the image:
+
+- ``sdf(left_i)`` and ``sdf(right_i)``: both grazing edge points of the tube lie on the outline.
+  Together they fix the projected half-width ``f r / Z`` and so depth and the distal bend, which a
+  one-sided chamfer of the backbone leaves loose;
+- ``sdf(centre_i) + half_i``: the backbone is inside the silhouette, a half-width deep;
+- ``sdf(cap)``, weighted up: the tip's end disc reaches the end of the silhouette, so a shortened or
+  folded arm (whose cap would sit inside the mask) fits worse than the true one.
+
+The Huber cost of these is minimised by a bounded Levenberg-Marquardt (Gauss-Newton with
+iteratively reweighted residuals) from several starts; the best is kept. The one-sigma of each
+parameter comes from the Gauss-Newton curvature at the optimum, ``s^2 (J^T W J)^-1`` with ``s^2``
+the weighted residual variance, times a factor (``sigma_scale``) for the correlation of
+neighbouring boundary residuals, fitted on noisy masks (``benchmarks/bench_fit.py``).
+
+Initialisation, in order of preference:
+
+1. a warm start, ``estimate(frame, init=pose)`` or the attribute ``estimator.init`` (a tracker
+   sets it to its prediction before each frame; it is not cleared by the estimator). If the warm
+   fit is poor (RMS residual above ``warm_accept_px``) the cold path runs as well;
+2. the skeleton estimator when it is registered (``"skeleton" in available("flex")``): its pose
+   and perturbations of the roll;
+3. always, on the cold path: a coarse grid over roll and bends scored in one batched call; the
+   best few distinct candidates are refined.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+from .arm import PCCPose, wrap_angle
+from .casadi_model import build_silhouette_model
+from .estimators import FlexEstimator, FlexFrame, FlexResult, available, get_flex
+
+__all__ = ["SilhouetteFitEstimator", "fit_result_arrays", "mask_signed_distance"]
+
+_PAD = 48
+
+
+def mask_signed_distance(mask, *, pad: int = _PAD) -> np.ndarray:
+    """Signed distance to the mask's outline (px, outside > 0), on the image padded by ``pad``.
+
+    The image border is not an outline: the mask is extended by replication before the distance
+    transforms, since the arm continues beyond the image.
+
+    Parameters
+    ----------
+    mask : (H, W) bool ndarray
+
+    Returns
+    -------
+    sdf : (H + 2 pad, W + 2 pad) float32 ndarray
+        Pixel ``(u, v)`` of the image is ``sdf[v + pad, u + pad]``.
+
+    Examples
+    --------
+    >>> m = np.zeros((9, 9), bool); m[3:6, 3:6] = True
+    >>> d = mask_signed_distance(m, pad=0)
+    >>> float(d[4, 4]), float(d[4, 0])
+    (-1.5, 2.5)
+    """
+    m = np.ascontiguousarray(mask, dtype=np.uint8)
+    if pad:
+        m = cv2.copyMakeBorder(m, pad, pad, pad, pad, cv2.BORDER_REPLICATE)
+    inside = cv2.distanceTransform(m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    outside = cv2.distanceTransform(1 - m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return np.where(m > 0, 0.5 - inside, outside - 0.5).astype(np.float32)
+
+
+def _bilinear(img, u, v):
+    """Values and gradients of the bilinear interpolant of ``img`` at (u, v) (array coordinates)."""
+    H, W = img.shape
+    u = np.clip(u, 0.0, W - 1.001)
+    v = np.clip(v, 0.0, H - 1.001)
+    u0 = np.floor(u).astype(np.intp)
+    v0 = np.floor(v).astype(np.intp)
+    a, b = u - u0, v - v0
+    f00 = img[v0, u0]
+    f01 = img[v0, u0 + 1]
+    f10 = img[v0 + 1, u0]
+    f11 = img[v0 + 1, u0 + 1]
+    val = (1 - b) * ((1 - a) * f00 + a * f01) + b * ((1 - a) * f10 + a * f11)
+    du = (1 - b) * (f01 - f00) + b * (f11 - f10)
+    dv = (1 - a) * (f10 - f00) + a * (f11 - f01)
+    return val, du, dv
+
+
+def _huber(r, c):
+    a = np.abs(r)
+    return np.where(a <= c, 0.5 * r * r, c * (a - 0.5 * c))
+
+
+def clean_mask(mask, *, min_blob_px: int = 60) -> np.ndarray:
+    """Mask without blobs smaller than ``min_blob_px`` and with enclosed holes filled."""
+    m = np.asarray(mask, dtype=bool)
+    lab, n = ndimage.label(m)
+    if n > 1:
+        sizes = np.bincount(lab.ravel())
+        keep = sizes >= min(min_blob_px, sizes[1:].max())
+        keep[0] = False
+        m = keep[lab]
+    return ndimage.binary_fill_holes(m)
+
+
+class SilhouetteFitEstimator(FlexEstimator):
+    """Render-and-compare fit of the PCC pose to the mask (method ``fit``).
+
+    Parameters
+    ----------
+    scene : Scene
+    n_samples : int
+        Backbone samples of the model (the symbolic model is built once, here).
+    huber_px : float
+        Huber threshold of the residuals (px).
+    max_iter : int
+        Levenberg-Marquardt iterations per start.
+    n_starts : int
+        Cold-start candidates refined (from the coarse grid, plus the skeleton's when present).
+    min_area_px : int
+        Masks with fewer pixels fail with ``tiny-mask`` (``empty-mask`` for none).
+    sigma_scale : float
+        Factor on the Gauss-Newton one-sigma for residual correlation (see the module docstring).
+    use_skeleton : bool
+        Use the registered skeleton estimator for initialisation when there is one.
+    init : PCCPose, optional
+        Warm start for the next frames (a tracker may set ``estimator.init`` before each frame).
+    warm_accept_px : float
+        A warm fit with an RMS residual above this also runs the cold path.
+    """
+
+    name = "fit"
+
+    def __init__(
+        self,
+        scene,
+        *,
+        n_samples: int = 32,
+        huber_px: float = 1.5,
+        max_iter: int = 25,
+        n_starts: int = 3,
+        min_area_px: int = 150,
+        sigma_scale: float = 1.0,
+        use_skeleton: bool = True,
+        init: PCCPose | None = None,
+        warm_accept_px: float = 2.5,
+        cover_margin_px: float = 1.0,
+        centre_weight: float = 0.5,
+        cap_weight: float = 3.0,
+    ) -> None:
+        super().__init__(scene)
+        if n_samples < 4:
+            raise ValueError(f"n_samples must be >= 4, got {n_samples}")
+        if huber_px <= 0:
+            raise ValueError(f"huber_px must be > 0, got {huber_px}")
+        self.huber_px = float(huber_px)
+        self.max_iter = int(max_iter)
+        self.n_starts = int(n_starts)
+        self.min_area_px = int(min_area_px)
+        self.sigma_scale = float(sigma_scale)
+        self.warm_accept_px = float(warm_accept_px)
+        self.init = init
+        self.cover_margin_px = float(cover_margin_px)
+        arm = scene.arm
+        self.n = arm.n_segments
+        self._grid = self._start_grid()
+        self.model = build_silhouette_model(scene, n_samples=n_samples, n_batch=len(self._grid))
+        M = self.model.n_samples
+        self._w = np.concatenate([np.full(M, centre_weight), np.ones(2 * M), [cap_weight]])
+        self.lower = np.array([-arm.bend_limit] * self.n + [-arm.yaw_limit, -np.inf])
+        self.upper = np.array([arm.bend_limit] * self.n + [arm.yaw_limit, np.inf])
+        self._skeleton = None
+        if use_skeleton and "skeleton" in available("flex"):
+            try:
+                self._skeleton = get_flex("skeleton")(scene)
+            except Exception:  # an optional helper must not break the fit
+                self._skeleton = None
+        self._r2max = 0.95 * scene.camera.max_valid_radius() ** 2
+        H, W = scene.camera.shape
+        self._W, self._H = W, H
+
+    # ------------------------------------------------------------------ set-up
+
+    def _start_grid(self) -> np.ndarray:
+        n = self.n
+        rolls = np.linspace(-np.pi, np.pi, 12, endpoint=False)
+        b1 = (0.35, 0.85)
+        b2 = (-0.6, 0.0, 0.6) if n > 1 else (None,)
+        rows = []
+        for d in rolls:
+            for a in b1:
+                for b in b2:
+                    bends = [a] + ([b] * (n - 1) if b is not None else [])
+                    rows.append([*bends, 0.0, d])
+        return np.array(rows)
+
+    # ------------------------------------------------------------------ residuals
+
+    def _active(self, uv, r2, z):
+        """Which points count: inside the image, in front of the camera, in the valid radius."""
+        u, v = uv
+        ok = (u >= 0) & (u <= self._W - 1) & (v >= 0) & (v <= self._H - 1) & (z > 0.5) & (r2 < self._r2max)
+        M = self.model.n_samples
+        act = ok.copy()
+        act[:M] = ok[:M] & ok[M : 2 * M] & ok[2 * M : 3 * M]
+        return act.astype(float)
+
+    def _covered(self, uv, half):
+        """Points that the model's own tube hides (inside another part's projected silhouette)."""
+        M = self.model.n_samples
+        c = uv[:, :M].T  # (M, 2)
+        a, b = c[:-1], c[1:]
+        ab = b - a
+        L2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-9)
+        pts = uv.T  # (P, 2)
+        t = np.clip(np.einsum("pij,ij->pi", pts[:, None, :] - a[None], ab) / L2, 0, 1)  # (P, M-1)
+        foot = a[None] + t[..., None] * ab[None]
+        dist = np.linalg.norm(pts[:, None, :] - foot, axis=-1)
+        rad = (1 - t) * half[None, :-1] + t * half[None, 1:]
+        inside = dist < rad - self.cover_margin_px
+        own = np.concatenate([np.arange(M)] * 3 + [[M - 1]])  # sample index of each point
+        seg = np.arange(M - 1)
+        near = (seg[None, :] >= own[:, None] - 2) & (seg[None, :] <= own[:, None] + 1)
+        return np.any(inside & ~near, axis=1)
+
+    def _residuals(self, q, sdf, covered=None):
+        """Residuals, Jacobian, active flags and the covered flags used."""
+        out = self.model.silhouette(q)
+        uv = np.asarray(out[0])
+        Juv = np.asarray(out[1])
+        half = np.asarray(out[2]).ravel()
+        r2 = np.asarray(out[4]).ravel()
+        z = np.asarray(out[5]).ravel()
+        val, du, dv = _bilinear(sdf, uv[0] + _PAD, uv[1] + _PAD)
+        M = self.model.n_samples
+        if covered is None:
+            covered = self._covered(uv, half)
+        res = val.astype(float)
+        J = du[:, None] * Juv[0::2] + dv[:, None] * Juv[1::2]
+        free_c = ~covered[:M]
+        res[:M][free_c] += half[free_c]
+        J[:M][free_c] += np.asarray(out[3])[free_c]
+        # a hidden point need only lie inside the mask: one-sided
+        hinge = covered & (res < 0)
+        res[hinge] = 0.0
+        J[hinge] = 0.0
+        return res, J, self._active(uv, r2, z), covered
+
+    def _cost(self, res, act):
+        """Huber cost over the active points, plus a fixed charge per inactive point."""
+        w = self._w
+        c = self.huber_px
+        return float(np.sum(w * act * _huber(res, c)) + np.sum(w * (1 - act)) * 0.5 * c * c)
+
+    def _score_batch(self, Q, sdf):
+        B = self.model.n_batch
+        costs = np.empty(len(Q))
+        for k in range(0, len(Q), B):
+            chunk = Q[k : k + B]
+            m = len(chunk)
+            if m < B:
+                chunk = np.vstack([chunk, np.repeat(chunk[-1:], B - m, axis=0)])
+            uvf, half = self.model.silhouette_batch(chunk.T)
+            uvf = np.asarray(uvf)
+            half = np.asarray(half)
+            u, v = uvf[0::2], uvf[1::2]  # (P, B)
+            val, _, _ = _bilinear(sdf, u + _PAD, v + _PAD)
+            M = self.model.n_samples
+            for b in range(m):
+                cov = self._covered(np.stack([u[:, b], v[:, b]]), half[:, b])
+                val[:M, b] += np.where(cov[:M], 0.0, half[:, b])
+                val[cov & (val[:, b] < 0), b] = 0.0
+            inside = (u >= 0) & (u <= self._W - 1) & (v >= 0) & (v <= self._H - 1)
+            inside[:M] &= inside[M : 2 * M] & inside[2 * M : 3 * M]
+            c = self.huber_px
+            w = self._w[:, None]
+            cost = np.sum(w * inside * _huber(val, c), 0) + np.sum(w * ~inside, 0) * 0.5 * c * c
+            costs[k : k + m] = cost[:m]
+        return costs
+
+    # ------------------------------------------------------------------ solver
+
+    def _solve(self, q0, sdf, max_iter=None):
+        """Bounded Levenberg-Marquardt on the Huber cost; returns (q, cost, res, J, act, iters)."""
+        max_iter = self.max_iter if max_iter is None else max_iter
+        c = self.huber_px
+        w = self._w
+        q = np.clip(np.asarray(q0, dtype=float), self.lower, self.upper)
+        res, J, act, cov = self._residuals(q, sdf)
+        cost = self._cost(res, act)
+        lam = 1e-2
+        it = 0
+        for _outer in range(3):
+            for _ in range(max_iter):
+                it += 1
+                a = np.abs(res)
+                wr = w * act * np.where(a <= c, 1.0, c / np.maximum(a, 1e-12))
+                A = (J * wr[:, None]).T @ J
+                g = J.T @ (wr * res)
+                improved = False
+                for _try in range(6):
+                    D = np.diag(np.diag(A)) * lam + 1e-9 * np.eye(len(q))
+                    try:
+                        dq = -np.linalg.solve(A + D, g)
+                    except np.linalg.LinAlgError:
+                        lam *= 10
+                        continue
+                    q_new = np.clip(q + dq, self.lower, self.upper)
+                    res_n, J_n, _, _ = self._residuals(q_new, sdf, cov)
+                    cost_n = self._cost(res_n, act)
+                    if cost_n < cost:
+                        step = np.max(np.abs(q_new - q))
+                        q, res, J, cost = q_new, res_n, J_n, cost_n
+                        lam = max(lam / 3, 1e-6)
+                        improved = True
+                        break
+                    lam *= 4
+                if not improved or step < 1e-5:
+                    break
+            # re-gate: the set of points in the image may change with the pose
+            res_g, J_g, act_new, cov_new = self._residuals(q, sdf)
+            if np.array_equal(act_new, act) and np.array_equal(cov_new, cov):
+                break
+            res, J, act, cov = res_g, J_g, act_new, cov_new
+            cost = self._cost(res, act)
+        return q, cost, res, J, act, it
+
+    # ------------------------------------------------------------------ public
+
+    def _skeleton_starts(self, frame):
+        if self._skeleton is None:
+            return []
+        try:
+            r = self._skeleton.estimate(frame)
+        except Exception:
+            return []
+        if not r.ok:
+            return []
+        q = r.pose.as_array()
+        starts = [q]
+        for dd in (-0.4, 0.4):
+            p = q.copy()
+            p[-1] += dd
+            starts.append(p)
+        return starts
+
+    def estimate(self, frame: FlexFrame, init: PCCPose | None = None) -> FlexResult:
+        """Fit the pose to ``frame.mask``; ``init`` (or ``self.init``) is a warm start."""
+        if frame.error:
+            return FlexResult.failed(frame.error)
+        if frame.mask is None:
+            return FlexResult.failed("no-mask")
+        mask = np.asarray(frame.mask, dtype=bool)
+        if mask.shape != self.scene.camera.shape:
+            return FlexResult.failed(f"mask-shape {mask.shape[1]}x{mask.shape[0]}")
+        area = int(mask.sum())
+        if area == 0:
+            return FlexResult.failed("empty-mask")
+        if area < self.min_area_px:
+            return FlexResult.failed("tiny-mask")
+        try:
+            return self._estimate(frame, mask, init if init is not None else self.init)
+        except (np.linalg.LinAlgError, RuntimeError, ValueError, FloatingPointError) as exc:
+            reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            return FlexResult.failed(f"solver-failed: {reason}"[:80])
+
+    def _estimate(self, frame, mask, init):
+        sdf = mask_signed_distance(clean_mask(mask))
+        best = None
+        tried = 0
+        if init is not None:
+            q0 = init.as_array() if isinstance(init, PCCPose) else np.asarray(init, dtype=float)
+            best = self._solve(q0, sdf)
+            tried += 1
+            if self._rms(best) > self.warm_accept_px:
+                best_cold = self._cold(frame, sdf)
+                tried += self.n_starts
+                if best_cold[1] < best[1]:
+                    best = best_cold
+        else:
+            best = self._cold(frame, sdf)
+            tried += self.n_starts
+        q, cost, res, J, act, iters = best
+        if not np.all(np.isfinite(q)) or not np.isfinite(cost):
+            return FlexResult.failed("solver-failed: non-finite")
+        std = self._sigma(res, J, act)
+        pose = PCCPose.from_array(q)
+        canon = pose.canonical()
+        extras = {
+            "rms_px": self._rms(best),
+            "iterations": iters,
+            "active_points": int(act.sum()),
+            "starts": tried,
+        }
+        return FlexResult(canon, "ok", cost, std, extras)
+
+    def _cold(self, frame, sdf):
+        costs = self._score_batch(self._grid, sdf)
+        order = np.argsort(costs)
+        starts = [q for q in self._skeleton_starts(frame)]
+        picked = []
+        for k in order:
+            g = self._grid[k]
+            if any(_close(g, p) for p in picked):
+                continue
+            picked.append(g)
+            if len(picked) >= self.n_starts:
+                break
+        starts += picked
+        # short runs from every start, then finish the best
+        runs = [self._solve(s, sdf, max_iter=6) for s in starts]
+        best = min(runs, key=lambda r: r[1])
+        fin = self._solve(best[0], sdf)
+        return fin if fin[1] <= best[1] else best
+
+    def _rms(self, sol):
+        _, _, res, _, act, _ = sol
+        n = max(act.sum(), 1.0)
+        return float(np.sqrt(np.sum(act * self._w * res**2) / np.sum(act * self._w) if n else np.inf))
+
+    def _sigma(self, res, J, act):
+        c = self.huber_px
+        a = np.abs(res)
+        wr = self._w * act * np.where(a <= c, 1.0, c / np.maximum(a, 1e-12))
+        A = (J * wr[:, None]).T @ J
+        dof = max(act.sum() - len(J[0]), 1.0)
+        s2 = float(np.sum(wr * res**2) / dof)
+        try:
+            cov = s2 * np.linalg.inv(A)
+        except np.linalg.LinAlgError:
+            return np.full(J.shape[1], np.inf)
+        d = np.diag(cov)
+        return self.sigma_scale * np.sqrt(np.where(d > 0, d, np.inf))
+
+
+def _close(a, b, tol=0.5):
+    d = np.abs(a - b)
+    d[-1] = abs(wrap_angle(a[-1] - b[-1]))
+    return bool(np.all(d < tol))
+
+
+def fit_result_arrays(results, n_params):
+    """Poses and sigmas of results as ``(N, n_params)`` arrays (NaN for failed frames)."""
+    q = np.full((len(results), n_params), np.nan)
+    s = np.full((len(results), n_params), np.nan)
+    for i, r in enumerate(results):
+        if r.ok:
+            q[i] = r.pose.as_array()
+            if r.std is not None:
+                s[i] = r.std
+    return q, s
