@@ -23,7 +23,13 @@ signed-distance image) is looked up outside CasADi, see :mod:`poseflex_classic.s
 
 from __future__ import annotations
 
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
 from dataclasses import dataclass
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -51,7 +57,9 @@ def _rotation_yaw_roll(yaw, roll):
     cg, sg = ca.cos(yaw), ca.sin(yaw)
     Ry = ca.vertcat(ca.horzcat(cg, 0, -sg), ca.horzcat(0, 1, 0), ca.horzcat(sg, 0, cg))
     e = ca.vertcat(cg, 0, sg)
-    ex = ca.vertcat(ca.horzcat(0, -e[2], e[1]), ca.horzcat(e[2], 0, -e[0]), ca.horzcat(-e[1], e[0], 0))
+    ex = ca.vertcat(
+        ca.horzcat(0, -e[2], e[1]), ca.horzcat(e[2], 0, -e[0]), ca.horzcat(-e[1], e[0], 0)
+    )
     cd, sd = ca.cos(roll), ca.sin(roll)
     Re = cd * ca.SX.eye(3) + sd * ex + (1 - cd) * (e @ e.T)
     return Re @ Ry
@@ -137,10 +145,11 @@ class SilhouetteModel:
         Points per pose, ``P = 3 M + 1``: ``M`` centres, ``M`` left and ``M`` right edge points,
         then the tip-cap point.
     silhouette : casadi.Function
-        ``q -> (uv (2, P), J_uv (2 P, n + 2), half (M, 1), J_half (M, n + 2), r2 (P, 1), z (P, 1))``:
+        ``q -> packed``, one column holding, each flattened column-major, ``uv (2, P)``,
+        ``J_uv (2 P, n + 2)``, ``half (M, 1)``, ``J_half (M, n + 2)``, ``r2 (P, 1)``, ``z (P, 1)``:
         the pixels of every point and their Jacobian (rows ``u_0, v_0, u_1, ...``), the projected
         tube half-width at each sample and its Jacobian, and each point's normalised squared
-        radius and depth (for validity).
+        radius and depth (for validity). :meth:`unpack` splits it.
     silhouette_batch : casadi.Function
         ``Q (n + 2, B) -> (uv (2 P, B), half (M, B))`` without Jacobians, to score many starts.
     n_batch : int
@@ -154,8 +163,79 @@ class SilhouetteModel:
     silhouette_batch: ca.Function
     n_batch: int
 
+    def unpack(self, packed):
+        """Split the output of :attr:`silhouette` into its six arrays."""
+        x = np.asarray(packed).ravel()
+        P, M = self.n_points, self.n_samples
+        k = x.size // P  # unused guard against a wrong layout below
+        nq = (x.size - 2 * P - M - 2 * P) // (2 * P + M)
+        sizes = [2 * P, 2 * P * nq, M, M * nq, P, P]
+        parts = np.split(x, np.cumsum(sizes)[:-1])
+        del k
+        return (
+            parts[0].reshape(P, 2).T,
+            parts[1].reshape(nq, 2 * P).T,
+            parts[2],
+            parts[3].reshape(nq, M).T,
+            parts[4],
+            parts[5],
+        )
 
-def build_silhouette_model(scene: Scene, *, n_samples: int = 40, n_batch: int = 64) -> SilhouetteModel:
+
+def _cache_dir() -> Path:
+    root = os.environ.get("POSEFLEX_CACHE") or os.path.join(
+        tempfile.gettempdir(), "poseflex-classic-cache"
+    )
+    return Path(root)
+
+
+def compiled(fn: ca.Function) -> ca.Function:
+    """``fn`` as C code compiled with the system compiler and cached on disk by its hash.
+
+    The compiled function is about ten times faster than CasADi's virtual machine; the first
+    build of a scene's model takes several seconds, later ones load the cached library. Without
+    a C compiler, or if compiling fails, ``fn`` is returned unchanged.
+    """
+    cc = shutil.which("gcc") or shutil.which("cc")
+    if cc is None:
+        return fn
+    tmp = Path(tempfile.mkdtemp(prefix="poseflex-cg-"))
+    try:
+        cg = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False})
+        cg.add(fn)
+        cg.generate(str(tmp) + os.sep)
+        code = (tmp / f"{fn.name()}.c").read_bytes()
+        key = hashlib.sha1(code + ca.__version__.encode()).hexdigest()[:16]
+        cache = _cache_dir()
+        cache.mkdir(parents=True, exist_ok=True)
+        lib = cache / f"{fn.name()}_{key}.so"
+        if not lib.exists():
+            part = tmp / "lib.so"
+            subprocess.run(
+                [
+                    cc,
+                    "-O1",
+                    "-shared",
+                    "-fPIC",
+                    str(tmp / f"{fn.name()}.c"),
+                    "-o",
+                    str(part),
+                    "-lm",
+                ],
+                check=True,
+                capture_output=True,
+            )
+            shutil.move(str(part), str(lib))
+        return ca.external(fn.name(), str(lib))
+    except (OSError, subprocess.CalledProcessError, RuntimeError):
+        return fn
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def build_silhouette_model(
+    scene: Scene, *, n_samples: int = 40, n_batch: int = 64, compile: bool = True
+) -> SilhouetteModel:
     """Build the symbolic silhouette model of a scene once (about a second).
 
     Parameters
@@ -165,6 +245,8 @@ def build_silhouette_model(scene: Scene, *, n_samples: int = 40, n_batch: int = 
         Backbone samples, evenly spaced over the whole arm (both ends included).
     n_batch : int
         Width of the batched residual function used to score coarse starts.
+    compile : bool
+        Compile the Jacobian function to C (cached on disk, see :func:`compiled`).
     """
     if n_samples < 4:
         raise ValueError(f"n_samples must be >= 4, got {n_samples}")
@@ -210,15 +292,22 @@ def build_silhouette_model(scene: Scene, *, n_samples: int = 40, n_batch: int = 
     UV = ca.horzcat(*uv)  # (2, P)
     M = n_samples
     half = 0.5 * ca.sqrt(ca.sum1((UV[:, M : 2 * M] - UV[:, 2 * M : 3 * M]) ** 2).T + 1e-9)
-    geometry = ca.Function("geometry", [q], [UV, half, ca.vertcat(*r2), ca.vertcat(*z)], ["q"], ["uv", "half", "r2", "z"])
+    geometry = ca.Function(
+        "geometry",
+        [q],
+        [UV, half, ca.vertcat(*r2), ca.vertcat(*z)],
+        ["q"],
+        ["uv", "half", "r2", "z"],
+    )
 
     q_b = ca.SX.sym("q", n + 2)
     uv_b, half_b, _, _ = geometry(q_b)
     J_uv = ca.jacobian(ca.vec(UV), q)  # (2 P, n + 2), u and v interleaved per point
     J_half = ca.jacobian(half, q)
-    with_jac = ca.Function(
-        "silhouette", [q], [UV, J_uv, half, J_half, ca.vertcat(*r2), ca.vertcat(*z)],
-        ["q"], ["uv", "J_uv", "half", "J_half", "r2", "z"],
-    )
+    outs = [UV, J_uv, half, J_half, ca.vertcat(*r2), ca.vertcat(*z)]
+    flat = ca.cse(ca.vertcat(*[ca.vec(o) for o in outs]))  # one output: one conversion per call
+    with_jac = ca.Function("silhouette", [q], [flat], ["q"], ["packed"])
     batch = ca.Function("silhouette_b", [q_b], [ca.vec(uv_b), half_b]).map(n_batch, "serial")
+    if compile:
+        with_jac = compiled(with_jac)
     return SilhouetteModel(s, n_samples, len(points3), with_jac, batch, n_batch)

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-from scipy import ndimage
 
 from .arm import PCCPose, wrap_angle
 from .casadi_model import build_silhouette_model
@@ -102,14 +101,17 @@ def _huber(r, c):
 
 def clean_mask(mask, *, min_blob_px: int = 60) -> np.ndarray:
     """Mask without blobs smaller than ``min_blob_px`` and with enclosed holes filled."""
-    m = np.asarray(mask, dtype=bool)
-    lab, n = ndimage.label(m)
-    if n > 1:
-        sizes = np.bincount(lab.ravel())
+    m = np.ascontiguousarray(mask, dtype=np.uint8)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+    if n > 2:
+        sizes = stats[:, cv2.CC_STAT_AREA]
         keep = sizes >= min(min_blob_px, sizes[1:].max())
         keep[0] = False
-        m = keep[lab]
-    return ndimage.binary_fill_holes(m)
+        m = keep[lab].astype(np.uint8)
+    # holes: background not connected to the (padded) border
+    ff = cv2.copyMakeBorder(m, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+    cv2.floodFill(ff, None, (0, 0), 2)
+    return ff[1:-1, 1:-1] != 2
 
 
 class SilhouetteFitEstimator(FlexEstimator):
@@ -147,7 +149,7 @@ class SilhouetteFitEstimator(FlexEstimator):
         n_samples: int = 32,
         huber_px: float = 1.5,
         max_iter: int = 25,
-        n_starts: int = 3,
+        n_starts: int = 4,
         min_area_px: int = 150,
         sigma_scale: float = 1.0,
         use_skeleton: bool = True,
@@ -184,6 +186,9 @@ class SilhouetteFitEstimator(FlexEstimator):
                 self._skeleton = get_flex("skeleton")(scene)
             except Exception:  # an optional helper must not break the fit
                 self._skeleton = None
+        own = np.concatenate([np.arange(M)] * 3 + [[M - 1]])  # sample index of each point
+        seg = np.arange(M - 1)
+        self._near = (seg[None, :] >= own[:, None] - 2) & (seg[None, :] <= own[:, None] + 1)
         self._r2max = 0.95 * scene.camera.max_valid_radius() ** 2
         H, W = scene.camera.shape
         self._W, self._H = W, H
@@ -192,7 +197,7 @@ class SilhouetteFitEstimator(FlexEstimator):
 
     def _start_grid(self) -> np.ndarray:
         n = self.n
-        rolls = np.linspace(-np.pi, np.pi, 12, endpoint=False)
+        rolls = np.linspace(-np.pi, np.pi, 16, endpoint=False)
         b1 = (0.35, 0.85)
         b2 = (-0.6, 0.0, 0.6) if n > 1 else (None,)
         rows = []
@@ -208,38 +213,41 @@ class SilhouetteFitEstimator(FlexEstimator):
     def _active(self, uv, r2, z):
         """Which points count: inside the image, in front of the camera, in the valid radius."""
         u, v = uv
-        ok = (u >= 0) & (u <= self._W - 1) & (v >= 0) & (v <= self._H - 1) & (z > 0.5) & (r2 < self._r2max)
+        ok = (
+            (u >= 0)
+            & (u <= self._W - 1)
+            & (v >= 0)
+            & (v <= self._H - 1)
+            & (z > 0.5)
+            & (r2 < self._r2max)
+        )
         M = self.model.n_samples
         act = ok.copy()
         act[:M] = ok[:M] & ok[M : 2 * M] & ok[2 * M : 3 * M]
         return act.astype(float)
 
     def _covered(self, uv, half):
-        """Points that the model's own tube hides (inside another part's projected silhouette)."""
+        """Points the model's own tube hides (inside another part's projected silhouette).
+
+        ``uv`` (..., 2, P) and ``half`` (..., M) give flags of shape (..., P).
+        """
         M = self.model.n_samples
-        c = uv[:, :M].T  # (M, 2)
-        a, b = c[:-1], c[1:]
+        c = np.swapaxes(uv[..., :, :M], -1, -2)  # (..., M, 2)
+        a, b = c[..., :-1, :], c[..., 1:, :]
         ab = b - a
-        L2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-9)
-        pts = uv.T  # (P, 2)
-        t = np.clip(np.einsum("pij,ij->pi", pts[:, None, :] - a[None], ab) / L2, 0, 1)  # (P, M-1)
-        foot = a[None] + t[..., None] * ab[None]
-        dist = np.linalg.norm(pts[:, None, :] - foot, axis=-1)
-        rad = (1 - t) * half[None, :-1] + t * half[None, 1:]
-        inside = dist < rad - self.cover_margin_px
-        own = np.concatenate([np.arange(M)] * 3 + [[M - 1]])  # sample index of each point
-        seg = np.arange(M - 1)
-        near = (seg[None, :] >= own[:, None] - 2) & (seg[None, :] <= own[:, None] + 1)
-        return np.any(inside & ~near, axis=1)
+        L2 = np.maximum(np.sum(ab * ab, -1), 1e-9)  # (..., M-1)
+        pts = np.swapaxes(uv, -1, -2)[..., :, None, :]  # (..., P, 1, 2)
+        rel = pts - a[..., None, :, :]  # (..., P, M-1, 2)
+        t = np.clip(np.sum(rel * ab[..., None, :, :], -1) / L2[..., None, :], 0, 1)
+        d = rel - t[..., None] * ab[..., None, :, :]
+        dist2 = np.sum(d * d, -1)
+        rad = (1 - t) * half[..., None, :-1] + t * half[..., None, 1:] - self.cover_margin_px
+        inside = (dist2 < np.maximum(rad, 0) ** 2) & ~self._near
+        return np.any(inside, axis=-1)
 
     def _residuals(self, q, sdf, covered=None):
         """Residuals, Jacobian, active flags and the covered flags used."""
-        out = self.model.silhouette(q)
-        uv = np.asarray(out[0])
-        Juv = np.asarray(out[1])
-        half = np.asarray(out[2]).ravel()
-        r2 = np.asarray(out[4]).ravel()
-        z = np.asarray(out[5]).ravel()
+        uv, Juv, half, J_half, r2, z = self.model.unpack(self.model.silhouette(q))
         val, du, dv = _bilinear(sdf, uv[0] + _PAD, uv[1] + _PAD)
         M = self.model.n_samples
         if covered is None:
@@ -248,7 +256,7 @@ class SilhouetteFitEstimator(FlexEstimator):
         J = du[:, None] * Juv[0::2] + dv[:, None] * Juv[1::2]
         free_c = ~covered[:M]
         res[:M][free_c] += half[free_c]
-        J[:M][free_c] += np.asarray(out[3])[free_c]
+        J[:M][free_c] += J_half[free_c]
         # a hidden point need only lie inside the mask: one-sided
         hinge = covered & (res < 0)
         res[hinge] = 0.0
@@ -275,10 +283,9 @@ class SilhouetteFitEstimator(FlexEstimator):
             u, v = uvf[0::2], uvf[1::2]  # (P, B)
             val, _, _ = _bilinear(sdf, u + _PAD, v + _PAD)
             M = self.model.n_samples
-            for b in range(m):
-                cov = self._covered(np.stack([u[:, b], v[:, b]]), half[:, b])
-                val[:M, b] += np.where(cov[:M], 0.0, half[:, b])
-                val[cov & (val[:, b] < 0), b] = 0.0
+            cov = self._covered(np.stack([u.T, v.T], axis=1), half.T).T  # (P, B)
+            val[:M] += np.where(cov[:M], 0.0, half)
+            val[cov & (val < 0)] = 0.0
             inside = (u >= 0) & (u <= self._W - 1) & (v >= 0) & (v <= self._H - 1)
             inside[:M] &= inside[M : 2 * M] & inside[2 * M : 3 * M]
             c = self.huber_px
@@ -324,7 +331,7 @@ class SilhouetteFitEstimator(FlexEstimator):
                         improved = True
                         break
                     lam *= 4
-                if not improved or step < 1e-5:
+                if not improved or step < 1e-4:
                     break
             # re-gate: the set of points in the image may change with the pose
             res_g, J_g, act_new, cov_new = self._residuals(q, sdf)
@@ -425,7 +432,9 @@ class SilhouetteFitEstimator(FlexEstimator):
     def _rms(self, sol):
         _, _, res, _, act, _ = sol
         n = max(act.sum(), 1.0)
-        return float(np.sqrt(np.sum(act * self._w * res**2) / np.sum(act * self._w) if n else np.inf))
+        return float(
+            np.sqrt(np.sum(act * self._w * res**2) / np.sum(act * self._w) if n else np.inf)
+        )
 
     def _sigma(self, res, J, act):
         c = self.huber_px

@@ -1,0 +1,138 @@
+"""Tests of the silhouette fit (method ``fit``): symbolic model, round trips, failures."""
+
+import numpy as np
+import pytest
+
+from poseflex_classic.arm import PCCPose, arm_frames
+from poseflex_classic.camera import project_points
+from poseflex_classic.casadi_model import build_silhouette_model
+from poseflex_classic.estimators import FlexFrame, available, get_flex
+from poseflex_classic.metrics import flex_errors_deg
+from poseflex_classic.render import render_mask
+from poseflex_classic.scene import default_scene
+from poseflex_classic.silhouette_fit import SilhouetteFitEstimator, mask_signed_distance
+
+SCENE = default_scene()
+# well-conditioned poses of G3's range (moderate bends, the bend plane not edge-on)
+POSES = [
+    PCCPose((0.78, -0.35), -0.24, -0.76),
+    PCCPose((0.63, 0.14), 0.16, -2.08),
+    PCCPose((0.91, 0.44), 0.17, -1.27),
+]
+
+
+@pytest.fixture(scope="module")
+def est():
+    return SilhouetteFitEstimator(SCENE)
+
+
+def test_registered():
+    assert "fit" in available("flex")
+    assert get_flex("fit") is SilhouetteFitEstimator
+
+
+@pytest.mark.parametrize("theta", [0.0, 1e-5, 0.4])
+def test_symbolic_model_matches_numpy_kinematics_and_camera(theta):
+    model = build_silhouette_model(SCENE, n_samples=12, n_batch=2)
+    q = np.array([theta, -theta, 0.1, 0.7])
+    uv, J_uv, half, J_half, _, z = model.unpack(model.silhouette(q))
+    P, _ = arm_frames(SCENE.arm, q, model.s)
+    ref = project_points(SCENE.camera, P, SCENE.T_cam_robot)
+    np.testing.assert_allclose(uv[:, : model.n_samples].T, ref, atol=1e-8)
+    assert np.all(np.isfinite(J_uv)) and np.all(np.isfinite(J_half))
+    # projected half-width is about f r / Z; barrel distortion (k1 < 0) only narrows it off-axis
+    far = z[: model.n_samples] > 15
+    ratio = half[far] / (300 * 2.0 / z[: model.n_samples][far])
+    assert np.all(ratio < 1.05) and np.all(ratio > 0.6), ratio
+    # Jacobian against central differences, also at the straight arm
+    eps = 1e-6
+    for k in range(4):
+        dq = np.zeros(4)
+        dq[k] = eps
+        up = model.unpack(model.silhouette(q + dq))[0]
+        dn = model.unpack(model.silhouette(q - dq))[0]
+        fd = ((up - dn) / (2 * eps)).T.ravel()
+        np.testing.assert_allclose(J_uv[:, k], fd, atol=1e-3 * max(1, np.abs(fd).max()))
+
+
+def test_signed_distance_sign_and_border():
+    m = np.zeros((20, 30), bool)
+    m[10:, 10:20] = True  # touches the bottom border
+    d = mask_signed_distance(m, pad=8)
+    assert d[8 + 15, 8 + 15] < 0 and d[8 + 2, 8 + 2] > 0
+    # the bottom border is not an outline: depth inside grows with the distance to the sides
+    assert d[8 + 19, 8 + 15] == pytest.approx(d[8 + 15, 8 + 15])
+
+
+@pytest.mark.parametrize("pose", POSES)
+def test_round_trip_clean(est, pose):
+    mask = render_mask(SCENE, pose)
+    r = est.estimate(FlexFrame("x", mask=mask))
+    assert r.ok, r.status
+    err = flex_errors_deg(pose.as_array()[None], r.pose.as_array()[None])[0]
+    # mask quantisation (<= 0.5 px per boundary pixel) moves the pose by well under 2 degrees
+    assert np.all(err < 2.0), err
+    assert r.extras["rms_px"] < 1.0
+    assert r.std is not None and r.std.shape == (4,)
+    assert np.all(np.isfinite(r.std)) and np.all(r.std > 0)
+
+
+def test_sigma_grows_with_boundary_noise(est):
+    pose = POSES[0]
+    mask = render_mask(SCENE, pose)
+    rng = np.random.default_rng(0)
+    clean = est.estimate(FlexFrame("a", mask=mask))
+    from poseflex_classic.corrupt import _mask_noise
+
+    noisy = est.estimate(FlexFrame("b", mask=_mask_noise(mask, 0.8, rng)))
+    assert clean.ok and noisy.ok
+    assert np.all(noisy.std > clean.std)
+
+
+def test_warm_start_from_nearby_pose(est):
+    pose = POSES[1]
+    mask = render_mask(SCENE, pose)
+    near = PCCPose.from_array(pose.as_array() + np.array([0.05, -0.05, 0.02, 0.08]))
+    r = est.estimate(FlexFrame("x", mask=mask), init=near)
+    assert r.ok
+    assert r.extras["starts"] == 1  # the warm fit was accepted: no cold starts
+    err = flex_errors_deg(pose.as_array()[None], r.pose.as_array()[None])[0]
+    assert np.all(err < 2.0), err
+    # the attribute form a tracker uses
+    est.init = near
+    try:
+        r2 = est.estimate(FlexFrame("x", mask=mask))
+    finally:
+        est.init = None
+    assert r2.extras["starts"] == 1
+    np.testing.assert_allclose(r2.pose.as_array(), r.pose.as_array(), atol=1e-9)
+
+
+def test_solver_built_once(est):
+    fn = est.model.silhouette
+    for pose in POSES[:2]:
+        est.estimate(FlexFrame("x", mask=render_mask(SCENE, pose)))
+    assert est.model.silhouette is fn
+
+
+def test_empty_and_tiny_masks_fail_cleanly(est):
+    H, W = SCENE.camera.shape
+    r = est.estimate(FlexFrame("e", mask=np.zeros((H, W), bool)))
+    assert not r.ok and r.status == "empty-mask" and r.pose is None
+    m = np.zeros((H, W), bool)
+    m[100:105, 100:105] = True
+    r = est.estimate(FlexFrame("t", mask=m))
+    assert not r.ok and r.status == "tiny-mask"
+    r = est.estimate(FlexFrame("w", mask=np.ones((10, 10), bool)))
+    assert not r.ok and r.status.startswith("mask-shape")
+    r = est.estimate(FlexFrame("n"))
+    assert not r.ok and r.status == "no-mask"
+
+
+def test_solver_failure_becomes_failed_result(est, monkeypatch):
+    def boom(*a, **k):
+        raise np.linalg.LinAlgError("singular matrix")
+
+    monkeypatch.setattr(est, "_solve", boom)
+    r = est.estimate(FlexFrame("x", mask=render_mask(SCENE, POSES[0])))
+    assert not r.ok and r.status.startswith("solver-failed")
