@@ -1,0 +1,98 @@
+"""Benchmark of the silhouette fit (method ``fit``) on simulated default-scene data.
+
+Prints, per condition (G3 clean, G3 + mask-noise, G3 + occlusion), the paper-style table, the
+ms/frame from a cold start and warm-started (from the true pose of the previous frame of a smooth
+sequence, as a tracker would), the fraction of errors within one reported sigma, and the skeleton
+estimator beside it when that is registered. Not run by the tests.
+
+    PYTHONPATH=. python benchmarks/bench_fit.py --n 40
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from poseflex_classic.arm import PCCPose, canonical_array, wrap_angle
+from poseflex_classic.estimators import FlexFrame, available, get_flex
+from poseflex_classic.metrics import format_flex_table, summarize_flex
+from poseflex_classic.scene import default_scene
+from poseflex_classic.silhouette_fit import SilhouetteFitEstimator, fit_result_arrays
+from poseflex_classic.simulate import simulate_frames
+
+CONDITIONS = (
+    ("G3 clean", None),
+    ("G3 + mask-noise", "mask-noise:0.5"),
+    ("G3 + occlusion", "occlusion:0.5"),
+)
+
+
+def within_sigma(truth, q, s):
+    """Fraction of finite errors with |error| <= sigma, per parameter (roll circular)."""
+    t = canonical_array(truth)
+    e = q - t
+    e[:, -1] = wrap_angle(e[:, -1])
+    ok = np.isfinite(e) & np.isfinite(s)
+    return [float(np.mean(np.abs(e[ok[:, j], j]) <= s[ok[:, j], j])) for j in range(e.shape[1])]
+
+
+def run(est, frames):
+    t0 = time.perf_counter()
+    res = [est.estimate(FlexFrame(f.name, mask=f.mask)) for f in frames]
+    return res, 1000 * (time.perf_counter() - t0) / len(frames)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=40)
+    ap.add_argument("--seed", type=int, default=100)
+    args = ap.parse_args()
+    scene = default_scene()
+    fit = SilhouetteFitEstimator(scene)
+    others = {m: get_flex(m)(scene) for m in available("flex") if m == "skeleton"}
+    for k, (label, corrupt) in enumerate(CONDITIONS):
+        frames = list(
+            simulate_frames(scene, group="G3", n=args.n, seed=args.seed + k, corrupt=corrupt)
+        )
+        truth = np.array([f.pose.as_array() for f in frames])
+        res, ms = run(fit, frames)
+        q, s = fit_result_arrays(res, 4)
+        print(format_flex_table(summarize_flex(truth, q), title=f"-- fit, {label} --"))
+        print(f"cold: {ms:.1f} ms/frame")
+        frac = within_sigma(truth, q, s)
+        print(
+            "within 1 sigma (alpha beta gamma delta): " + " ".join(f"{100 * x:.0f}%" for x in frac)
+        )
+        med = np.nanmedian(s, axis=0)
+        print("median sigma (deg): " + " ".join(f"{np.degrees(x):.2f}" for x in med))
+        for m, est in others.items():
+            r2, ms2 = run(est, frames)
+            q2, _ = fit_result_arrays(r2, 4)
+            print(format_flex_table(summarize_flex(truth, q2), title=f"-- {m}, {label} --"))
+            print(f"{m}: {ms2:.1f} ms/frame")
+        print()
+    # warm start: a smooth sequence, each frame started from the previous frame's estimate
+    T = args.n
+    tt = np.linspace(0, 1, T)
+    poses = np.column_stack(
+        [0.7 + 0.2 * np.sin(3 * tt), -0.3 + 0.3 * tt, 0.1 * np.cos(2 * tt), -1.0 + 1.5 * tt]
+    )
+    frames = list(simulate_frames(scene, poses=poses, seed=7))
+    results, prev = [], PCCPose.from_array(poses[0])
+    t0 = time.perf_counter()
+    for f in frames:
+        r = fit.estimate(FlexFrame(f.name, mask=f.mask), init=prev)
+        results.append(r)
+        if r.ok:
+            prev = r.pose
+    ms = 1000 * (time.perf_counter() - t0) / T
+    q, _ = fit_result_arrays(results, 4)
+    print(format_flex_table(summarize_flex(poses, q), title="-- fit, warm-started sequence --"))
+    cold_runs = sum(r.extras.get("starts", 0) > 1 for r in results)
+    print(f"warm: {ms:.1f} ms/frame ({cold_runs} of {T} frames fell back to the cold path)")
+
+
+if __name__ == "__main__":
+    main()
