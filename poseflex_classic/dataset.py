@@ -279,7 +279,7 @@ class FlexDataset:
             if ip is not None and (load_image or mask is None):
                 image = load_image_file(ip, cam)
         except ValueError as exc:
-            return FlexFrame(name, error=_short_reason(str(exc)))
+            return FlexFrame(name, error=_short_reason(str(exc), self.root))
         if mask is None and image is None:
             return FlexFrame(name, error="missing-frame")
         return FlexFrame(name, mask=mask, image=image)
@@ -308,9 +308,11 @@ class FlexDataset:
 load_image_file = load_image
 
 
-def _short_reason(message: str) -> str:
-    """``'bad-mask: <file>: <problem>'`` shortened for a status column."""
-    return "bad-frame: " + message.replace(",", ";")[:120]
+def _short_reason(message: str, root: Path | None = None) -> str:
+    """``'bad-frame: masks/<frame>.png: <problem>'`` for a status column (paths made relative)."""
+    if root is not None:
+        message = message.replace(f"{root}/", "")
+    return "bad-frame: " + message.replace(",", ";")[:160]
 
 
 def canonical_table(q) -> np.ndarray:
