@@ -33,7 +33,10 @@ __all__ = [
 
 # name -> "module:Class"; imported only when asked for, so the CLI stays light.
 FLEX_METHODS: dict[str, str] = {}
-MARKER_METHODS: dict[str, str] = {}
+MARKER_METHODS: dict[str, str] = {
+    "chain": "poseflex_classic.markers.estimator:ChainEstimator",
+    "per-marker": "poseflex_classic.markers.estimator:PerMarkerEstimator",
+}
 _TABLES = {"flex": FLEX_METHODS, "markers": MARKER_METHODS}
 
 

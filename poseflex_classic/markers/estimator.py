@@ -1,0 +1,223 @@
+"""Marker estimators behind the registry: ``chain`` (the kinematic-chain fit) and ``per-marker``.
+
+Both are built once per robot, ``Estimator(robot, **options)``, and called per frame,
+``estimate(frame, q_prev=None) -> MarkerResult``, or per sequence, ``estimate_sequence(frames)``
+(which starts each frame from the previous good one). A frame that cannot be solved returns a
+failed result with a short reason (``no-markers``, ``only-base-markers``, ``duplicate-id 5``,
+``image-size 640x480 != 1280x960``, ``unobserved q_3``, ``base-not-seen``); nothing raises.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .chain import fit_chain
+from .detect import Detections, detect_markers, make_detector, select_markers
+from .permarker import base_pose_from_markers, joint_angles_per_marker, marker_poses
+from .robot import Robot
+
+__all__ = ["ChainEstimator", "MarkerFrame", "MarkerResult", "PerMarkerEstimator"]
+
+
+@dataclass(frozen=True, eq=False)
+class MarkerFrame:
+    """One image of the serial arm: ``name`` (the file stem), ``image`` (H, W[, 3]) uint8, or
+    ``error`` when it could not be loaded."""
+
+    name: str
+    image: np.ndarray | None = None
+    error: str | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class MarkerResult:
+    """Joint angles ``q`` (n,) radians, end effector ``ee`` (3,) mm in the base frame, the
+    one-sigma ``std`` of q where known, ``markers`` used, ``cost`` (RMS corner residual, px) and
+    ``status`` (``ok`` or a reason)."""
+
+    q: np.ndarray | None
+    ee: np.ndarray | None = None
+    status: str = "ok"
+    markers: int = 0
+    cost: float = float("nan")
+    std: np.ndarray | None = None
+    extras: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.q is not None and self.status == "ok"
+
+    def __bool__(self) -> bool:
+        return self.ok
+
+    @classmethod
+    def failed(cls, status: str, markers: int = 0, **extras) -> MarkerResult:
+        return cls(None, None, status, markers, extras=extras)
+
+
+class MarkerEstimator:
+    """Shared detection and checks; subclasses implement :meth:`solve`.
+
+    Parameters
+    ----------
+    robot : Robot
+    refine : {'subpix', 'none', 'contour', 'apriltag'}
+        Corner refinement of the detector.
+    ratio_min : float
+        IPPE error ratio that settles a marker's planar ambiguity on its own.
+    """
+
+    name = "base"
+
+    def __init__(self, robot: Robot, *, refine: str = "subpix", ratio_min: float = 3.0, dup_tol_px: float = 3.0):
+        self.robot = robot
+        self.detector = make_detector(robot.dictionary, refine=refine)
+        self.ratio_min = float(ratio_min)
+        self.dup_tol_px = float(dup_tol_px)
+        self._home = np.clip(np.zeros(robot.n_joints), robot.q_min, robot.q_max)
+
+    def detect(self, image) -> Detections:
+        """Detect and select the robot's markers (unknown ids dropped, duplicates set apart)."""
+        return select_markers(detect_markers(image, self.detector), self.robot.marker_ids)
+
+    def estimate(self, frame: MarkerFrame, q_prev=None) -> MarkerResult:
+        if frame.error:
+            return MarkerResult.failed(frame.error)
+        image = frame.image
+        if image is None:
+            return MarkerResult.failed("no-image")
+        h, w = np.asarray(image).shape[:2]
+        cam = self.robot.camera
+        if (w, h) != cam.size:
+            return MarkerResult.failed(f"image-size {w}x{h} != {cam.width}x{cam.height}")
+        det = self.detect(image)
+        if len(det) == 0 and not det.duplicates:
+            return MarkerResult.failed("no-markers")
+        links = {self.robot.marker(int(i)).link for i in det.ids} | {
+            self.robot.marker(i).link for i in det.duplicates
+        }
+        if links == {0}:
+            return MarkerResult.failed("only-base-markers", markers=len(det))
+        return self.solve(det, q_prev)
+
+    def solve(self, det: Detections, q_prev) -> MarkerResult:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def safe_estimate(self, frame: MarkerFrame, q_prev=None) -> MarkerResult:
+        try:
+            return self.estimate(frame, q_prev)
+        except (ValueError, ArithmeticError, RuntimeError, np.linalg.LinAlgError) as exc:
+            reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            return MarkerResult.failed(f"error: {reason}"[:80])
+
+    def estimate_sequence(self, frames: Iterable[MarkerFrame]) -> Iterator[MarkerResult]:
+        """Per-frame estimates, each started from the previous good frame."""
+        q_prev = None
+        for frame in frames:
+            res = self.safe_estimate(frame, q_prev)
+            if res.ok:
+                q_prev = res.q
+            yield res
+
+    # shared pieces ---------------------------------------------------------
+    def _base_pose(self, observed: dict, poses=None):
+        if self.robot.T_cam_base is not None:
+            return self.robot.T_cam_base, True
+        return base_pose_from_markers(self.robot, observed, poses), False
+
+    def _unobserved(self, ids) -> list[int]:
+        top = max((self.robot.marker(i).link for i in ids), default=0)
+        return list(range(top + 1, self.robot.n_joints + 1))
+
+
+class PerMarkerEstimator(MarkerEstimator):
+    """The paper's method: joint angles from relative rotations between marker frames."""
+
+    name = "per-marker"
+
+    def solve(self, det: Detections, q_prev) -> MarkerResult:
+        if det.duplicates:
+            return MarkerResult.failed("duplicate-id " + ",".join(map(str, sorted(det.duplicates))), len(det))
+        observed = det.as_dict()
+        poses = marker_poses(self.robot, observed)
+        T_cam_base, _ = self._base_pose(observed, poses)
+        if T_cam_base is None:
+            return MarkerResult.failed("base-not-seen", len(det))
+        q, _ = joint_angles_per_marker(self.robot, poses, T_cam_base, ratio_min=self.ratio_min)
+        if np.any(np.isnan(q)):
+            missing = ",".join(f"q_{j + 1}" for j in np.nonzero(np.isnan(q))[0])
+            return MarkerResult.failed(f"unobserved {missing}", len(det))
+        return MarkerResult(q, self.robot.ee_position(q), "ok", len(det), extras={"T_cam_base": T_cam_base})
+
+
+class ChainEstimator(MarkerEstimator):
+    """Levenberg-Marquardt over every visible corner through FK(q) and ``T_cam_base``."""
+
+    name = "chain"
+
+    def _fit(self, observed: dict, q_prev, T_known, T0):
+        poses = marker_poses(self.robot, observed)
+        starts = []
+        q_pm, _ = joint_angles_per_marker(self.robot, poses, T0 if T_known is None else T_known, ratio_min=self.ratio_min)
+        fill = self._home if q_prev is None else np.asarray(q_prev, float)
+        if not np.all(np.isnan(q_pm)):
+            starts.append(np.where(np.isnan(q_pm), fill, q_pm))
+        if q_prev is not None:
+            starts.append(np.asarray(q_prev, float))
+        starts.append(self._home)
+        best = None
+        for q0 in starts:
+            fit = fit_chain(self.robot, observed, q0, T_cam_base=T_known, T_cam_base0=T0)
+            if best is None or fit.rms_px < best.rms_px:
+                best = fit
+            if best.rms_px < 1.0:
+                break
+        return best
+
+    def solve(self, det: Detections, q_prev) -> MarkerResult:
+        robot = self.robot
+        observed = det.as_dict()
+        T_known, T0 = None, None
+        if robot.T_cam_base is not None:
+            T_known = robot.T_cam_base
+        else:
+            T0 = base_pose_from_markers(robot, observed)
+            if T0 is None:
+                return MarkerResult.failed("base-not-seen", len(det))
+        arm = [i for i in observed if robot.marker(i).link > 0]
+        missing = self._unobserved(arm)
+        if missing and det.duplicates:
+            return MarkerResult.failed("duplicate-id " + ",".join(map(str, sorted(det.duplicates))), len(det))
+        if missing:
+            return MarkerResult.failed("unobserved " + ",".join(f"q_{j}" for j in missing), len(det))
+        fit = self._fit(observed, q_prev, T_known, T0)
+        if det.duplicates:  # keep the copy that agrees with the kinematics, if any
+            from .geometry import project
+
+            added = False
+            for i, copies in det.duplicates.items():
+                m = robot.marker(i)
+                L = robot.fkine_links(fit.q)
+                P = (fit.T_cam_base @ L[m.link])[:3] @ np.c_[m.corners, np.ones(4)].T
+                uv = project(robot.camera.K, robot.camera.dist, P.T)
+                errs = [np.sqrt(np.mean(np.sum((c - uv) ** 2, axis=1))) for c in copies]
+                k = int(np.argmin(errs))
+                if errs[k] < self.dup_tol_px:
+                    observed[i] = copies[k]
+                    added = True
+            if added:
+                fit = self._fit(observed, fit.q, T_known, fit.T_cam_base if T_known is None else None)
+        n_used = len(fit.ids)
+        std = np.sqrt(np.clip(np.diag(fit.cov_q), 0, None))
+        return MarkerResult(
+            fit.q,
+            robot.ee_position(fit.q),
+            "ok",
+            n_used,
+            fit.rms_px,
+            std,
+            extras={"T_cam_base": fit.T_cam_base, "cov_q": fit.cov_q, "iterations": fit.iterations},
+        )
