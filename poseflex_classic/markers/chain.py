@@ -6,7 +6,8 @@ Minimises the reprojection error of all observed corners through the whole model
 
 with ``scipy.optimize.least_squares``: Levenberg-Marquardt (``method='lm'``, MINPACK) first;
 where that leaves the joint limits or leaves outlying corners, the bounded trust-region solver
-(``method='trf'``) with a robust loss, so the limits hold. ``T_cam_base`` is fixed when known, otherwise a free 6-DOF parameter
+(``method='trf'``) with a robust loss, so the limits hold. ``T_cam_base`` is fixed when known,
+otherwise a free 6-DOF parameter
 ``T_cam_base = [exp(w) R0 | t]`` observed through the base markers. The Jacobian is a
 finite difference computed for all parameters in one vectorised batch. The covariance of ``q``
 is ``s^2 (J^T J)^-1`` with ``s^2`` the residual variance per coordinate.
@@ -147,8 +148,15 @@ def fit_chain(
     if not inside or np.max(np.hypot(r[:, 0], r[:, 1])) > 3 * f_scale_px:
         x_start = np.clip(res.x, lo + eps, hi - eps) if np.all(np.isfinite(res.x)) else x0
         res = least_squares(
-            prob.fun, x_start, jac=prob.jac, method="trf", bounds=(lo, hi), loss=loss,
-            f_scale=f_scale_px, max_nfev=max_nfev, x_scale="jac",
+            prob.fun,
+            x_start,
+            jac=prob.jac,
+            method="trf",
+            bounds=(lo, hi),
+            loss=loss,
+            f_scale=f_scale_px,
+            max_nfev=max_nfev,
+            x_scale="jac",
         )
     r = prob.fun(res.x)
     J = prob.jac(res.x)

@@ -43,7 +43,7 @@ class Detections:
         return int(self.ids.size)
 
     def as_dict(self) -> dict[int, np.ndarray]:
-        return {int(i): c for i, c in zip(self.ids, self.corners)}
+        return {int(i): c for i, c in zip(self.ids, self.corners, strict=True)}
 
 
 def _dictionary(dictionary):
@@ -54,7 +54,9 @@ def _dictionary(dictionary):
     return dictionary
 
 
-def make_detector(dictionary="DICT_4X4_50", *, refine: str = "subpix", small: bool = True, params=None):
+def make_detector(
+    dictionary="DICT_4X4_50", *, refine: str = "subpix", small: bool = True, params=None
+):
     """A ``cv2.aruco.ArucoDetector``.
 
     Parameters
@@ -87,13 +89,17 @@ def make_detector(dictionary="DICT_4X4_50", *, refine: str = "subpix", small: bo
 def _gray(image) -> np.ndarray:
     image = np.asarray(image)
     if image.ndim == 3 and image.shape[2] in (3, 4):
-        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY if image.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+        return cv2.cvtColor(
+            image, cv2.COLOR_BGR2GRAY if image.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
+        )
     if image.ndim != 2:
         raise ValueError(f"image must have shape (H, W) or (H, W, 3), got {image.shape}")
     return image
 
 
-def detect_markers(image, detector=None, *, dictionary="DICT_4X4_50", refine: str = "subpix") -> Detections:
+def detect_markers(
+    image, detector=None, *, dictionary="DICT_4X4_50", refine: str = "subpix"
+) -> Detections:
     """Detect and decode ArUco markers.
 
     Parameters

@@ -31,7 +31,9 @@ def dh_matrix(theta, d, a, alpha) -> np.ndarray:
     >>> dh_matrix(0.0, 1.0, 2.0, 0.0)[:3, 3].tolist()
     [2.0, 0.0, 1.0]
     """
-    theta, d, a, alpha = np.broadcast_arrays(*(np.asarray(x, dtype=float) for x in (theta, d, a, alpha)))
+    theta, d, a, alpha = np.broadcast_arrays(
+        *(np.asarray(x, dtype=float) for x in (theta, d, a, alpha))
+    )
     ct, st, ca, sa = np.cos(theta), np.sin(theta), np.cos(alpha), np.sin(alpha)
     T = np.zeros((*theta.shape, 4, 4))
     T[..., 0, 0] = ct

@@ -72,7 +72,14 @@ class MarkerEstimator:
 
     name = "base"
 
-    def __init__(self, robot: Robot, *, refine: str = "subpix", ratio_min: float = 3.0, dup_tol_px: float = 3.0):
+    def __init__(
+        self,
+        robot: Robot,
+        *,
+        refine: str = "subpix",
+        ratio_min: float = 3.0,
+        dup_tol_px: float = 3.0,
+    ):
         self.robot = robot
         self.detector = make_detector(robot.dictionary, refine=refine)
         self.ratio_min = float(ratio_min)
@@ -140,7 +147,9 @@ class PerMarkerEstimator(MarkerEstimator):
 
     def solve(self, det: Detections, q_prev) -> MarkerResult:
         if det.duplicates:
-            return MarkerResult.failed("duplicate-id " + ",".join(map(str, sorted(det.duplicates))), len(det))
+            return MarkerResult.failed(
+                "duplicate-id " + ",".join(map(str, sorted(det.duplicates))), len(det)
+            )
         observed = det.as_dict()
         poses = marker_poses(self.robot, observed)
         T_cam_base, _ = self._base_pose(observed, poses)
@@ -150,7 +159,9 @@ class PerMarkerEstimator(MarkerEstimator):
         if np.any(np.isnan(q)):
             missing = ",".join(f"q_{j + 1}" for j in np.nonzero(np.isnan(q))[0])
             return MarkerResult.failed(f"unobserved {missing}", len(det))
-        return MarkerResult(q, self.robot.ee_position(q), "ok", len(det), extras={"T_cam_base": T_cam_base})
+        return MarkerResult(
+            q, self.robot.ee_position(q), "ok", len(det), extras={"T_cam_base": T_cam_base}
+        )
 
 
 class ChainEstimator(MarkerEstimator):
@@ -161,7 +172,9 @@ class ChainEstimator(MarkerEstimator):
     def _fit(self, observed: dict, q_prev, T_known, T0):
         poses = marker_poses(self.robot, observed)
         starts = []
-        q_pm, _ = joint_angles_per_marker(self.robot, poses, T0 if T_known is None else T_known, ratio_min=self.ratio_min)
+        q_pm, _ = joint_angles_per_marker(
+            self.robot, poses, T0 if T_known is None else T_known, ratio_min=self.ratio_min
+        )
         fill = self._home if q_prev is None else np.asarray(q_prev, float)
         if not np.all(np.isnan(q_pm)):
             starts.append(np.where(np.isnan(q_pm), fill, q_pm))
@@ -190,9 +203,13 @@ class ChainEstimator(MarkerEstimator):
         arm = [i for i in observed if robot.marker(i).link > 0]
         missing = self._unobserved(arm)
         if missing and det.duplicates:
-            return MarkerResult.failed("duplicate-id " + ",".join(map(str, sorted(det.duplicates))), len(det))
+            return MarkerResult.failed(
+                "duplicate-id " + ",".join(map(str, sorted(det.duplicates))), len(det)
+            )
         if missing:
-            return MarkerResult.failed("unobserved " + ",".join(f"q_{j}" for j in missing), len(det))
+            return MarkerResult.failed(
+                "unobserved " + ",".join(f"q_{j}" for j in missing), len(det)
+            )
         fit = self._fit(observed, q_prev, T_known, T0)
         if det.duplicates:  # keep the copy that agrees with the kinematics, if any
             from .geometry import project
@@ -209,7 +226,9 @@ class ChainEstimator(MarkerEstimator):
                     observed[i] = copies[k]
                     added = True
             if added:
-                fit = self._fit(observed, fit.q, T_known, fit.T_cam_base if T_known is None else None)
+                fit = self._fit(
+                    observed, fit.q, T_known, fit.T_cam_base if T_known is None else None
+                )
         n_used = len(fit.ids)
         std = np.sqrt(np.clip(np.diag(fit.cov_q), 0, None))
         return MarkerResult(

@@ -31,7 +31,9 @@ def _rx(alpha: float) -> np.ndarray:
 
 def marker_poses(robot: Robot, observed: dict) -> dict[int, MarkerPose]:
     """IPPE + LM pose of every observed marker (``observed``: id -> ``(4, 2)`` corners)."""
-    return {i: solve_marker_pose(c, robot.marker(i).size, robot.camera, i) for i, c in observed.items()}
+    return {
+        i: solve_marker_pose(c, robot.marker(i).size, robot.camera, i) for i, c in observed.items()
+    }
 
 
 def base_pose_from_markers(robot: Robot, observed: dict, poses: dict | None = None):
@@ -45,7 +47,9 @@ def base_pose_from_markers(robot: Robot, observed: dict, poses: dict | None = No
         return None
     if len(base) == 1:
         i = base[0]
-        pose = (poses or {}).get(i) or solve_marker_pose(observed[i], robot.marker(i).size, robot.camera, i)
+        pose = (poses or {}).get(i) or solve_marker_pose(
+            observed[i], robot.marker(i).size, robot.camera, i
+        )
         return pose.best @ invert_transform(robot.marker(i).T_link_marker)
     obj = np.concatenate([robot.marker(i).corners for i in base]).reshape(-1, 1, 3)
     img = np.concatenate([observed[i] for i in base]).reshape(-1, 1, 2).astype(float)
@@ -53,11 +57,15 @@ def base_pose_from_markers(robot: Robot, observed: dict, poses: dict | None = No
     if not ok:
         return None
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10)
-    rv, tv = cv2.solvePnPRefineLM(obj, img, robot.camera.K, robot.camera.dist, rv, tv, criteria=crit)
+    rv, tv = cv2.solvePnPRefineLM(
+        obj, img, robot.camera.K, robot.camera.dist, rv, tv, criteria=crit
+    )
     return rt_to_transform(rv, tv)
 
 
-def joint_angles_per_marker(robot: Robot, poses: dict[int, MarkerPose], T_cam_base, *, ratio_min: float = 3.0):
+def joint_angles_per_marker(
+    robot: Robot, poses: dict[int, MarkerPose], T_cam_base, *, ratio_min: float = 3.0
+):
     """Joint angles from relative marker rotations.
 
     Parameters

@@ -73,12 +73,14 @@ def solve_marker_pose(corners_px, size: float, camera: Camera, marker_id: int = 
     if not np.all(np.isfinite(img)):
         raise ValueError("corners_px must be finite")
     obj = marker_corners(size).reshape(4, 1, 3)
-    n, rvecs, tvecs, _ = cv2.solvePnPGeneric(obj, img, camera.K, camera.dist, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+    n, rvecs, tvecs, _ = cv2.solvePnPGeneric(
+        obj, img, camera.K, camera.dist, flags=cv2.SOLVEPNP_IPPE_SQUARE
+    )
     if n < 1:
         raise ValueError(f"marker {marker_id}: IPPE found no pose")
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10)
     Ts, errs = [], []
-    for rv, tv in zip(rvecs[:2], tvecs[:2]):
+    for rv, tv in zip(rvecs[:2], tvecs[:2], strict=True):
         rv, tv = rv.copy(), tv.copy()
         rv, tv = cv2.solvePnPRefineLM(obj, img, camera.K, camera.dist, rv, tv, criteria=crit)
         Ts.append(rt_to_transform(rv, tv))

@@ -29,10 +29,12 @@ _MAP_CACHE: dict[tuple, np.ndarray] = {}
 
 
 def normalised_map(camera: Camera) -> np.ndarray:
-    """Normalised undistorted coordinates ``(x/z, y/z)`` of every pixel centre, ``(H, W, 2)`` float32."""
+    """Undistorted normalised coordinates ``(x/z, y/z)`` of every pixel centre, ``(H, W, 2)``."""
     key = (camera.width, camera.height, tuple(camera.K.ravel()), tuple(camera.dist))
     if key not in _MAP_CACHE:
-        u, v = np.meshgrid(np.arange(camera.width, dtype=float), np.arange(camera.height, dtype=float))
+        u, v = np.meshgrid(
+            np.arange(camera.width, dtype=float), np.arange(camera.height, dtype=float)
+        )
         pts = np.stack([u, v], -1).reshape(-1, 1, 2)
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
         xy = cv2.undistortPoints(pts, camera.K, camera.dist, criteria=crit)
@@ -70,7 +72,9 @@ def _box_faces(link: int, T_link_box: np.ndarray, half, albedo: float) -> list[_
             n = sign * R[:, k]
             i, j = (k + 1) % 3, (k + 2) % 3
             x, y = R[:, i], sign * R[:, j]
-            faces.append(_Face(link, _frame_from_axes(x, y, c + n * half[k]), half[i], half[j], albedo))
+            faces.append(
+                _Face(link, _frame_from_axes(x, y, c + n * half[k]), half[i], half[j], albedo)
+            )
     return faces
 
 
@@ -117,7 +121,9 @@ class MarkerRenderer:
         if T_cam_base is None:
             T_cam_base = robot.T_cam_base
         if T_cam_base is None:
-            raise ValueError("T_cam_base: the renderer needs the camera pose (robot.T_cam_base is None)")
+            raise ValueError(
+                "T_cam_base: the renderer needs the camera pose (robot.T_cam_base is None)"
+            )
         if int(supersample) < 1:
             raise ValueError(f"supersample must be >= 1, got {supersample}")
         self.robot = robot
@@ -144,12 +150,16 @@ class MarkerRenderer:
             albedo = 0.75 if i % 2 == 0 else 0.62
             faces += _segment_box(i + 1, start, corner, link_half_width, albedo)
             faces += _segment_box(i + 1, corner, np.zeros(3), link_half_width, albedo)
-        faces += _segment_box(robot.n_joints, np.zeros(3), robot.tool[:3, 3], link_half_width * 0.9, 0.45)
+        faces += _segment_box(
+            robot.n_joints, np.zeros(3), robot.tool[:3, 3], link_half_width * 0.9, 0.45
+        )
         for m in robot.markers:
             img = cv2.aruco.generateImageMarker(d, m.id, cells)
             self._textures.append(img.astype(np.float32) / 255.0)
             h = m.size * PLATE_SCALE / 2
-            faces.append(_Face(m.link, m.T_link_marker, h, h, 0.92, len(self._textures) - 1, m.size / 2))
+            faces.append(
+                _Face(m.link, m.T_link_marker, h, h, 0.92, len(self._textures) - 1, m.size / 2)
+            )
         self.faces = faces
 
     # ------------------------------------------------------------------ internals
@@ -175,7 +185,9 @@ class MarkerRenderer:
         r = np.hypot(xy[:, 0], xy[:, 1])
         if r.max() > self.camera.max_valid_radius():
             return None
-        uv, _ = cv2.projectPoints(P.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.camera.K, self.camera.dist)
+        uv, _ = cv2.projectPoints(
+            P.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.camera.K, self.camera.dist
+        )
         uv = uv.reshape(-1, 2)
         u0 = int(np.floor(uv[:, 0].min())) - 1
         v0 = int(np.floor(uv[:, 1].min())) - 1
@@ -229,12 +241,16 @@ class MarkerRenderer:
         if q.shape != (self.robot.n_joints,):
             raise ValueError(f"q must have shape ({self.robot.n_joints},), got {q.shape}")
         rng = np.random.default_rng(rng)
-        img = self.background(rng) if background is None else np.asarray(background, np.float32).copy()
+        img = (
+            self.background(rng)
+            if background is None
+            else np.asarray(background, np.float32).copy()
+        )
         light = np.array([-0.35, -0.55, -1.0])
         light /= np.linalg.norm(light)
         ss = self.ss
         jobs = []
-        for f, T in zip(self.faces, self._face_poses(q)):
+        for f, T in zip(self.faces, self._face_poses(q), strict=True):
             n, c = T[:3, 2], T[:3, 3]
             if n @ c >= -1e-9:  # back-facing (or edge-on): hidden
                 continue

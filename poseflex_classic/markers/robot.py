@@ -158,9 +158,13 @@ class Robot:
                 raise ValueError(f"marker id {m.id} is listed twice")
             seen.add(m.id)
             if not 0 <= m.id < size:
-                raise ValueError(f"marker id {m.id} is not in {self.dictionary} (ids 0..{size - 1})")
+                raise ValueError(
+                    f"marker id {m.id} is not in {self.dictionary} (ids 0..{size - 1})"
+                )
             if not 0 <= m.link <= n:
-                raise ValueError(f"marker {m.id}: link {m.link} does not exist (0..{n} for {n} joints)")
+                raise ValueError(
+                    f"marker {m.id}: link {m.link} does not exist (0..{n} for {n} joints)"
+                )
         object.__setattr__(self, "markers", markers)
         if self.T_cam_base is None and not any(m.link == 0 for m in markers):
             raise ValueError("T_cam_base is not given and no marker is on the base (link 0)")
@@ -225,7 +229,9 @@ LINK_HALF_WIDTH = 17.0
 BASE_SIZE = (130.0, 80.0, 45.0)
 
 
-def default_robot(marker_size: float = 10.0, distance: float = 700.0, *, known_base: bool = False) -> Robot:
+def default_robot(
+    marker_size: float = 10.0, distance: float = 700.0, *, known_base: bool = False
+) -> Robot:
     """The paper's 3-joint desk arm with its camera and markers.
 
     Parameters
@@ -283,7 +289,14 @@ def default_robot(marker_size: float = 10.0, distance: float = 700.0, *, known_b
     q_min = np.deg2rad([-90.0, -10.0, -150.0])
     q_max = np.deg2rad([90.0, 120.0, 10.0])
     return Robot(
-        cam, dh, tuple(markers), T_cam_base if known_base else None, tool, "DICT_4X4_50", q_min, q_max
+        cam,
+        dh,
+        tuple(markers),
+        T_cam_base if known_base else None,
+        tool,
+        "DICT_4X4_50",
+        q_min,
+        q_max,
     )
 
 
@@ -295,10 +308,14 @@ def _fmt(x: float) -> str:
 
 
 def _mat(T) -> str:
-    return "[" + ", ".join("[" + ", ".join(_fmt(v) for v in row) + "]" for row in np.asarray(T)) + "]"
+    return (
+        "[" + ", ".join("[" + ", ".join(_fmt(v) for v in row) + "]" for row in np.asarray(T)) + "]"
+    )
 
 
-def write_robot(path, robot: Robot, *, camera_file: str = "camera.yaml", provenance: dict | None = None) -> Path:
+def write_robot(
+    path, robot: Robot, *, camera_file: str = "camera.yaml", provenance: dict | None = None
+) -> Path:
     """Write ``robot.yaml`` (and the camera file beside it) in SPEC's layout.
 
     ``path`` is the file, or a folder to hold ``robot.yaml``.
@@ -315,7 +332,7 @@ def write_robot(path, robot: Robot, *, camera_file: str = "camera.yaml", provena
     lines.append("dh:")
     free = np.allclose(robot.q_min, -np.pi) and np.allclose(robot.q_max, np.pi)
     for i, row in enumerate(robot.dh):
-        items = [f"{k}: {_fmt(v)}" for k, v in zip(_DH_KEYS, row)]
+        items = [f"{k}: {_fmt(v)}" for k, v in zip(_DH_KEYS, row, strict=True)]
         if not free:
             items += [f"q_min: {_fmt(robot.q_min[i])}", f"q_max: {_fmt(robot.q_max[i])}"]
         lines.append("  - {" + ", ".join(items) + "}")
@@ -323,9 +340,8 @@ def write_robot(path, robot: Robot, *, camera_file: str = "camera.yaml", provena
     lines.append(f"dictionary: {robot.dictionary}")
     lines.append("markers:")
     for m in robot.markers:
-        lines.append(
-            f"  - {{id: {m.id}, link: {m.link}, size: {_fmt(m.size)}, T_link_marker: {_mat(m.T_link_marker)}}}"
-        )
+        head = f"id: {m.id}, link: {m.link}, size: {_fmt(m.size)}"
+        lines.append(f"  - {{{head}, T_link_marker: {_mat(m.T_link_marker)}}}")
     path.write_text("\n".join(lines) + "\n")
     return path
 
@@ -370,7 +386,14 @@ def read_robot(path) -> Robot:
             extra = set(row) - set(_DH_KEYS) - {"q_min", "q_max"}
             if missing or extra:
                 raise ValueError(f"dh row {i}: missing {missing} / unknown {sorted(extra)}")
-            dh.append([float(row["a"]), float(row["alpha"]), float(row["d"]), float(row.get("theta_offset", 0.0))])
+            dh.append(
+                [
+                    float(row["a"]),
+                    float(row["alpha"]),
+                    float(row["d"]),
+                    float(row.get("theta_offset", 0.0)),
+                ]
+            )
             lo.append(float(row.get("q_min", -np.pi)))
             hi.append(float(row.get("q_max", np.pi)))
         markers = []
@@ -379,7 +402,9 @@ def read_robot(path) -> Robot:
         for j, m in enumerate(doc["markers"], 1):
             if not isinstance(m, dict) or not {"id", "link", "size", "T_link_marker"} <= set(m):
                 raise ValueError(f"marker entry {j} needs id, link, size and T_link_marker")
-            markers.append(MarkerSpec(int(m["id"]), int(m["link"]), float(m["size"]), m["T_link_marker"]))
+            markers.append(
+                MarkerSpec(int(m["id"]), int(m["link"]), float(m["size"]), m["T_link_marker"])
+            )
         return Robot(
             camera,
             np.array(dh),
