@@ -20,6 +20,7 @@ from .._version import __version__
 # Modules that add commands; each has register(top, groups).
 COMMAND_MODULES = (
     "poseflex_classic.cli._flex",
+    "poseflex_classic.cli._markers",
     "poseflex_classic.cli._bench",
 )
 

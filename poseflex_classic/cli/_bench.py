@@ -13,6 +13,7 @@ import time
 
 BENCH_SECTIONS: dict[str, str] = {
     "flex": "poseflex_classic.bench:flex_section",
+    "markers": "poseflex_classic.markers.bench:markers_section",
 }
 
 
