@@ -14,17 +14,26 @@ def register(top, groups) -> None:
     )
     p.add_argument("--out", required=True, help="dataset folder to write")
     p.add_argument(
-        "--experiment", default="random", choices=("j1", "j2", "j3", "random", "all"),
+        "--experiment",
+        default="random",
+        choices=("j1", "j2", "j3", "random", "all"),
         help="trajectory; 'all' writes OUT/j1, OUT/j2, OUT/j3 (default: random)",
     )
     p.add_argument("--n", type=int, default=30, help="frames per experiment (default 30)")
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same images)")
-    p.add_argument("--marker-size", type=float, default=10.0, help="marker side, mm, >= 10 (default 10)")
-    p.add_argument("--distance", type=float, default=700.0, help="camera distance, mm (default 700)")
-    p.add_argument("--noise", type=float, default=2.0, help="pixel noise sigma, grey levels (default 2)")
+    p.add_argument(
+        "--marker-size", type=float, default=10.0, help="marker side, mm, >= 10 (default 10)"
+    )
+    p.add_argument(
+        "--distance", type=float, default=700.0, help="camera distance, mm (default 700)"
+    )
+    p.add_argument(
+        "--noise", type=float, default=2.0, help="pixel noise sigma, grey levels (default 2)"
+    )
     p.add_argument("--blur", type=float, default=0.6, help="Gaussian blur sigma, px (default 0.6)")
     p.add_argument(
-        "--known-base", action="store_true",
+        "--known-base",
+        action="store_true",
         help="write T_cam_base into robot.yaml (default: estimated from the base markers)",
     )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -40,8 +49,10 @@ def register(top, groups) -> None:
     p.add_argument("--method", default="chain", help="chain (default) or per-marker")
     p.add_argument("--out", default=None, help="CSV file (default: standard output)")
     p.add_argument(
-        "--refine", default="subpix", choices=("subpix", "none", "contour", "apriltag"),
-        help="corner refinement of the detector (default subpix)",
+        "--refine",
+        default="edges",
+        choices=("edges", "subpix", "none", "contour", "apriltag"),
+        help="corner refinement (default edges: subpix, then a line fit to the border edges)",
     )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=run_estimate)
@@ -93,9 +104,17 @@ def run_simulate(args) -> int:
     for exp, ss in zip(exps, seeds, strict=True):
         folder = out / exp if args.experiment == "all" else out
         simulate_dataset(
-            folder, experiment=exp, n=args.n, marker_size=args.marker_size, distance=args.distance,
-            known_base=args.known_base, noise_sigma=args.noise, blur_sigma=args.blur,
-            rng=np.random.default_rng(ss), provenance=_provenance(args), progress=not args.no_progress,
+            folder,
+            experiment=exp,
+            n=args.n,
+            marker_size=args.marker_size,
+            distance=args.distance,
+            known_base=args.known_base,
+            noise_sigma=args.noise,
+            blur_sigma=args.blur,
+            rng=np.random.default_rng(ss),
+            provenance=_provenance(args),
+            progress=not args.no_progress,
         )
         print(f"wrote {folder} ({args.n} frames, {exp})", file=sys.stderr)
     return 0

@@ -36,7 +36,7 @@ __all__ = [
 EXPERIMENTS = ("j1", "j2", "j3", "random")
 #: The held pose of the sweeps and the ranges swept (degrees) for the default arm.
 HOME_DEG = (0.0, 45.0, -60.0)
-RANGES_DEG = ((-60.0, 60.0), (10.0, 90.0), (-120.0, -20.0))
+RANGES_DEG = ((-45.0, 45.0), (10.0, 90.0), (-120.0, -20.0))
 
 
 def trajectory(experiment: str, n: int, *, rng=None, home_deg=HOME_DEG, ranges_deg=RANGES_DEG):
@@ -114,7 +114,9 @@ def read_joints_csv(path) -> tuple[list[str], np.ndarray]:
 def write_estimate_csv(fh, names, results: list[MarkerResult], n: int) -> None:
     """Write the SPEC estimate CSV to an open text file."""
     w = csv.writer(fh, lineterminator="\n")
-    w.writerow(["frame", *[f"q_{j + 1}" for j in range(n)], "ee_x", "ee_y", "ee_z", "markers", "status"])
+    w.writerow(
+        ["frame", *[f"q_{j + 1}" for j in range(n)], "ee_x", "ee_y", "ee_z", "markers", "status"]
+    )
     for name, res in zip(names, results, strict=True):
         if res.ok:
             vals = [_fmt(v) for v in res.q] + [_fmt(v) for v in res.ee]
@@ -141,8 +143,13 @@ def read_estimate_csv(path) -> dict:
         markers = np.array([int(r["markers"] or 0) for r in rows])
     except ValueError as exc:
         raise ValueError(f"{path}: a value is not a number ({exc})") from exc
-    return {"frame": [r["frame"] for r in rows], "q": q, "ee": ee, "markers": markers,
-            "status": [r["status"] for r in rows]}
+    return {
+        "frame": [r["frame"] for r in rows],
+        "q": q,
+        "ee": ee,
+        "markers": markers,
+        "status": [r["status"] for r in rows],
+    }
 
 
 def iter_frames(dataset) -> tuple[list[str], Iterator[MarkerFrame]]:
@@ -209,9 +216,18 @@ def simulate_dataset(
     out = Path(out)
     (out / "images").mkdir(parents=True, exist_ok=True)
     info = dict(provenance or {})
-    info.update({"experiment": experiment, "frames": n, "noise_sigma": noise_sigma, "blur_sigma": blur_sigma})
+    info.update(
+        {
+            "experiment": experiment,
+            "frames": n,
+            "noise_sigma": noise_sigma,
+            "blur_sigma": blur_sigma,
+        }
+    )
     info["true_T_cam_base"] = np.asarray(T).round(9).tolist()
-    write_robot(out / "robot.yaml", robot.replace(T_cam_base=T if known_base else None), provenance=info)
+    write_robot(
+        out / "robot.yaml", robot.replace(T_cam_base=T if known_base else None), provenance=info
+    )
     names = [f"{k:05d}" for k in range(n)]
     it = zip(names, q, strict=True)
     if progress:

@@ -17,7 +17,13 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["Detections", "detect_markers", "make_detector", "select_markers"]
+__all__ = [
+    "Detections",
+    "detect_markers",
+    "make_detector",
+    "refine_corners_edges",
+    "select_markers",
+]
 
 _REFINE = {
     "none": "CORNER_REFINE_NONE",
@@ -156,3 +162,101 @@ def select_markers(det: Detections, known_ids) -> Detections:
             dup[i] = np.array([det.corners[g[0]] for g in groups])
     keep.sort()
     return Detections(det.ids[keep], det.corners[keep].reshape(-1, 4, 2), dup)
+
+
+def refine_corners_edges(
+    image, corners, camera, *, cells: int = 6, n_points: int = 7
+) -> np.ndarray:
+    """Sub-pixel corners from the four outer edges of each marker's black border.
+
+    OpenCV's corners of small markers sit 0.2-0.6 px inside the true square (measured on our
+    renders, whose edges are exact). Here each side is sampled along its normal at ``n_points``
+    places; the edge is where the profile crosses halfway between the black border and the white
+    quiet zone (unbiased for a symmetric blur); the edge points are undistorted, a line is fitted to
+    each side, and adjacent lines are intersected and distorted back. A corner that would move by
+    more than half a bit cell keeps its input value.
+
+    Parameters
+    ----------
+    image : (H, W) or (H, W, 3) uint8 ndarray
+    corners : (k, 4, 2) array_like
+        Corners from the detector, OpenCV order.
+    camera : Camera
+    cells : int
+        Bits across the marker including its border (6 for 4x4 dictionaries).
+
+    Returns
+    -------
+    corners : (k, 4, 2) ndarray
+    """
+    C = np.asarray(corners, dtype=float).reshape(-1, 4, 2)
+    if C.shape[0] == 0:
+        return C.copy()
+    gray = _gray(image).astype(np.float32)
+    k = C.shape[0]
+    A, B = C, np.roll(C, -1, axis=1)  # side j runs from corner j to corner j+1
+    centre = C.mean(axis=1, keepdims=True)
+    side = np.linalg.norm(B - A, axis=2)  # (k, 4)
+    cell = side.mean(axis=1)[:, None] / cells  # (k, 1)
+    tang = (B - A) / side[..., None]
+    normal = np.stack([tang[..., 1], -tang[..., 0]], axis=-1)
+    mid = (A + B) / 2
+    flip = np.sum((mid - centre) * normal, axis=-1) < 0
+    normal[flip] *= -1  # outward
+    t = np.linspace(0.2, 0.8, n_points)
+    s = np.linspace(-0.75, 0.9, 23)  # in cells, outward positive
+    P = A[:, :, None, :] + (B - A)[:, :, None, :] * t[None, None, :, None]  # (k, 4, m, 2)
+    off = s[None, None, None, :, None] * cell[:, :, None, None, None] * normal[:, :, None, None, :]
+    S = P[:, :, :, None, :] + off  # (k, 4, m, ns, 2)
+    mx = S[..., 0].astype(np.float32).reshape(-1, s.size)
+    my = S[..., 1].astype(np.float32).reshape(-1, s.size)
+    prof = cv2.remap(gray, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    prof = prof.reshape(k, 4, n_points, s.size).astype(float)
+    inner, outer = (s < -0.35) & (s > -0.7), s > 0.4
+    dark = prof[..., inner].mean(axis=-1)
+    bright = prof[..., outer].mean(axis=-1)
+    half = (dark + bright) / 2
+    above = prof >= half[..., None]
+    # first crossing from dark to bright, scanning outward from the innermost sample
+    idx = np.argmax(above, axis=-1)  # first sample at or above half
+    idx = np.clip(idx, 1, s.size - 1)
+    i0 = idx - 1
+    p0 = np.take_along_axis(prof, i0[..., None], -1)[..., 0]
+    p1 = np.take_along_axis(prof, idx[..., None], -1)[..., 0]
+    frac = np.clip((half - p0) / np.where(p1 - p0 == 0, 1e-9, p1 - p0), 0.0, 1.0)
+    s_edge = s[i0] + frac * (s[1] - s[0])  # cells
+    valid = (
+        (bright - dark > 20.0) & np.all(above[..., -3:], axis=-1) & ~np.any(above[..., :3], axis=-1)
+    )
+    E = P + (s_edge * cell[:, :, None])[..., None] * normal[:, :, None, :]  # (k, 4, m, 2)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10)
+    En = cv2.undistortPoints(E.reshape(-1, 1, 2), camera.K, camera.dist, criteria=crit).reshape(
+        E.shape
+    )
+    out = C.copy()
+    for i in range(k):
+        lines = []
+        for j in range(4):
+            pts = En[i, j][valid[i, j]]
+            if pts.shape[0] < 3:
+                lines = None
+                break
+            c0 = pts.mean(axis=0)
+            _, _, vt = np.linalg.svd(pts - c0)
+            nrm = vt[1]
+            lines.append(np.array([nrm[0], nrm[1], -nrm @ c0]))
+        if lines is None:
+            continue
+        xy = []
+        for j in range(4):  # corner j is where side j-1 meets side j
+            h = np.cross(lines[j - 1], lines[j])
+            xy.append(h[:2] / h[2] if abs(h[2]) > 1e-12 else [np.nan, np.nan])
+        xy = np.array(xy)
+        if not np.all(np.isfinite(xy)):
+            continue
+        pts3 = np.c_[xy, np.ones(4)].reshape(-1, 1, 3)
+        uv, _ = cv2.projectPoints(pts3, np.zeros(3), np.zeros(3), camera.K, camera.dist)
+        uv = uv.reshape(4, 2)
+        if np.all(np.linalg.norm(uv - C[i], axis=1) < 0.75 * cell[i, 0]):
+            out[i] = uv
+    return out

@@ -15,8 +15,20 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .chain import fit_chain
-from .detect import Detections, detect_markers, make_detector, select_markers
-from .permarker import base_pose_from_markers, joint_angles_per_marker, marker_poses
+from .detect import (
+    Detections,
+    detect_markers,
+    make_detector,
+    refine_corners_edges,
+    select_markers,
+)
+from .geometry import mean_rotation, rotation_angle
+from .permarker import (
+    base_pose_from_markers,
+    base_pose_from_sequence,
+    joint_angles_per_marker,
+    marker_poses,
+)
 from .robot import Robot
 
 __all__ = ["ChainEstimator", "MarkerFrame", "MarkerResult", "PerMarkerEstimator"]
@@ -64,10 +76,20 @@ class MarkerEstimator:
     Parameters
     ----------
     robot : Robot
-    refine : {'subpix', 'none', 'contour', 'apriltag'}
-        Corner refinement of the detector.
+    refine : {'edges', 'subpix', 'none', 'contour', 'apriltag'}
+        Corner refinement: OpenCV's methods, or ``edges`` (the default): ``subpix`` followed by
+        :func:`~poseflex_classic.markers.detect.refine_corners_edges`, which removes the
+        0.2-0.6 px inward bias OpenCV's corners show on small markers.
     ratio_min : float
         IPPE error ratio that settles a marker's planar ambiguity on its own.
+    dup_tol_px : float
+        RMS distance within which a copy of a duplicated id agrees with the fitted kinematics.
+    good_rms_px, max_rms_px : float
+        Chain fit: above ``good_rms_px`` a grid of starts is tried; above ``max_rms_px`` the frame
+        fails (``poor-fit``) rather than report a wrong pose.
+    static_base : bool
+        In :meth:`estimate_sequence`, fit one ``T_cam_base`` to the base markers of all frames
+        (a fixed camera) rather than one per frame, where the robot does not give it.
     """
 
     name = "base"
@@ -76,21 +98,39 @@ class MarkerEstimator:
         self,
         robot: Robot,
         *,
-        refine: str = "subpix",
+        refine: str = "edges",
         ratio_min: float = 3.0,
         dup_tol_px: float = 3.0,
+        static_base: bool = True,
+        good_rms_px: float = 0.8,
+        max_rms_px: float = 2.5,
     ):
         self.robot = robot
-        self.detector = make_detector(robot.dictionary, refine=refine)
+        self.refine = refine
+        self.detector = make_detector(
+            robot.dictionary, refine="subpix" if refine == "edges" else refine
+        )
+        self._cells = self.detector.getDictionary().markerSize + 2
         self.ratio_min = float(ratio_min)
         self.dup_tol_px = float(dup_tol_px)
-        self._home = np.clip(np.zeros(robot.n_joints), robot.q_min, robot.q_max)
+        self.static_base = bool(static_base)
+        self.sequence_T_cam_base = None
+        self._home = (robot.q_min + robot.q_max) / 2  # the middle of the joint ranges
+        self.good_rms_px = float(good_rms_px)
+        self.max_rms_px = float(max_rms_px)
 
     def detect(self, image) -> Detections:
         """Detect and select the robot's markers (unknown ids dropped, duplicates set apart)."""
-        return select_markers(detect_markers(image, self.detector), self.robot.marker_ids)
+        det = select_markers(detect_markers(image, self.detector), self.robot.marker_ids)
+        if self.refine == "edges" and len(det):
+            C = det.corners
+            for _ in range(2):
+                C = refine_corners_edges(image, C, self.robot.camera, cells=self._cells)
+            det = Detections(det.ids, C, det.duplicates)
+        return det
 
-    def estimate(self, frame: MarkerFrame, q_prev=None) -> MarkerResult:
+    def observe(self, frame: MarkerFrame) -> Detections | MarkerResult:
+        """Detections of a frame, or the failed result that ends it (bad image, no markers)."""
         if frame.error:
             return MarkerResult.failed(frame.error)
         image = frame.image
@@ -103,34 +143,69 @@ class MarkerEstimator:
         det = self.detect(image)
         if len(det) == 0 and not det.duplicates:
             return MarkerResult.failed("no-markers")
-        links = {self.robot.marker(int(i)).link for i in det.ids} | {
-            self.robot.marker(i).link for i in det.duplicates
-        }
+        links = {self.robot.marker(int(i)).link for i in det.ids}
+        links |= {self.robot.marker(i).link for i in det.duplicates}
         if links == {0}:
             return MarkerResult.failed("only-base-markers", markers=len(det))
-        return self.solve(det, q_prev)
+        return det
 
-    def solve(self, det: Detections, q_prev) -> MarkerResult:  # pragma: no cover - interface
+    def estimate(self, frame: MarkerFrame, q_prev=None, T_cam_base=None) -> MarkerResult:
+        """Estimate one frame; ``T_cam_base`` overrides the robot's (e.g. a sequence's estimate)."""
+        det = self.observe(frame)
+        if isinstance(det, MarkerResult):
+            return det
+        return self.solve(det, q_prev, T_cam_base)
+
+    def solve(self, det: Detections, q_prev, T_cam_base=None) -> MarkerResult:  # pragma: no cover
         raise NotImplementedError
 
-    def safe_estimate(self, frame: MarkerFrame, q_prev=None) -> MarkerResult:
+    def safe_estimate(self, frame: MarkerFrame, q_prev=None, T_cam_base=None) -> MarkerResult:
+        return self._safe(self.estimate, frame, q_prev, T_cam_base)
+
+    @staticmethod
+    def _safe(fn, *args) -> MarkerResult:
         try:
-            return self.estimate(frame, q_prev)
+            return fn(*args)
         except (ValueError, ArithmeticError, RuntimeError, np.linalg.LinAlgError) as exc:
             reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
             return MarkerResult.failed(f"error: {reason}"[:80])
 
     def estimate_sequence(self, frames: Iterable[MarkerFrame]) -> Iterator[MarkerResult]:
-        """Per-frame estimates, each started from the previous good frame."""
+        """Per-frame estimates, each started from the previous good frame.
+
+        With ``static_base`` (the default) and no ``T_cam_base`` in the robot, the camera is taken
+        to be fixed: all frames are detected first and ``T_cam_base`` is fitted once to the base
+        markers of every frame (:func:`base_pose_from_sequence`), then each frame is solved.
+        """
         q_prev = None
+        if self.robot.T_cam_base is None and self.static_base:
+            obs = [self._safe(self.observe, f) for f in frames]
+            T = self.sequence_base([o for o in obs if isinstance(o, Detections)])
+            self.sequence_T_cam_base = T
+            for o in obs:
+                if isinstance(o, MarkerResult):
+                    yield o
+                    continue
+                res = self._safe(self.solve, o, q_prev, T)
+                if res.ok:
+                    q_prev = res.q
+                yield res
+            return
         for frame in frames:
             res = self.safe_estimate(frame, q_prev)
             if res.ok:
                 q_prev = res.q
             yield res
 
+    def sequence_base(self, detections: list[Detections]):
+        """One ``T_cam_base`` for a sequence seen by a fixed camera (None if never seen)."""
+        return base_pose_from_sequence(self.robot, detections)
+
     # shared pieces ---------------------------------------------------------
-    def _base_pose(self, observed: dict, poses=None):
+    def _base_pose(self, observed: dict, T_cam_base=None, poses=None):
+        """``(T_cam_base, known)``: given, the robot's, or measured in this frame."""
+        if T_cam_base is not None:
+            return np.asarray(T_cam_base, float), True
         if self.robot.T_cam_base is not None:
             return self.robot.T_cam_base, True
         return base_pose_from_markers(self.robot, observed, poses), False
@@ -145,14 +220,14 @@ class PerMarkerEstimator(MarkerEstimator):
 
     name = "per-marker"
 
-    def solve(self, det: Detections, q_prev) -> MarkerResult:
+    def solve(self, det: Detections, q_prev, T_cam_base=None) -> MarkerResult:
         if det.duplicates:
             return MarkerResult.failed(
                 "duplicate-id " + ",".join(map(str, sorted(det.duplicates))), len(det)
             )
         observed = det.as_dict()
         poses = marker_poses(self.robot, observed)
-        T_cam_base, _ = self._base_pose(observed, poses)
+        T_cam_base, _ = self._base_pose(observed, T_cam_base, poses)
         if T_cam_base is None:
             return MarkerResult.failed("base-not-seen", len(det))
         q, _ = joint_angles_per_marker(self.robot, poses, T_cam_base, ratio_min=self.ratio_min)
@@ -186,20 +261,60 @@ class ChainEstimator(MarkerEstimator):
             fit = fit_chain(self.robot, observed, q0, T_cam_base=T_known, T_cam_base0=T0)
             if best is None or fit.rms_px < best.rms_px:
                 best = fit
-            if best.rms_px < 1.0:
-                break
+        if best.rms_px > self.good_rms_px:  # a poor minimum: try a coarse grid of starts
+            lo, hi = self.robot.q_min, self.robot.q_max
+            axes = [
+                np.linspace(a + (b - a) / 6, b - (b - a) / 6, 3)
+                for a, b in zip(lo, hi, strict=True)
+            ]
+            for q0 in np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, lo.size):
+                fit = fit_chain(self.robot, observed, q0, T_cam_base=T_known, T_cam_base0=T0)
+                if fit.rms_px < best.rms_px:
+                    best = fit
+                if best.rms_px < self.good_rms_px:
+                    break
         return best
 
-    def solve(self, det: Detections, q_prev) -> MarkerResult:
+    def sequence_base(self, detections: list[Detections]):
+        """The robust mean of the per-frame base poses of free-base chain fits.
+
+        Two small coplanar base markers fix the base's tilt poorly on their own (degrees); each
+        frame's chain fit also constrains it through every arm marker, and the mean over frames
+        (after dropping frames more than 3 median deviations away) averages the noise down.
+        Falls back to the base markers alone where no frame fits.
+        """
+        Ts, q_prev = [], None
+        for det in detections:
+            res = self._safe(self.solve, det, q_prev, None)
+            if res.ok:
+                Ts.append(res.extras["T_cam_base"])
+                q_prev = res.q
+        if not Ts:
+            return base_pose_from_sequence(self.robot, detections)
+        Ts = np.array(Ts)
+        keep = np.ones(len(Ts), bool)
+        for _ in range(2):
+            R = mean_rotation(Ts[keep, :3, :3])
+            t = np.median(Ts[keep, :3, 3], axis=0)
+            dev = rotation_angle(np.einsum("ji,kjl->kil", R, Ts[:, :3, :3]))
+            dev = dev + np.linalg.norm(Ts[:, :3, 3] - t, axis=1) / 100.0
+            keep = dev <= 3 * np.median(dev[keep]) + 1e-12
+        T = np.eye(4)
+        T[:3, :3] = mean_rotation(Ts[keep, :3, :3])
+        T[:3, 3] = Ts[keep, :3, 3].mean(axis=0)
+        return T
+
+    def solve(self, det: Detections, q_prev, T_cam_base=None) -> MarkerResult:
         robot = self.robot
         observed = det.as_dict()
         T_known, T0 = None, None
-        if robot.T_cam_base is not None:
-            T_known = robot.T_cam_base
+        T, known = self._base_pose(observed, T_cam_base)
+        if T is None:
+            return MarkerResult.failed("base-not-seen", len(det))
+        if known:
+            T_known = T
         else:
-            T0 = base_pose_from_markers(robot, observed)
-            if T0 is None:
-                return MarkerResult.failed("base-not-seen", len(det))
+            T0 = T
         arm = [i for i in observed if robot.marker(i).link > 0]
         missing = self._unobserved(arm)
         if missing and det.duplicates:
@@ -230,6 +345,8 @@ class ChainEstimator(MarkerEstimator):
                     observed, fit.q, T_known, fit.T_cam_base if T_known is None else None
                 )
         n_used = len(fit.ids)
+        if fit.rms_px > self.max_rms_px:
+            return MarkerResult.failed(f"poor-fit rms {fit.rms_px:.1f} px", n_used)
         std = np.sqrt(np.clip(np.diag(fit.cov_q), 0, None))
         return MarkerResult(
             fit.q,

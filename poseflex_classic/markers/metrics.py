@@ -48,7 +48,9 @@ def joint_metrics(q_true, q_pred, ee_true=None, ee_pred=None) -> dict:
     qt = np.atleast_2d(np.asarray(q_true, dtype=float))
     qp = np.atleast_2d(np.asarray(q_pred, dtype=float))
     if qt.shape != qp.shape:
-        raise ValueError(f"q_true and q_pred must have the same shape, got {qt.shape} and {qp.shape}")
+        raise ValueError(
+            f"q_true and q_pred must have the same shape, got {qt.shape} and {qp.shape}"
+        )
     ok = np.all(np.isfinite(qp), axis=1)
     T = qt.shape[0]
     err = np.rad2deg(np.abs(_wrap(qp[ok] - qt[ok])))

@@ -21,7 +21,12 @@ from .geometry import mean_rotation
 from .pnp import MarkerPose, rt_to_transform, solve_marker_pose
 from .robot import Robot
 
-__all__ = ["base_pose_from_markers", "joint_angles_per_marker", "marker_poses"]
+__all__ = [
+    "base_pose_from_markers",
+    "base_pose_from_sequence",
+    "joint_angles_per_marker",
+    "marker_poses",
+]
 
 
 def _rx(alpha: float) -> np.ndarray:
@@ -60,6 +65,36 @@ def base_pose_from_markers(robot: Robot, observed: dict, poses: dict | None = No
     rv, tv = cv2.solvePnPRefineLM(
         obj, img, robot.camera.K, robot.camera.dist, rv, tv, criteria=crit
     )
+    return rt_to_transform(rv, tv)
+
+
+def base_pose_from_sequence(robot: Robot, detections) -> np.ndarray | None:
+    """One ``T_cam_base`` for a fixed camera, from the base markers of many frames.
+
+    Every frame's base corners are stacked as repeated observations of the same 3D points and
+    solved by SQPnP + ``solvePnPRefineLM``; None when no frame shows a base marker.
+    """
+    obj, img = [], []
+    for det in detections:
+        for i, c in det.as_dict().items():
+            if robot.marker(i).link == 0:
+                obj.append(robot.marker(i).corners)
+                img.append(np.asarray(c, float))
+    if not obj:
+        return None
+    obj_a = np.concatenate(obj).reshape(-1, 1, 3)
+    img_a = np.concatenate(img).reshape(-1, 1, 2)
+    if len(obj) == 1:
+        return base_pose_from_markers(
+            robot,
+            {i: c for d in detections for i, c in d.as_dict().items() if robot.marker(i).link == 0},
+        )
+    cam = robot.camera
+    ok, rv, tv = cv2.solvePnP(obj_a, img_a, cam.K, cam.dist, flags=cv2.SOLVEPNP_SQPNP)
+    if not ok:
+        return None
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
+    rv, tv = cv2.solvePnPRefineLM(obj_a, img_a, cam.K, cam.dist, rv, tv, criteria=crit)
     return rt_to_transform(rv, tv)
 
 
