@@ -233,30 +233,26 @@ def refine_corners_edges(
     En = cv2.undistortPoints(E.reshape(-1, 1, 2), camera.K, camera.dist, criteria=crit).reshape(
         E.shape
     )
+    # a total-least-squares line per side (weighted by the valid edge points), in one batch
+    w = valid.astype(float)
+    cnt = w.sum(axis=-1)  # (k, 4)
+    c0 = np.einsum("ksm,ksmd->ksd", w, En) / np.maximum(cnt, 1)[..., None]
+    D = En - c0[:, :, None, :]
+    cov = np.einsum("ksm,ksmi,ksmj->ksij", w, D, D)
+    _, vecs = np.linalg.eigh(cov)
+    nrm = vecs[..., :, 0]  # eigenvector of the smallest eigenvalue: the line normal
+    lines = np.concatenate([nrm, -np.sum(nrm * c0, axis=-1, keepdims=True)], axis=-1)
+    h = np.cross(np.roll(lines, 1, axis=1), lines)  # corner j: side j-1 meets side j
+    good = np.all(cnt >= 3, axis=1) & np.all(np.abs(h[..., 2]) > 1e-12, axis=1)
     out = C.copy()
-    for i in range(k):
-        lines = []
-        for j in range(4):
-            pts = En[i, j][valid[i, j]]
-            if pts.shape[0] < 3:
-                lines = None
-                break
-            c0 = pts.mean(axis=0)
-            _, _, vt = np.linalg.svd(pts - c0)
-            nrm = vt[1]
-            lines.append(np.array([nrm[0], nrm[1], -nrm @ c0]))
-        if lines is None:
-            continue
-        xy = []
-        for j in range(4):  # corner j is where side j-1 meets side j
-            h = np.cross(lines[j - 1], lines[j])
-            xy.append(h[:2] / h[2] if abs(h[2]) > 1e-12 else [np.nan, np.nan])
-        xy = np.array(xy)
-        if not np.all(np.isfinite(xy)):
-            continue
-        pts3 = np.c_[xy, np.ones(4)].reshape(-1, 1, 3)
-        uv, _ = cv2.projectPoints(pts3, np.zeros(3), np.zeros(3), camera.K, camera.dist)
-        uv = uv.reshape(4, 2)
-        if np.all(np.linalg.norm(uv - C[i], axis=1) < 0.75 * cell[i, 0]):
-            out[i] = uv
+    if not np.any(good):
+        return out
+    xy = h[good, :, :2] / h[good, :, 2:]
+    pts3 = np.concatenate([xy, np.ones((*xy.shape[:2], 1))], axis=-1).reshape(-1, 1, 3)
+    uv, _ = cv2.projectPoints(pts3, np.zeros(3), np.zeros(3), camera.K, camera.dist)
+    uv = uv.reshape(-1, 4, 2)
+    moved = np.linalg.norm(uv - C[good], axis=-1).max(axis=1)
+    accept = np.all(np.isfinite(uv), axis=(1, 2)) & (moved < 0.75 * cell[good, 0])
+    idx = np.nonzero(good)[0][accept]
+    out[idx] = uv[accept]
     return out

@@ -261,6 +261,8 @@ class ChainEstimator(MarkerEstimator):
             fit = fit_chain(self.robot, observed, q0, T_cam_base=T_known, T_cam_base0=T0)
             if best is None or fit.rms_px < best.rms_px:
                 best = fit
+            if best.rms_px <= self.good_rms_px / 2:
+                break
         if best.rms_px > self.good_rms_px:  # a poor minimum: try a coarse grid of starts
             lo, hi = self.robot.q_min, self.robot.q_max
             axes = [

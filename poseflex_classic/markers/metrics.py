@@ -95,7 +95,9 @@ def format_table(rows: dict, *, title: str = "", paper: bool = True) -> str:
             ("mse_deg2", "MSE deg2", "{:9.3f}"),
             ("mae_deg", "MAE deg", "{:9.3f}"),
             ("r2", "R2", "{:9.4f}"),
+            ("median_deg", "median deg", "{:9.3f}"),
             ("acc5", "Acc5 %", "{:9.1f}"),
+            ("acc10", "Acc10 %", "{:9.1f}"),
         ):
             vals = "".join(fmt.format(jm[key]) for jm in m["joints"])
             tail = ""
