@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from .chain import fit_chain
@@ -136,7 +137,10 @@ class MarkerEstimator:
         image = frame.image
         if image is None:
             return MarkerResult.failed("no-image")
-        h, w = np.asarray(image).shape[:2]
+        image = np.asarray(image)
+        if image.dtype != np.uint8:
+            return MarkerResult.failed(f"image-dtype {image.dtype}")
+        h, w = image.shape[:2]
         cam = self.robot.camera
         if (w, h) != cam.size:
             return MarkerResult.failed(f"image-size {w}x{h} != {cam.width}x{cam.height}")
@@ -166,7 +170,7 @@ class MarkerEstimator:
     def _safe(fn, *args) -> MarkerResult:
         try:
             return fn(*args)
-        except (ValueError, ArithmeticError, RuntimeError, np.linalg.LinAlgError) as exc:
+        except (ValueError, ArithmeticError, RuntimeError, np.linalg.LinAlgError, cv2.error) as exc:
             reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
             return MarkerResult.failed(f"error: {reason}"[:80])
 

@@ -68,3 +68,8 @@ def test_duplicate_id_resolved_by_kinematics(robot22, frame, q_home, true_corner
 def test_unreadable_frame_keeps_its_reason(robot22):
     res = ChainEstimator(robot22).safe_estimate(MarkerFrame("x", None, error="unreadable-image"))
     assert res.status == "unreadable-image"
+
+
+def test_sixteen_bit_image_is_a_failed_row(robot22, frame):
+    res = ChainEstimator(robot22).safe_estimate(MarkerFrame("x", frame.astype(np.uint16) * 256))
+    assert res.status == "image-dtype uint16"
