@@ -54,6 +54,12 @@ def register(top, groups) -> None:
         choices=("edges", "subpix", "none", "contour", "apriltag"),
         help="corner refinement (default edges: subpix, then a line fit to the border edges)",
     )
+    p.add_argument(
+        "--per-frame-base",
+        action="store_true",
+        help="where robot.yaml lacks T_cam_base, measure it in every frame (a moving camera) "
+        "instead of once for the sequence (default: a fixed camera)",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=run_estimate)
 
@@ -130,7 +136,7 @@ def run_estimate(args) -> int:
     cls = get_markers(args.method)
     robot = read_robot(Path(args.dataset))
     names, frames = iter_frames(args.dataset)
-    est = cls(robot, refine=args.refine)
+    est = cls(robot, refine=args.refine, static_base=not args.per_frame_base)
     results = est.estimate_sequence(frames)
     if not args.no_progress:
         from tqdm import tqdm

@@ -105,6 +105,20 @@ def test_estimate_and_evaluate(dataset, tmp_path, capsys):
     )
     text = capsys.readouterr().out
     assert "MAE deg" in text and "ArUco-PnP (paper)" in text
+    per_frame = tmp_path / "per_frame.csv"
+    argv = [
+        "estimate",
+        "markers",
+        str(dataset),
+        "--out",
+        str(per_frame),
+        "--per-frame-base",
+        "--method",
+        "per-marker",
+        "--no-progress",
+    ]
+    assert main(argv) == 0
+    assert read_estimate_csv(per_frame)["status"][3] == "unreadable-image"
     (dataset / "images" / "00003.png").unlink()
 
 
