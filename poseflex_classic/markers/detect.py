@@ -71,8 +71,9 @@ def make_detector(
     refine : {'none', 'subpix', 'contour', 'apriltag'}
         Corner refinement.
     small : bool
-        Settings for markers of 10-30 px: smaller minimum perimeter, a finer bit sampling and a
-        2 px refinement window. False keeps OpenCV's defaults (apart from ``refine``).
+        Settings for markers of 10-40 px: smaller minimum perimeter, two adaptive-threshold
+        windows, a finer bit sampling and a 2 px refinement window. False keeps OpenCV's defaults
+        (apart from ``refine``).
     params : cv2.aruco.DetectorParameters, optional
         Used as given (``refine`` and ``small`` are then ignored).
     """
@@ -83,6 +84,11 @@ def make_detector(
         params.cornerRefinementMethod = getattr(cv2.aruco, _REFINE[refine])
         if small:
             params.minMarkerPerimeterRate = 0.01
+            # two threshold windows (5 and 15 px) instead of OpenCV's three (3, 13, 23): as many
+            # 10-40 px markers found on our renders, in half the time (bench)
+            params.adaptiveThreshWinSizeMin = 5
+            params.adaptiveThreshWinSizeMax = 15
+            params.adaptiveThreshWinSizeStep = 10
             params.perspectiveRemovePixelPerCell = 8
             params.cornerRefinementWinSize = 2
             params.cornerRefinementMinAccuracy = 0.01
