@@ -36,7 +36,10 @@ FLEX_METHODS: dict[str, str] = {
     "skeleton": "poseflex_classic.skeleton:SkeletonEstimator",
     "fit": "poseflex_classic.silhouette_fit:SilhouetteFitEstimator",
 }
-MARKER_METHODS: dict[str, str] = {}
+MARKER_METHODS: dict[str, str] = {
+    "chain": "poseflex_classic.markers.estimator:ChainEstimator",
+    "per-marker": "poseflex_classic.markers.estimator:PerMarkerEstimator",
+}
 _TABLES = {"flex": FLEX_METHODS, "markers": MARKER_METHODS}
 
 
