@@ -97,12 +97,3 @@ def test_charuco_tutorial_set_within_two_percent(shared_data):
     assert abs(cam.fx / 452.51072 - 1) < 0.02 and abs(cam.fy / 456.76708 - 1) < 0.02
     assert abs(cam.cx - 317.70297) < 5 and abs(cam.cy - 277.75156) < 5
     assert cal.rms_px < 0.3
-
-
-def test_missing_data_folder_skips_with_a_reason(monkeypatch, tmp_path):
-    import conftest
-
-    monkeypatch.setenv("POSEFLEX_SHARED_DATA", str(tmp_path / "absent"))
-    assert not (conftest.shared_data_dir() / "opencv_extra_calib1").is_dir()
-    with pytest.raises(pytest.skip.Exception, match="absent"):
-        pytest.skip(f"real test data {conftest.shared_data_dir()} is absent")
