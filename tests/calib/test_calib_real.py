@@ -1,7 +1,6 @@
 """Real data from ../shared/data (README sections 8.1-8.3): OpenCV's own reference values."""
 
 import numpy as np
-import pytest
 
 import calib
 from calib import Detection, calibrate
