@@ -171,13 +171,16 @@ def cast_rays(scene: Scene, pose, uv_px, *, step_mm: float = 0.25, grow: float =
     normal = np.full((N, 3), np.nan)
     s_hit = np.full(N, np.nan)
     ct = np.einsum("kj,kj->k", centres, tang)  # (K,)
+    cc = np.einsum("kj,kj->k", centres, centres)
     for a in range(0, N, chunk):
         d = rays[a : a + chunk]
         dt = d @ tang.T  # (n, K)
+        dc = d @ centres.T
+        dd = np.einsum("nj,nj->n", d, d)[:, None]
         with np.errstate(divide="ignore", invalid="ignore"):
             t = ct[None, :] / dt
-            hit = t[:, :, None] * d[:, None, :] - centres[None, :, :]
-            dist2 = np.einsum("nkj,nkj->nk", hit, hit)
+            # |t d - c|^2 without forming the (n, K, 3) array
+            dist2 = t * t * dd - 2.0 * t * dc + cc[None, :]
         inside = (dist2 <= r * r) & (t > _NEAR_MM) & np.isfinite(t)
         tt = np.where(inside, t, np.inf)
         k = np.argmin(tt, axis=1)
