@@ -12,8 +12,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import yaml
 
+from ._yamlio import load_yaml_mapping
 from .arm import ArmConfig
 from .camera import Camera, as_transform, read_camera, write_camera
 
@@ -109,17 +109,7 @@ def read_scene(path) -> Scene:
     path = Path(path)
     if path.is_dir():
         path = path / "scene.yaml"
-    try:
-        doc = yaml.safe_load(path.read_text())
-    except OSError as exc:
-        raise ValueError(f"{path}: cannot read scene file ({exc.strerror or exc})") from exc
-    except yaml.YAMLError as exc:
-        raise ValueError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from exc
-    if not isinstance(doc, dict):
-        raise ValueError(f"{path}: expected a mapping with camera, T_cam_robot and arm")
-    for key in ("camera", "T_cam_robot", "arm"):
-        if key not in doc:
-            raise ValueError(f"{path}: missing key '{key}'")
+    doc = load_yaml_mapping(path, "scene", ("camera", "T_cam_robot", "arm"))
     arm_doc = doc["arm"]
     if not isinstance(arm_doc, dict):
         raise ValueError(f"{path}: 'arm' must be a mapping")

@@ -23,8 +23,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import yaml
 
+from .._yamlio import load_yaml_mapping
 from ..camera import Camera, as_transform, read_camera, write_camera
 from .dh import check_dh, fkine, fkine_links
 
@@ -359,17 +359,7 @@ def read_robot(path) -> Robot:
     path = Path(path)
     if path.is_dir():
         path = path / "robot.yaml"
-    try:
-        doc = yaml.safe_load(path.read_text())
-    except OSError as exc:
-        raise ValueError(f"{path}: cannot read robot file ({exc.strerror or exc})") from exc
-    except yaml.YAMLError as exc:
-        raise ValueError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from exc
-    if not isinstance(doc, dict):
-        raise ValueError(f"{path}: expected a mapping with camera, dh and markers")
-    for key in ("camera", "dh", "markers"):
-        if key not in doc:
-            raise ValueError(f"{path}: missing key '{key}'")
+    doc = load_yaml_mapping(path, "robot", ("camera", "dh", "markers"))
     unknown = set(doc) - {"camera", "T_cam_base", "dh", "tool", "dictionary", "markers"}
     if unknown:
         raise ValueError(f"{path}: unknown key(s): {', '.join(sorted(unknown))}")
