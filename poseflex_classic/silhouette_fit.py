@@ -128,6 +128,8 @@ class SilhouetteFitEstimator(FlexEstimator):
         Levenberg-Marquardt iterations per start.
     n_starts : int
         Cold-start candidates refined (from the coarse grid, plus the skeleton's when present).
+    n_finish : int
+        Distinct candidates (best after the short runs) that are refined to convergence.
     min_area_px : int
         Masks with fewer pixels fail with ``tiny-mask`` (``empty-mask`` for none).
     sigma_scale : float
@@ -150,6 +152,7 @@ class SilhouetteFitEstimator(FlexEstimator):
         huber_px: float = 1.5,
         max_iter: int = 25,
         n_starts: int = 4,
+        n_finish: int = 2,
         min_area_px: int = 150,
         sigma_scale: float = 1.0,
         use_skeleton: bool = True,
@@ -167,6 +170,7 @@ class SilhouetteFitEstimator(FlexEstimator):
         self.huber_px = float(huber_px)
         self.max_iter = int(max_iter)
         self.n_starts = int(n_starts)
+        self.n_finish = int(n_finish)
         self.min_area_px = int(min_area_px)
         self.sigma_scale = float(sigma_scale)
         self.warm_accept_px = float(warm_accept_px)
@@ -424,10 +428,18 @@ class SilhouetteFitEstimator(FlexEstimator):
                 break
         starts += picked
         # short runs from every start, then finish the best
-        runs = [self._solve(s, sdf, max_iter=6) for s in starts]
-        best = min(runs, key=lambda r: r[1])
-        fin = self._solve(best[0], sdf)
-        return fin if fin[1] <= best[1] else best
+        runs = sorted((self._solve(s, sdf, max_iter=6) for s in starts), key=lambda r: r[1])
+        # finish the best few distinct basins fully and compare them all by the same cost: a
+        # start that is best after a short run can stall in a flat valley short of the minimum
+        finished = []
+        for r in runs:
+            if any(_close(r[0], f[0], 0.05) for f in finished):
+                continue
+            fin = self._solve(r[0], sdf)
+            finished.append(fin if fin[1] <= r[1] else r)
+            if len(finished) >= self.n_finish:
+                break
+        return min(finished, key=lambda r: r[1])
 
     def _rms(self, sol):
         _, _, res, _, act, _ = sol
