@@ -1,11 +1,12 @@
 """Benchmark of the silhouette fit (method ``fit``) on simulated default-scene data.
 
 Prints, per condition (G3 clean, G3 + mask-noise, G3 + occlusion), the paper-style table, the
-ms/frame from a cold start and warm-started (from the true pose of the previous frame of a smooth
-sequence, as a tracker would), the fraction of errors within one reported sigma, and the skeleton
+CPU ms/frame (process time, so a shared machine does not inflate it; run with
+OMP_NUM_THREADS=1) from a cold start and warm-started (from the previous frame's estimate on a
+smooth sequence, as a tracker would), the fraction of errors within one reported sigma, and the skeleton
 estimator beside it when that is registered. Not run by the tests.
 
-    PYTHONPATH=. python benchmarks/bench_fit.py --n 40
+    OMP_NUM_THREADS=1 PYTHONPATH=. python benchmarks/bench_fit.py --n 30
 """
 
 from __future__ import annotations
@@ -39,9 +40,9 @@ def within_sigma(truth, q, s):
 
 
 def run(est, frames):
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     res = [est.estimate(FlexFrame(f.name, mask=f.mask)) for f in frames]
-    return res, 1000 * (time.perf_counter() - t0) / len(frames)
+    return res, 1000 * (time.process_time() - t0) / len(frames)
 
 
 def main():
@@ -81,13 +82,13 @@ def main():
     )
     frames = list(simulate_frames(scene, poses=poses, seed=7))
     results, prev = [], PCCPose.from_array(poses[0])
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for f in frames:
         r = fit.estimate(FlexFrame(f.name, mask=f.mask), init=prev)
         results.append(r)
         if r.ok:
             prev = r.pose
-    ms = 1000 * (time.perf_counter() - t0) / T
+    ms = 1000 * (time.process_time() - t0) / T
     q, _ = fit_result_arrays(results, 4)
     print(format_flex_table(summarize_flex(poses, q), title="-- fit, warm-started sequence --"))
     cold_runs = sum(r.extras.get("starts", 0) > 1 for r in results)
