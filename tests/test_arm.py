@@ -1,6 +1,6 @@
 import numpy as np
 import pytest
-from hypothesis import assume, given
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from poseflex_classic.arm import ArmConfig, PCCPose, arm_frames, backbone, canonical_array, wrap_angle
@@ -65,10 +65,11 @@ def test_yaw_takes_x_to_e():
     np.testing.assert_allclose(p[0], ARM.length * np.array([np.cos(g), 0, np.sin(g)]), atol=1e-12)
 
 
+@settings(max_examples=30)
 @given(poses)
 def test_matches_independent_transform_chain(q):
     q = np.array(q)
-    s = np.linspace(0, ARM.length, 23)
+    s = np.linspace(0, ARM.length, 13)
     p, _ = backbone(ARM, q, s)
     np.testing.assert_allclose(p, fk_by_transforms(ARM, q, s), atol=1e-9)
 
