@@ -35,6 +35,7 @@ __all__ = [
 FLEX_METHODS: dict[str, str] = {
     "skeleton": "poseflex_classic.skeleton:SkeletonEstimator",
     "fit": "poseflex_classic.silhouette_fit:SilhouetteFitEstimator",
+    "track": "poseflex_classic.tracking:TrackingEstimator",
 }
 MARKER_METHODS: dict[str, str] = {}
 _TABLES = {"flex": FLEX_METHODS, "markers": MARKER_METHODS}

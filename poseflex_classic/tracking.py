@@ -1,0 +1,489 @@
+"""Temporal tracking of the PCC pose over a sequence, and offline smoothing (method ``track``).
+
+A linear Kalman filter (filterpy's :func:`filterpy.kalman.predict` / :func:`~filterpy.kalman.update`)
+on the state ``x = (q, dq/dt)``, ``q = (theta_1..theta_n, gamma, delta)`` (SPEC section 3), with a
+constant-velocity model whose process noise is piecewise-white acceleration
+(:func:`filterpy.common.Q_discrete_white_noise`, one standard deviation ``accel_std`` per
+parameter, rad/s^2). The measurement of a frame is the silhouette fit
+(:mod:`poseflex_classic.silhouette_fit`) warm-started from the filter's prediction; its noise is
+the fit's one-sigma, scaled and floored (the fit's Gauss-Newton sigma is a lower bound on its
+real error, which is dominated by model mismatch and local minima, not pixel noise).
+
+Angles:
+
+- the state's roll is continuous (never wrapped), so a track can turn through pi; each measured
+  roll is unwrapped to the prediction before the update, so the residual is the wrapped one;
+- the fit returns the canonical form, which flips ``(theta, delta) -> (-theta, delta + pi)`` when
+  the first bend changes sign; both forms of the measurement are compared with the prediction and
+  the one with the smaller Mahalanobis distance is used, so the state never jumps by pi. Outputs
+  are canonical again (so where the true first bend crosses zero the *output* roll does flip, as
+  SPEC's canonical form requires).
+
+Gating: a measurement whose innovation ``y`` has ``y^T S^-1 y`` above the chi-square quantile
+``gate_prob`` (``n + 2`` degrees of freedom) is rejected. A frame without a usable measurement
+(failed fit, rejected fit) gets the prediction, status ``predicted``, and the predicted (grown)
+one-sigma. After ``max_rejects`` consecutive rejected but otherwise good fits the track is
+re-initialised from the measurement (it was the track that was wrong).
+
+Smoothing: the Rauch-Tung-Striebel backward pass, :func:`filterpy.kalman.rts_smoother`, over the
+stored posterior means and covariances. It needs no measurements (it uses only ``F``, ``Q`` and
+the filter's output), so frames without a measurement, whose posterior is their prior, are
+smoothed like any other.
+
+The pure functions (:func:`constant_velocity_model`, :func:`align_measurement`,
+:func:`filter_measurements`, :func:`smooth_states`) work on arrays; :class:`PoseTracker` is the
+thin stateful object; :class:`TrackingEstimator` wires it to the fit behind the estimator
+interface.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.common import Q_discrete_white_noise
+from filterpy.kalman import predict as kf_predict
+from filterpy.kalman import rts_smoother
+from filterpy.kalman import update as kf_update
+from scipy.stats import chi2
+
+from .arm import PCCPose, canonical_array, wrap_angle
+from .estimators import FlexEstimator, FlexFrame, FlexResult
+
+__all__ = [
+    "PoseTracker",
+    "TrackStep",
+    "TrackingEstimator",
+    "align_measurement",
+    "constant_velocity_model",
+    "filter_measurements",
+    "smooth_states",
+]
+
+# Defaults (rad/s^2, rad), tuned on simulated 30 fps sequences (benchmarks/bench_track.py).
+ACCEL_STD = (3.0, 4.0, 1.5, 5.0)  # bends..., yaw, roll; a shorter tuple is padded with the bend value
+SIGMA_FLOOR_DEG = (0.7, 1.2, 0.3, 0.8)
+
+
+def _per_param(values, d: int, name: str) -> np.ndarray:
+    """Expand a per-parameter tuple ``(bend_1, bend_2, yaw, roll)`` to ``d = n + 2`` values."""
+    v = np.atleast_1d(np.asarray(values, dtype=float))
+    if v.size == 1:
+        return np.full(d, float(v[0]))
+    if v.size == d:
+        return v.copy()
+    if v.size >= 3:  # (bends..., yaw, roll): pad or cut the bends with the last bend value
+        bends = v[:-2]
+        n = d - 2
+        bends = np.concatenate([bends, np.full(max(n - bends.size, 0), bends[-1])])[:n]
+        return np.concatenate([bends, v[-2:]])
+    raise ValueError(f"{name} must have 1 or {d} values, got {v.size}")
+
+
+def constant_velocity_model(d: int, dt: float, accel_std) -> tuple[np.ndarray, np.ndarray]:
+    """Transition ``F`` and process noise ``Q`` of a constant-velocity model in ``d`` parameters.
+
+    The state is ``(q, dq/dt)``, shape ``(2 d,)``; the acceleration is piecewise white with one
+    standard deviation per parameter.
+
+    Parameters
+    ----------
+    d : int
+    dt : float
+        Frame interval (s).
+    accel_std : float or (d,) array_like
+        Acceleration standard deviation (units/s^2).
+
+    Returns
+    -------
+    F, Q : (2 d, 2 d) ndarray
+
+    Examples
+    --------
+    >>> F, Q = constant_velocity_model(1, 0.5, 2.0)
+    >>> F.tolist(), Q.round(4).tolist()
+    ([[1.0, 0.5], [0.0, 1.0]], [[0.0625, 0.25], [0.25, 1.0]])
+    """
+    if dt <= 0:
+        raise ValueError(f"dt must be > 0, got {dt}")
+    a = _per_param(accel_std, d, "accel_std")
+    F = np.eye(2 * d)
+    F[:d, d:] = dt * np.eye(d)
+    Q = np.kron(Q_discrete_white_noise(2, dt=dt, var=1.0), np.diag(a**2))
+    return F, Q
+
+
+def _equivalent(z: np.ndarray) -> np.ndarray:
+    e = z.copy()
+    e[:-2] = -e[:-2]
+    e[-1] = e[-1] + np.pi
+    return e
+
+
+def align_measurement(z, q_pred, S=None) -> tuple[np.ndarray, float]:
+    """The form of pose ``z`` nearest the prediction, roll unwrapped to it; and its distance.
+
+    Both forms, ``z`` and ``(-theta, gamma, delta + pi)``, are tried; the roll of each is moved
+    by a multiple of 2 pi to lie within pi of the predicted roll (so ``z - q_pred`` holds the
+    wrapped residual).
+
+    Parameters
+    ----------
+    z : (d,) array_like
+        Measured pose.
+    q_pred : (d,) array_like
+        Predicted pose (roll continuous).
+    S : (d, d) array_like, optional
+        Innovation covariance; the distance is Mahalanobis, Euclidean without it.
+
+    Returns
+    -------
+    z_aligned : (d,) ndarray
+    d2 : float
+        Squared distance of ``z_aligned`` to ``q_pred``.
+
+    Examples
+    --------
+    >>> z, d2 = align_measurement([0.3, -0.2, 0.0, 3.0], [-0.3, 0.2, 0.0, -0.1 + 2 * np.pi])
+    >>> z.round(4).tolist(), round(d2, 4)
+    ([-0.3, 0.2, 0.0, 6.1416], 0.0017)
+    """
+    z = np.asarray(z, dtype=float)
+    q_pred = np.asarray(q_pred, dtype=float)
+    Si = None if S is None else np.linalg.inv(S)
+    best = None
+    for cand in (z.copy(), _equivalent(z)):
+        cand[-1] = q_pred[-1] + wrap_angle(cand[-1] - q_pred[-1])
+        y = cand - q_pred
+        d2 = float(y @ y) if Si is None else float(y @ Si @ y)
+        if best is None or d2 < best[1]:
+            best = (cand, d2)
+    return best
+
+
+def gate_threshold(d: int, prob: float) -> float:
+    """Chi-square quantile ``prob`` with ``d`` degrees of freedom (the Mahalanobis gate on d^2)."""
+    if not 0.0 < prob < 1.0:
+        raise ValueError(f"gate_prob must be in (0, 1), got {prob}")
+    return float(chi2.ppf(prob, d))
+
+
+@dataclass(frozen=True, eq=False)
+class TrackStep:
+    """One frame of a track: prior and posterior, and what happened to the measurement.
+
+    ``x_prior, P_prior`` are the prediction; ``x, P`` the posterior (equal to the prior when no
+    measurement was used); ``used`` is True when a measurement updated the state; ``reason``
+    says why not (``"gated"``, the fit's status, ``"reinit"`` for a re-initialisation...);
+    ``d2`` is the squared Mahalanobis distance of the measurement (NaN without one).
+    """
+
+    x_prior: np.ndarray
+    P_prior: np.ndarray
+    x: np.ndarray
+    P: np.ndarray
+    used: bool
+    reason: str = "ok"
+    d2: float = float("nan")
+
+
+class PoseTracker:
+    """A constant-velocity Kalman filter on PCC poses, filterpy-style (``x, P, F, Q, H``).
+
+    Parameters
+    ----------
+    n_segments : int
+    dt : float
+        Frame interval (s); 1/30 for 30 fps.
+    accel_std : float or array_like
+        Acceleration standard deviation per parameter (rad/s^2), see :data:`ACCEL_STD`.
+    vel_std0 : float
+        One-sigma of the rate at initialisation (rad/s).
+    gate_prob : float
+        Measurements beyond this chi-square quantile are rejected.
+    max_rejects : int
+        Consecutive rejections after which the next measurement re-initialises the track.
+
+    Attributes
+    ----------
+    x : (2 d,) ndarray or None
+        State ``(q, dq/dt)``, roll continuous; None before the first measurement.
+    P : (2 d, 2 d) ndarray or None
+    """
+
+    def __init__(
+        self,
+        n_segments: int,
+        *,
+        dt: float = 1 / 30,
+        accel_std=ACCEL_STD,
+        vel_std0: float = 1.0,
+        gate_prob: float = 0.999,
+        max_rejects: int = 6,
+    ) -> None:
+        if n_segments < 1:
+            raise ValueError(f"n_segments must be >= 1, got {n_segments}")
+        self.d = d = n_segments + 2
+        self.dt = float(dt)
+        self.F, self.Q = constant_velocity_model(d, dt, accel_std)
+        self.H = np.hstack([np.eye(d), np.zeros((d, d))])
+        self.vel_std0 = float(vel_std0)
+        self.gate = gate_threshold(d, gate_prob)
+        self.max_rejects = int(max_rejects)
+        self.reset()
+
+    def reset(self) -> None:
+        self.x = None
+        self.P = None
+        self.rejects = 0
+
+    @property
+    def initialised(self) -> bool:
+        return self.x is not None
+
+    def initialise(self, z, R) -> None:
+        d = self.d
+        self.x = np.concatenate([np.asarray(z, dtype=float), np.zeros(d)])
+        self.P = np.zeros((2 * d, 2 * d))
+        self.P[:d, :d] = R
+        self.P[d:, d:] = np.eye(d) * self.vel_std0**2
+        self.rejects = 0
+
+    def predict(self) -> tuple[np.ndarray, np.ndarray]:
+        """Prior of the next frame (does not change the state; :meth:`step` commits it)."""
+        if self.x is None:
+            raise RuntimeError("predict before the first measurement")
+        return kf_predict(self.x, self.P, self.F, self.Q)
+
+    def step(self, z=None, R=None, *, reason: str = "ok") -> TrackStep:
+        """Advance one frame with measurement ``z`` (canonical or not) and covariance ``R``.
+
+        ``z=None`` (or a non-finite one) is a frame without a measurement; ``reason`` names why.
+        Before initialisation a frame without a measurement returns a step with ``x=None``.
+        """
+        usable = z is not None and R is not None and np.all(np.isfinite(z)) and np.all(np.isfinite(R))
+        if self.x is None:
+            if not usable:
+                return TrackStep(None, None, None, None, False, reason)
+            self.initialise(z, R)
+            return TrackStep(self.x.copy(), self.P.copy(), self.x.copy(), self.P.copy(), True, "init")
+        x_prior, P_prior = self.predict()
+        if not usable:
+            self.x, self.P = x_prior, P_prior
+            return TrackStep(x_prior, P_prior, x_prior, P_prior, False, reason)
+        d = self.d
+        S = P_prior[:d, :d] + R
+        za, d2 = align_measurement(z, x_prior[:d], S)
+        if d2 > self.gate:
+            self.rejects += 1
+            if self.rejects > self.max_rejects:  # the track, not the fit, has been wrong
+                za, _ = align_measurement(z, x_prior[:d])
+                self.initialise(za, R)
+                return TrackStep(x_prior, P_prior, self.x.copy(), self.P.copy(), True, "reinit", d2)
+            self.x, self.P = x_prior, P_prior
+            return TrackStep(x_prior, P_prior, x_prior, P_prior, False, "gated", d2)
+        self.rejects = 0
+        self.x, self.P = kf_update(x_prior, P_prior, za, R, self.H)
+        return TrackStep(x_prior, P_prior, self.x.copy(), self.P.copy(), True, "ok", d2)
+
+
+def filter_measurements(zs, Rs, *, n_segments: int | None = None, **tracker_options) -> list[TrackStep]:
+    """Run :class:`PoseTracker` over measurements; a NaN row of ``zs`` is a missing frame.
+
+    Parameters
+    ----------
+    zs : (T, d) array_like
+        Measured poses (any form; NaN rows for frames without a measurement).
+    Rs : (T, d, d) or (T, d) array_like
+        Measurement covariances, or one-sigmas per parameter.
+    """
+    zs = np.asarray(zs, dtype=float)
+    Rs = np.asarray(Rs, dtype=float)
+    if zs.ndim != 2:
+        raise ValueError(f"zs must have shape (T, d), got {zs.shape}")
+    if Rs.shape == zs.shape:
+        Rs = np.einsum("ti,ij->tij", Rs**2, np.eye(zs.shape[1]))
+    if Rs.shape != (*zs.shape, zs.shape[1]):
+        raise ValueError(f"Rs must have shape (T, d, d) or (T, d), got {Rs.shape}")
+    tr = PoseTracker(n_segments or zs.shape[1] - 2, **tracker_options)
+    steps = []
+    for z, R in zip(zs, Rs, strict=True):
+        ok = np.all(np.isfinite(z))
+        steps.append(tr.step(z if ok else None, R if ok else None, reason="ok" if ok else "missing"))
+    return steps
+
+
+def smooth_states(steps: list[TrackStep], F, Q) -> tuple[np.ndarray, np.ndarray]:
+    """Rauch-Tung-Striebel smoothing (filterpy's :func:`~filterpy.kalman.rts_smoother`) of a track.
+
+    Steps before the track started (``x`` None) are filled by running the model backwards from
+    the first smoothed state, with the covariance grown by ``Q`` per frame.
+
+    Returns
+    -------
+    xs : (T, 2 d) ndarray
+        Smoothed states (NaN where no step had a state, which only happens with no measurement at all).
+    Ps : (T, 2 d, 2 d) ndarray
+    """
+    T = len(steps)
+    D = F.shape[0]
+    xs = np.full((T, D), np.nan)
+    Ps = np.full((T, D, D), np.nan)
+    live = [i for i, s in enumerate(steps) if s.x is not None]
+    if not live:
+        return xs, Ps
+    i0 = live[0]
+    X = np.array([steps[i].x for i in range(i0, T)])
+    P = np.array([steps[i].P for i in range(i0, T)])
+    n = len(X)
+    xs_s, Ps_s, _, _ = rts_smoother(X, P, np.broadcast_to(F, (n, D, D)), np.broadcast_to(Q, (n, D, D)))
+    xs[i0:], Ps[i0:] = xs_s, Ps_s
+    Finv = np.linalg.inv(F)
+    for i in range(i0 - 1, -1, -1):  # before the first measurement: back-predict
+        xs[i] = Finv @ xs[i + 1]
+        Ps[i] = Finv @ Ps[i + 1] @ Finv.T + Q
+    return xs, Ps
+
+
+class TrackingEstimator(FlexEstimator):
+    """Kalman tracking of the pose over a sequence, measured by the silhouette fit (method ``track``).
+
+    Parameters
+    ----------
+    scene : Scene
+    fps : float
+        Frame rate of the sequence (the model's ``dt = 1 / fps``).
+    smooth : bool
+        Run the RTS smoother over the whole sequence in :meth:`estimate_sequence` (offline; the
+        results come after the last frame).
+    accel_std : float or array_like
+        Process noise: acceleration one-sigma per parameter (rad/s^2).
+    sigma_scale : float
+        Factor on the fit's reported one-sigma before flooring.
+    sigma_floor_deg : float or array_like
+        Floor of the measurement one-sigma per parameter (degrees).
+    gate_prob : float
+        Chi-square quantile of the innovation gate.
+    max_rejects : int
+        Consecutive rejected good fits after which the track re-initialises from the fit.
+    max_rms_px : float
+        A fit whose RMS residual exceeds this is not used as a measurement.
+    fit : FlexEstimator, optional
+        The per-frame measurement (default: a new ``SilhouetteFitEstimator(scene, **fit_options)``);
+        it must accept ``estimate(frame, init=pose)``.
+    fit_options : dict, optional
+
+    Notes
+    -----
+    :meth:`estimate` is one online step of the running track (call :meth:`reset` between
+    sequences); :meth:`estimate_sequence` resets, then tracks the frames in order.
+    """
+
+    name = "track"
+
+    def __init__(
+        self,
+        scene,
+        *,
+        fps: float = 30.0,
+        smooth: bool = False,
+        accel_std=ACCEL_STD,
+        sigma_scale: float = 1.0,
+        sigma_floor_deg=SIGMA_FLOOR_DEG,
+        gate_prob: float = 0.999,
+        max_rejects: int = 6,
+        max_rms_px: float = 3.0,
+        fit=None,
+        fit_options: dict | None = None,
+    ) -> None:
+        super().__init__(scene)
+        if fps <= 0:
+            raise ValueError(f"fps must be > 0, got {fps}")
+        n = scene.arm.n_segments
+        self.d = n + 2
+        self.smooth = bool(smooth)
+        self.sigma_scale = float(sigma_scale)
+        self.sigma_floor = np.radians(_per_param(sigma_floor_deg, self.d, "sigma_floor_deg"))
+        self.max_rms_px = float(max_rms_px)
+        if fit is None:
+            from .silhouette_fit import SilhouetteFitEstimator
+
+            fit = SilhouetteFitEstimator(scene, **(fit_options or {}))
+        self.fit = fit
+        self.tracker = PoseTracker(n, dt=1.0 / fps, accel_std=accel_std, gate_prob=gate_prob, max_rejects=max_rejects)
+
+    def reset(self) -> None:
+        """Forget the running track."""
+        self.tracker.reset()
+
+    # ------------------------------------------------------------------ measurement
+
+    def measure(self, frame: FlexFrame, init) -> tuple[np.ndarray | None, np.ndarray | None, FlexResult]:
+        """The fit of ``frame`` warm-started at ``init``, as ``(z, R, fit_result)``; z None if unusable."""
+        if frame.error:
+            return None, None, FlexResult.failed(frame.error)
+        try:
+            r = self.fit.estimate(frame, init=init) if init is not None else self.fit.estimate(frame)
+        except (ValueError, ArithmeticError, RuntimeError) as exc:
+            return None, None, FlexResult.failed(f"error: {str(exc)[:60]}")
+        if not r.ok:
+            return None, None, r
+        if r.extras.get("rms_px", 0.0) > self.max_rms_px:
+            return None, None, FlexResult(r.pose, "poor-fit", r.cost, r.std, r.extras)
+        std = np.full(self.d, np.inf) if r.std is None else np.asarray(r.std, dtype=float)
+        if not np.all(np.isfinite(std)):
+            return None, None, FlexResult(r.pose, "no-sigma", r.cost, r.std, r.extras)
+        s = np.maximum(self.sigma_scale * std, self.sigma_floor)
+        return r.pose.as_array(), np.diag(s**2), r
+
+    # ------------------------------------------------------------------ steps
+
+    def _step(self, frame: FlexFrame) -> tuple[TrackStep, FlexResult]:
+        tr = self.tracker
+        init = None
+        if tr.initialised:
+            x_prior, _ = tr.predict()
+            init = PCCPose.from_array(x_prior[: self.d])
+        z, R, fr = self.measure(frame, init)
+        return tr.step(z, R, reason=fr.status), fr
+
+    def _result(self, step: TrackStep, fr: FlexResult, x=None, P=None) -> FlexResult:
+        d = self.d
+        x = step.x if x is None else x
+        P = step.P if P is None else P
+        extras = {"measurement": fr.status, "track": step.reason, "d2": step.d2}
+        if fr.pose is not None:
+            extras["fit_pose"] = fr.pose
+        if x is None or not np.all(np.isfinite(x)):
+            return FlexResult.failed(fr.status if fr.status != "ok" else "no-track", **extras)
+        pose = PCCPose.from_array(canonical_array(x[:d]))
+        std = np.sqrt(np.maximum(np.diag(P)[:d], 0.0))
+        extras["state"] = np.asarray(x).copy()
+        if step.used:
+            return FlexResult(pose, "ok", fr.cost, std, extras)
+        return FlexResult(pose, "predicted", float("nan"), std, extras)
+
+    def estimate(self, frame: FlexFrame) -> FlexResult:
+        """One online step of the running track (see the class notes)."""
+        step, fr = self._step(frame)
+        return self._result(step, fr)
+
+    def safe_estimate(self, frame: FlexFrame) -> FlexResult:
+        return self.estimate(frame)  # measure() already turns a bad frame into a missing measurement
+
+    def estimate_sequence(self, frames: Iterable[FlexFrame]) -> Iterator[FlexResult]:
+        """Track the frames in order (from a fresh track); smoothed at the end when ``smooth``."""
+        self.reset()
+        if not self.smooth:
+            for frame in frames:
+                yield self.estimate(frame)
+            return
+        steps, fits = [], []
+        for frame in frames:
+            s, fr = self._step(frame)
+            steps.append(s)
+            fits.append(fr)
+        xs, Ps = smooth_states(steps, self.tracker.F, self.tracker.Q)
+        for s, fr, x, P in zip(steps, fits, xs, Ps, strict=True):
+            yield self._result(s, fr, x, P)

@@ -1,0 +1,184 @@
+"""Tests of the tracker (method ``track``): synthetic measurements, rendered sequences, video."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from poseflex_classic.arm import canonical_array
+from poseflex_classic.estimators import FlexFrame, available, get_flex
+from poseflex_classic.metrics import flex_errors_deg
+from poseflex_classic.scene import default_scene
+from poseflex_classic.sequence import plan_sequence, sample_trajectory, simulate_sequence
+from poseflex_classic.tracking import (
+    PoseTracker,
+    TrackingEstimator,
+    align_measurement,
+    filter_measurements,
+    smooth_states,
+)
+
+SIGMA = np.radians([1.5, 2.0, 0.7, 1.5])
+
+
+def _noisy(truth, rng, sigma=SIGMA):
+    z = truth + rng.normal(0.0, 1.0, truth.shape) * sigma
+    return canonical_array(z)  # what a per-frame estimator reports
+
+
+def _state_q(steps):
+    return np.array([s.x[:4] if s.x is not None else np.full(4, np.nan) for s in steps])
+
+
+def test_registered():
+    assert "track" in available("flex")
+    assert get_flex("track") is TrackingEstimator
+
+
+def test_align_measurement_picks_the_equivalent_form_and_unwraps_roll():
+    pred = np.array([-0.4, 0.3, 0.1, 2 * np.pi + 0.2])
+    z_canon = canonical_array(pred)  # (0.4, -0.3, 0.1, 0.2 - pi)
+    za, d2 = align_measurement(z_canon, pred)
+    np.testing.assert_allclose(za, pred, atol=1e-12)
+    assert d2 < 1e-20
+
+
+def test_gap_is_filled_with_predicted_growing_sigma():
+    rng = np.random.default_rng(0)
+    truth = sample_trajectory(90, rng=1)
+    z = _noisy(truth, rng)
+    z[40:55] = np.nan  # half a second lost
+    steps = filter_measurements(z, np.broadcast_to(SIGMA, z.shape))
+    assert all(s.x is not None for s in steps)
+    assert [s.used for s in steps[40:55]] == [False] * 15
+    sig = np.array([np.sqrt(np.diag(s.P)[:4]) for s in steps])
+    assert np.all(np.diff(sig[40:55], axis=0) > 0)  # the sigma grows through the gap
+    err = flex_errors_deg(truth, _state_q(steps))
+    assert np.all(np.isfinite(err))
+    assert np.median(err[40:55], axis=0).max() < 15.0  # extrapolated, not lost
+
+
+def test_canonical_flip_in_measurements_does_not_make_the_track_jump():
+    # the first bend crosses zero, so the canonical measurements flip roll by pi
+    T = 60
+    t = np.arange(T) / 30
+    truth = np.column_stack([0.4 * np.cos(2.0 * t), 0.5 + 0.0 * t, 0.05 * t, 1.0 + 0.5 * t])
+    rng = np.random.default_rng(1)
+    z = _noisy(truth, rng, SIGMA / 3)
+    assert np.abs(np.diff(z[:, -1])).max() > 2.5  # the measurements do jump
+    steps = filter_measurements(z, np.broadcast_to(SIGMA / 3, z.shape))
+    x = _state_q(steps)
+    assert all(s.used for s in steps)
+    assert np.abs(np.diff(x[:, -1])).max() < 0.2  # the state's roll is continuous
+    err = flex_errors_deg(truth, x)
+    assert np.nanmax(err) < 6.0
+
+
+def test_gating_rejects_an_outlier():
+    rng = np.random.default_rng(2)
+    truth = sample_trajectory(60, rng=3)
+    z = _noisy(truth, rng)
+    z[30] = canonical_array(truth[30] + np.array([0.6, -0.5, 0.2, 1.2]))
+    steps = filter_measurements(z, np.broadcast_to(SIGMA, z.shape))
+    assert steps[30].reason == "gated" and not steps[30].used
+    assert sum(not s.used for s in steps) == 1  # the other frames were all accepted
+    err = flex_errors_deg(truth[30:31], _state_q(steps)[30:31])
+    assert err.max() < 5.0
+
+
+def test_persistent_disagreement_reinitialises():
+    tr = PoseTracker(2, max_rejects=2)
+    R = np.diag(SIGMA**2)
+    tr.step(np.array([0.5, 0.2, 0.0, 0.0]), R)
+    reasons = [tr.step(np.array([1.0, -0.5, 0.3, 1.5]), R).reason for _ in range(4)]
+    assert reasons[:2] == ["gated", "gated"] and reasons[2] == "reinit"
+    assert reasons[3] == "ok"
+
+
+def test_rts_smoothing_reduces_error():
+    rng = np.random.default_rng(4)
+    truth = sample_trajectory(150, rng=5)
+    z = _noisy(truth, rng)
+    z[rng.random(150) < 0.1] = np.nan
+    tr = PoseTracker(2)
+    steps = filter_measurements(z, np.broadcast_to(SIGMA, z.shape))
+    xs, _ = smooth_states(steps, tr.F, tr.Q)
+    e_meas = np.nanmedian(flex_errors_deg(truth, z), axis=0)
+    e_filt = np.median(flex_errors_deg(truth, _state_q(steps)), axis=0)
+    e_smooth = np.median(flex_errors_deg(truth, xs[:, :4]), axis=0)
+    assert np.all(e_filt < e_meas)
+    assert np.all(e_smooth < 0.85 * e_filt)
+
+
+def test_smoother_fills_frames_before_the_first_measurement():
+    rng = np.random.default_rng(6)
+    truth = sample_trajectory(40, rng=7)
+    z = _noisy(truth, rng)
+    z[:3] = np.nan
+    tr = PoseTracker(2)
+    steps = filter_measurements(z, np.broadcast_to(SIGMA, z.shape))
+    assert steps[0].x is None
+    xs, Ps = smooth_states(steps, tr.F, tr.Q)
+    assert np.all(np.isfinite(xs)) and np.all(np.isfinite(Ps))
+    assert flex_errors_deg(truth[:3], xs[:3, :4]).max() < 10.0
+
+
+# ---------------------------------------------------------------------- rendered
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return default_scene()
+
+
+@pytest.fixture(scope="module")
+def short_sequence(scene):
+    plan = plan_sequence(14, seed=11, lost=0.0, partial=0.0, blur=0.0)
+    events = plan.events.copy()
+    events[6:9] = "lost"
+    plan = type(plan)(plan.poses, events, plan.fps)
+    return plan, list(simulate_sequence(scene, plan, seed=11))
+
+
+@pytest.fixture(scope="module")
+def tracker(scene):
+    return TrackingEstimator(scene)
+
+
+def test_rendered_gap_is_filled(short_sequence, tracker):
+    plan, frames = short_sequence
+    res = list(tracker.estimate_sequence([FlexFrame(f.name, mask=f.mask) for f in frames]))
+    assert [r.status for r in res[6:9]] == ["predicted"] * 3
+    assert all(r.extras["measurement"] == "empty-mask" for r in res[6:9])
+    assert all(r.ok and np.all(np.isfinite(r.std)) for r in res)
+    q = np.array([r.pose.as_array() for r in res])
+    err = flex_errors_deg(plan.poses, q)
+    assert np.median(err[:6], axis=0).max() < 3.0
+    assert err[6:9].max() < 10.0
+    sig = np.array([r.std for r in res])
+    assert np.all(sig[8] > sig[5])
+
+
+def test_video_with_a_corrupt_frame(tmp_path, scene, short_sequence, tracker):
+    from poseflex_classic.video import VideoSource
+
+    _, frames = short_sequence
+    path = tmp_path / "clip.avi"
+    H, W = scene.camera.shape
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (W, H))
+    assert vw.isOpened()
+    for f in frames[:6]:
+        vw.write(np.ascontiguousarray(f.image[..., ::-1]))
+    vw.release()
+    data = bytearray(path.read_bytes())
+    soi = [i for i in range(len(data) - 3) if data[i : i + 3] == b"\xff\xd8\xff"]
+    assert len(soi) >= 6
+    a, b = soi[3], soi[4]  # wreck the 4th frame's JPEG data (keep the AVI chunk sizes)
+    data[a + 2 : a + (b - a) // 2] = bytes((b - a) // 2 - 2)
+    path.write_bytes(bytes(data))
+    src = VideoSource(path, scene)
+    res = list(tracker.estimate_sequence(src))
+    assert len(res) == 6
+    assert [r.status for r in res[:3]] == ["ok"] * 3 and [r.status for r in res[4:]] == ["ok"] * 2
+    assert res[3].status in ("predicted",) or not res[3].ok
