@@ -41,21 +41,49 @@ def run_estimator(estimator, frames, *, progress: bool = False, total: int | Non
     return results, dt
 
 
-def estimate_dataset(dataset, method: str, *, out=None, progress: bool = False, **options) -> str:
-    """Estimate every frame of a dataset with a registered method; returns the CSV text.
+def estimate_dataset(dataset, method: str, *, out=None, progress: bool = False, scene=None, **options) -> str:
+    """Estimate every frame of a dataset folder or a video with a registered method; returns the CSV.
+
+    Parameters
+    ----------
+    dataset : str, Path or FlexDataset
+        A dataset folder (SPEC section 5), or a video file (frames segmented by colour).
+    method : str
+    scene : str, Path or Scene, optional
+        The scene; required for a video, overrides the folder's ``scene.yaml`` otherwise.
+    **options
+        Passed to the estimator's constructor (e.g. ``smooth=True`` for ``track``).
 
     Raises
     ------
     ValueError
-        For an unreadable dataset or an unknown method (single frames never raise).
+        For an unreadable dataset or video, an unknown method or an option it does not take
+        (single frames never raise).
     """
+    from .scene import Scene, read_scene
+    from .video import VideoSource, is_video
+
     cls = get_flex(method)
-    ds = dataset if isinstance(dataset, FlexDataset) else FlexDataset(dataset)
-    est = cls(ds.scene, **options)
-    results, _ = run_estimator(est, ds.iter_frames(), progress=progress, total=len(ds), desc=method)
-    if len(results) != len(ds):  # an estimator must never drop a frame
-        raise RuntimeError(f"{method} returned {len(results)} results for {len(ds)} frames")
-    return write_pose_csv(out, ds.frames, results, n_segments=ds.scene.arm.n_segments, estimate=True)
+    if scene is not None and not isinstance(scene, Scene):
+        scene = read_scene(scene)
+    if not isinstance(dataset, FlexDataset) and is_video(dataset):
+        if scene is None:
+            raise ValueError(f"{dataset}: a video needs --scene (the camera and arm)")
+        source = VideoSource(dataset, scene)
+    else:
+        source = dataset if isinstance(dataset, FlexDataset) else FlexDataset(dataset)
+        scene = scene or source.scene
+    try:
+        est = cls(scene, **options)
+    except TypeError as exc:
+        bad = ", ".join(sorted(options)) or "options"
+        raise ValueError(f"method {method!r} does not take {bad} ({exc})") from None
+    frames = source.iter_frames() if isinstance(source, FlexDataset) else source
+    results, _ = run_estimator(est, frames, progress=progress, total=len(source) or None, desc=method)
+    names = source.frames if isinstance(source, FlexDataset) else source.names
+    if len(results) != len(names):  # an estimator must never drop a frame
+        raise RuntimeError(f"{method} returned {len(results)} results for {len(names)} frames")
+    return write_pose_csv(out, names, results, n_segments=scene.arm.n_segments, estimate=True)
 
 
 def write_meta(csv_path, info: dict) -> Path:

@@ -29,6 +29,19 @@ def register(top, groups) -> None:
         choices=["thick", "thin", "long", "short", "three-segment"],
         help="arm variant of the paper's Table 4",
     )
+    p.add_argument(
+        "--sequence",
+        type=int,
+        default=None,
+        metavar="T",
+        help="a smooth T-frame sequence (30 fps) with occlusion events instead of independent poses",
+    )
+    p.add_argument("--fps", type=float, default=30.0, help="sequence frame rate (default 30)")
+    p.add_argument("--lost", type=float, default=0.10, help="sequence: fraction of whole frames lost (default 0.1)")
+    p.add_argument(
+        "--partial", type=float, default=0.20, help="sequence: fraction of partly occluded frames (default 0.2)"
+    )
+    p.add_argument("--blur", type=float, default=0.10, help="sequence: fraction of motion-blurred frames (default 0.1)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=simulate_flex)
 
@@ -38,8 +51,14 @@ def register(top, groups) -> None:
         description="Run a registered estimator on every frame of a dataset (sorted by frame) and "
         "write the SPEC pose CSV. A frame that fails keeps its row with its status.",
     )
-    p.add_argument("dataset", metavar="DATASET", help="dataset folder (scene.yaml, masks/ or images/)")
-    p.add_argument("--method", default="skeleton", help="estimator name (see --list)")
+    p.add_argument("dataset", metavar="DATASET", help="dataset folder (scene.yaml, masks/ or images/) or a video file")
+    p.add_argument("--method", default="skeleton", help="estimator name: skeleton, fit, track, ...")
+    p.add_argument("--scene", default=None, help="scene.yaml (required for a video; overrides the folder's)")
+    p.add_argument(
+        "--smooth",
+        action="store_true",
+        help="track only: Rauch-Tung-Striebel smoothing over the whole sequence (offline)",
+    )
     p.add_argument("--out", default=None, help="output CSV (default: standard output)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=estimate_flex)
@@ -63,10 +82,29 @@ def simulate_flex(args) -> int:
 
     if args.n < 1:
         raise ValueError(f"--n must be >= 1, got {args.n}")
+    if args.sequence is not None and args.sequence < 1:
+        raise ValueError(f"--sequence must be >= 1, got {args.sequence}")
     parse_corruptions(args.corrupt)
     scene = read_scene(args.scene) if args.scene else default_scene()
     if args.variant:
         scene = scene.replace(arm=vary_arm(scene.arm, args.variant))
+    if args.sequence is not None:
+        from ..sequence import write_sequence
+
+        out = write_sequence(
+            args.out,
+            scene,
+            T=args.sequence,
+            seed=args.seed,
+            fps=args.fps,
+            lost=args.lost,
+            partial=args.partial,
+            blur=args.blur,
+            corrupt=args.corrupt,
+            progress=not args.no_progress,
+        )
+        print(f"wrote a {args.sequence}-frame sequence to {out}", file=sys.stderr)
+        return 0
     out = write_dataset(
         args.out,
         scene,
@@ -83,11 +121,15 @@ def simulate_flex(args) -> int:
 def estimate_flex(args) -> int:
     from ..pipeline import estimate_dataset, write_meta
 
-    text = estimate_dataset(args.dataset, args.method, out=args.out, progress=not args.no_progress)
+    options = {"smooth": True} if args.smooth else {}
+    text = estimate_dataset(
+        args.dataset, args.method, out=args.out, progress=not args.no_progress, scene=args.scene, **options
+    )
     if args.out is None:
         sys.stdout.write(text)
     else:
-        write_meta(args.out, {"command": "poseflex " + " ".join(args.argv), "method": args.method})
+        info = {"command": "poseflex " + " ".join(args.argv), "method": args.method, **options}
+        write_meta(args.out, info)
     return 0
 
 
