@@ -237,6 +237,7 @@ class PoseTracker:
         self.x = None
         self.P = None
         self.rejects = 0
+        self.misses = 0
 
     @property
     def initialised(self) -> bool:
@@ -267,7 +268,13 @@ class PoseTracker:
             if not usable:
                 return TrackStep(None, None, None, None, False, reason)
             self.initialise(z, R)
+            self.misses = 0
             return TrackStep(self.x.copy(), self.P.copy(), self.x.copy(), self.P.copy(), True, "init")
+        step = self._step(z, R, usable, reason)
+        self.misses = 0 if step.used else self.misses + 1
+        return step
+
+    def _step(self, z, R, usable, reason) -> TrackStep:
         x_prior, P_prior = self.predict()
         if not usable:
             self.x, self.P = x_prior, P_prior
@@ -369,6 +376,11 @@ class TrackingEstimator(FlexEstimator):
         Consecutive rejected good fits after which the track re-initialises from the fit.
     max_rms_px : float
         A fit whose RMS residual exceeds this is not used as a measurement.
+    cold_after : int
+        Frames in a row without a used measurement after which the fit is run cold (its full
+        multi-start search, no warm start) to re-acquire; otherwise the fit is only warm-started
+        from the prediction (``warm_accept_px`` is set to infinity in the fit the tracker builds:
+        the gate, not the fit's RMS, decides whether a warm fit is trusted).
     fit : FlexEstimator, optional
         The per-frame measurement (default: a new ``SilhouetteFitEstimator(scene, **fit_options)``);
         it must accept ``estimate(frame, init=pose)``.
@@ -394,6 +406,7 @@ class TrackingEstimator(FlexEstimator):
         gate_prob: float = 0.999,
         max_rejects: int = 6,
         max_rms_px: float = 3.0,
+        cold_after: int = 6,
         fit=None,
         fit_options: dict | None = None,
     ) -> None:
@@ -406,10 +419,11 @@ class TrackingEstimator(FlexEstimator):
         self.sigma_scale = float(sigma_scale)
         self.sigma_floor = np.radians(_per_param(sigma_floor_deg, self.d, "sigma_floor_deg"))
         self.max_rms_px = float(max_rms_px)
+        self.cold_after = int(cold_after)
         if fit is None:
             from .silhouette_fit import SilhouetteFitEstimator
 
-            fit = SilhouetteFitEstimator(scene, **(fit_options or {}))
+            fit = SilhouetteFitEstimator(scene, **{"warm_accept_px": np.inf, **(fit_options or {})})
         self.fit = fit
         self.tracker = PoseTracker(n, dt=1.0 / fps, accel_std=accel_std, gate_prob=gate_prob, max_rejects=max_rejects)
 
@@ -442,7 +456,7 @@ class TrackingEstimator(FlexEstimator):
     def _step(self, frame: FlexFrame) -> tuple[TrackStep, FlexResult]:
         tr = self.tracker
         init = None
-        if tr.initialised:
+        if tr.initialised and tr.misses < self.cold_after and tr.rejects < tr.max_rejects:
             x_prior, _ = tr.predict()
             init = PCCPose.from_array(x_prior[: self.d])
         z, R, fr = self.measure(frame, init)
