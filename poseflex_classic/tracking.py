@@ -381,6 +381,9 @@ class TrackingEstimator(FlexEstimator):
         multi-start search, no warm start) to re-acquire; otherwise the fit is only warm-started
         from the prediction (``warm_accept_px`` is set to infinity in the fit the tracker builds:
         the gate, not the fit's RMS, decides whether a warm fit is trusted).
+    unresolved_sigma_deg : float
+        Measurement one-sigma (degrees) of a parameter whose fit sigma is not finite, and the
+        cap of every measurement sigma.
     fit : FlexEstimator, optional
         The per-frame measurement (default: a new ``SilhouetteFitEstimator(scene, **fit_options)``);
         it must accept ``estimate(frame, init=pose)``.
@@ -407,6 +410,7 @@ class TrackingEstimator(FlexEstimator):
         max_rejects: int = 6,
         max_rms_px: float = 3.0,
         cold_after: int = 6,
+        unresolved_sigma_deg: float = 30.0,
         fit=None,
         fit_options: dict | None = None,
     ) -> None:
@@ -420,6 +424,7 @@ class TrackingEstimator(FlexEstimator):
         self.sigma_floor = np.radians(_per_param(sigma_floor_deg, self.d, "sigma_floor_deg"))
         self.max_rms_px = float(max_rms_px)
         self.cold_after = int(cold_after)
+        self.unresolved_sigma = np.radians(float(unresolved_sigma_deg))
         if fit is None:
             from .silhouette_fit import SilhouetteFitEstimator
 
@@ -445,10 +450,10 @@ class TrackingEstimator(FlexEstimator):
             return None, None, r
         if r.extras.get("rms_px", 0.0) > self.max_rms_px:
             return None, None, FlexResult(r.pose, "poor-fit", r.cost, r.std, r.extras)
-        std = np.full(self.d, np.inf) if r.std is None else np.asarray(r.std, dtype=float)
-        if not np.all(np.isfinite(std)):
-            return None, None, FlexResult(r.pose, "no-sigma", r.cost, r.std, r.extras)
-        s = np.maximum(self.sigma_scale * std, self.sigma_floor)
+        std = np.full(self.d, np.nan) if r.std is None else np.asarray(r.std, dtype=float)
+        # a parameter the fit could not resolve (singular curvature) is measured, but only loosely
+        std = np.where(np.isfinite(std), std, self.unresolved_sigma)
+        s = np.minimum(np.maximum(self.sigma_scale * std, self.sigma_floor), self.unresolved_sigma)
         return r.pose.as_array(), np.diag(s**2), r
 
     # ------------------------------------------------------------------ steps
