@@ -443,12 +443,15 @@ class TrackingEstimator(FlexEstimator):
         if frame.error:
             return None, None, FlexResult.failed(frame.error)
         try:
-            r = self.fit.estimate(frame, init=init) if init is not None else self.fit.estimate(frame)
+            # the fit divides by its active-point weight, which is 0 when nothing projects into the
+            # image: a NaN RMS (caught below), not a warning
+            with np.errstate(invalid="ignore", divide="ignore"):
+                r = self.fit.estimate(frame, init=init) if init is not None else self.fit.estimate(frame)
         except (ValueError, ArithmeticError, RuntimeError) as exc:
             return None, None, FlexResult.failed(f"error: {str(exc)[:60]}")
         if not r.ok:
             return None, None, r
-        if r.extras.get("rms_px", 0.0) > self.max_rms_px:
+        if not r.extras.get("rms_px", 0.0) <= self.max_rms_px:  # NaN too
             return None, None, FlexResult(r.pose, "poor-fit", r.cost, r.std, r.extras)
         std = np.full(self.d, np.nan) if r.std is None else np.asarray(r.std, dtype=float)
         # a parameter the fit could not resolve (singular curvature) is measured, but only loosely

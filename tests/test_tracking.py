@@ -182,3 +182,37 @@ def test_video_with_a_corrupt_frame(tmp_path, scene, short_sequence, tracker):
     assert len(res) == 6
     assert [r.status for r in res[:3]] == ["ok"] * 3 and [r.status for r in res[4:]] == ["ok"] * 2
     assert res[3].status in ("predicted",) or not res[3].ok
+
+
+def test_cli_sequence_same_bytes_and_track_smooth(tmp_path, capsys):
+    from poseflex_classic.cli import main
+    from poseflex_classic.dataset import read_pose_csv
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    for out in (a, b):
+        argv = ["simulate", "flex", "--sequence", "5", "--seed", "4", "--out", str(out), "--no-progress"]
+        assert main([*argv, "--lost", "0.2", "--partial", "0.2"]) == 0
+    for rel in ("poses.csv", "events.csv", "masks/00002.png", "images/00004.png"):
+        assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
+    events = (a / "events.csv").read_text().split()
+    assert sum(e.endswith(",lost") for e in events) == 1
+    out = tmp_path / "track.csv"
+    assert main(["estimate", "flex", str(a), "--method", "track", "--smooth", "--out", str(out), "--no-progress"]) == 0
+    table = read_pose_csv(out)
+    assert len(table.frames) == 5 and np.all(np.isfinite(table.q)) and np.all(np.isfinite(table.std))
+    assert set(table.status) <= {"ok", "predicted"} and "predicted" in table.status
+    assert main(["estimate", "flex", str(a), "--method", "fit", "--smooth", "--no-progress"]) == 2
+    assert "does not take smooth" in capsys.readouterr().err
+    # a video of the same frames, through the CLI
+    scene_yaml = a / "scene.yaml"
+    video = tmp_path / "clip.avi"
+    first = cv2.imread(str(a / "images" / "00000.png"))
+    vw = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, first.shape[1::-1])
+    for k in range(5):
+        vw.write(cv2.imread(str(a / "images" / f"{k:05d}.png")))
+    vw.release()
+    out_v = tmp_path / "video.csv"
+    argv = ["estimate", "flex", str(video), "--scene", str(scene_yaml), "--method", "track", "--out", str(out_v)]
+    assert main([*argv, "--no-progress"]) == 0
+    assert len(read_pose_csv(out_v).frames) == 5
+    assert main(["estimate", "flex", str(video), "--method", "track", "--no-progress"]) == 2
