@@ -29,8 +29,8 @@ def fk_by_transforms(arm, q, s_values):
         rem = s
         for length, th in parts:
             u = min(max(rem, 0.0), length)
-            if abs(th) < 1e-9:
-                d = np.array([u, 0.0, 0.0])
+            if abs(th) < 1e-4:  # series: the closed form cancels catastrophically here
+                d = np.array([u - th**2 * u**3 / (6 * length**2), th * u**2 / (2 * length), 0.0])
             else:
                 d = np.array([(length / th) * np.sin(th * u / length), (length / th) * (1 - np.cos(th * u / length)), 0.0])
             if rem <= length:
