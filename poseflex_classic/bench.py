@@ -1,9 +1,11 @@
 """The flexible-arm benchmark behind ``poseflex bench``.
 
 Every registered flexible-arm estimator runs on the same simulated frames of the default scene:
-the paper's groups G1, G2, G3 on clean data, then G3 under mask noise and occlusion. The tables
-put the methods side by side with ms/frame, and quote the paper's SKL means on its real data for
-reference (not the same data: ours are exact synthetic renders).
+the paper's groups G1, G2, G3 on clean data, then G3 under mask noise and occlusion, then a
+30 fps sequence with lost (10 %), partly occluded (20 %) and blurred (10 %) frames. Temporal
+methods (trackers, ``temporal = True``) run on the sequence only, per-frame methods everywhere.
+The tables put the methods side by side with ms/frame (wall clock), and quote the paper's SKL
+means on its real data for reference (not the same data: ours are exact synthetic renders).
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from .estimators import available, get_flex
 from .metrics import format_side_by_side, summarize_flex
 from .pipeline import frames_from_arrays, run_estimator
 from .scene import default_scene
+from .sequence import simulate_sequence
 from .simulate import simulate_frames
 
 __all__ = ["CONDITIONS", "PAPER_SKL_MEAN_DEG", "flex_section", "run_flex_bench"]
@@ -22,6 +25,7 @@ CONDITIONS = (
     ("G3", "G3", None),
     ("G3 + mask-noise", "G3", "mask-noise:0.5"),
     ("G3 + occlusion", "G3", "occlusion:0.5"),
+    ("sequence", "sequence", None),
 )
 
 # The flexible-arm paper's SKL baseline on its real data (mean errors, degrees; Tables 1-3).
@@ -39,11 +43,16 @@ def run_flex_bench(*, n: int = 30, seed: int = 0, methods=None, conditions=CONDI
     estimators = {m: get_flex(m)(scene) for m in methods}  # built once, reused on every condition
     out = {}
     for k, (label, group, corrupt) in enumerate(conditions):
-        frames = list(simulate_frames(scene, group=group, n=n, seed=seed + k, corrupt=corrupt))
+        if group == "sequence":
+            frames = list(simulate_sequence(scene, T=3 * n, seed=seed + k))
+        else:
+            frames = list(simulate_frames(scene, group=group, n=n, seed=seed + k, corrupt=corrupt))
         truth = [f.pose.as_array() for f in frames]
         inputs = frames_from_arrays([f.name for f in frames], [f.mask for f in frames], [f.image for f in frames])
         out[label] = {}
         for m, est in estimators.items():
+            if getattr(est, "temporal", False) and group != "sequence":
+                continue
             results, dt = run_estimator(est, inputs, progress=progress, desc=f"{label} {m}")
             pred = [r.pose.as_array() if r.ok else [float("nan")] * len(truth[0]) for r in results]
             out[label][m] = (summarize_flex(truth, pred), 1000.0 * dt)
@@ -54,7 +63,9 @@ def flex_section(*, n=None, seed: int = 0, quick: bool = False, progress: bool =
     """Text of the flexible-arm benchmark tables."""
     n = n or (8 if quick else 30)
     methods = available("flex")
-    lines = [f"== Flexible arm: {n} frames per condition, default endoscope scene, seed {seed} =="]
+    lines = [
+        f"== Flexible arm: {n} frames per condition ({3 * n} in the sequence), default endoscope scene, seed {seed} =="
+    ]
     if not methods:
         return "\n".join([*lines, "no flexible-arm estimators are registered"])
     res = run_flex_bench(n=n, seed=seed, methods=methods, progress=progress)

@@ -99,6 +99,8 @@ class FlexEstimator:
     """Base class: holds the scene; subclasses implement :meth:`estimate`."""
 
     name = "base"
+    #: True for methods that need a sequence (a tracker); the benchmark runs them on sequences only.
+    temporal = False
 
     def __init__(self, scene, **options) -> None:
         self.scene = scene

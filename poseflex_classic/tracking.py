@@ -396,6 +396,7 @@ class TrackingEstimator(FlexEstimator):
     """
 
     name = "track"
+    temporal = True
 
     def __init__(
         self,
