@@ -42,7 +42,7 @@ from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 from skimage.morphology import skeletonize
 
-from .arm import ArmConfig, PCCPose, canonical_array, wrap_angle
+from .arm import ArmConfig, PCCPose, canonical_array, rotation_yaw_roll, wrap_angle
 from .bezier import BezierFit, fit_bezier
 from .camera import invert_transform, transform_points, undistort_points
 from .estimators import FlexEstimator, FlexFrame, FlexResult
@@ -469,28 +469,31 @@ class _Backbone:
         self.n = arm.n_segments
 
     def __call__(self, q) -> np.ndarray:
+        """Backbone points ``(M, 3)`` for a pose ``(n + 2,)``, or ``(B, M, 3)`` for ``(B, n + 2)``."""
         q = np.asarray(q, dtype=float)
-        theta = np.concatenate([[0.0], q[: self.n], [0.0]])
+        Q = np.atleast_2d(q)
+        B, n = len(Q), self.n
+        theta = np.zeros((B, n + 2))
+        theta[:, 1 : n + 1] = Q[:, :n]
         L = self.lengths
-        kappa = np.where(L > 0, theta / np.where(L > 0, L, 1.0), 0.0)
+        kappa = theta * np.where(L > 0, 1.0 / np.where(L > 0, L, 1.0), 0.0)
         # base position and heading of every part
-        heads = np.concatenate([[0.0], np.cumsum(theta)[:-1]])
-        phi_end = theta
-        ex = L * np.sinc(phi_end / np.pi)
-        ey = L * 0.5 * phi_end * np.sinc(0.5 * phi_end / np.pi) ** 2
+        heads = np.concatenate([np.zeros((B, 1)), np.cumsum(theta, axis=1)[:, :-1]], axis=1)
+        ex = L * np.sinc(theta / np.pi)
+        ey = L * 0.5 * theta * np.sinc(0.5 * theta / np.pi) ** 2
         ch, sh = np.cos(heads), np.sin(heads)
-        bx = np.concatenate([[0.0], np.cumsum(ch * ex - sh * ey)[:-1]])
-        by = np.concatenate([[0.0], np.cumsum(sh * ex + ch * ey)[:-1]])
-        p = self.part
-        phi = kappa[p] * self.u
-        dx = self.u * np.sinc(phi / np.pi)
-        dy = self.u * 0.5 * phi * np.sinc(0.5 * phi / np.pi) ** 2
-        x = bx[p] + ch[p] * dx - sh[p] * dy
-        y = by[p] + sh[p] * dx + ch[p] * dy
-        from .arm import rotation_yaw_roll
-
-        R = rotation_yaw_roll(q[-2], q[-1])
-        return np.outer(x, R[:, 0]) + np.outer(y, R[:, 1])
+        zero = np.zeros((B, 1))
+        bx = np.concatenate([zero, np.cumsum(ch * ex - sh * ey, axis=1)[:, :-1]], axis=1)
+        by = np.concatenate([zero, np.cumsum(sh * ex + ch * ey, axis=1)[:, :-1]], axis=1)
+        p, u = self.part, self.u
+        phi = kappa[:, p] * u
+        dx = u * np.sinc(phi / np.pi)
+        dy = u * 0.5 * phi * np.sinc(0.5 * phi / np.pi) ** 2
+        x = bx[:, p] + ch[:, p] * dx - sh[:, p] * dy
+        y = by[:, p] + sh[:, p] * dx + ch[:, p] * dy
+        R = rotation_yaw_roll(Q[:, -2], Q[:, -1])
+        P = x[..., None] * R[:, None, :, 0] + y[..., None] * R[:, None, :, 1]
+        return P[0] if q.ndim == 1 else P
 
 
 def _point_to_polyline(obs_xy, model_xy):
@@ -617,6 +620,467 @@ def fit_pcc_to_points(
     return PCCFit(q, std, float(sol.cost), bool(sol.success), int(sol.nfev), str(sol.message))
 
 
+def _closest_on_polylines(obs_xy, model_xy, model_val):
+    """Closest point of each observation on each of ``B`` polylines, and a value there.
+
+    ``obs_xy`` is ``(K, 2)``, ``model_xy`` ``(B, M, 2)``, ``model_val`` ``(B, M)``; returns the
+    closest points ``(B, K, 2)``, the value interpolated there ``(B, K)`` and the fraction of
+    arc length ``(B, K)`` (segment index plus fraction, over ``M - 1``).
+    """
+    B, M, _ = model_xy.shape
+    d2 = (model_xy**2).sum(-1)[:, None, :] - 2.0 * np.einsum("kd,bmd->bkm", obs_xy, model_xy)
+    j = np.argmin(d2, axis=2)
+    bi = np.arange(B)[:, None]
+    best = None
+    for lo in (np.clip(j - 1, 0, M - 2), np.clip(j, 0, M - 2)):
+        a, b = model_xy[bi, lo], model_xy[bi, lo + 1]
+        ab = b - a
+        f = np.clip(
+            ((obs_xy[None] - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-18), 0.0, 1.0
+        )
+        pt = a + f[..., None] * ab
+        dd = ((obs_xy[None] - pt) ** 2).sum(-1)
+        if best is None:
+            best = [pt, lo, f, dd]
+        else:
+            better = dd < best[3]
+            best = [
+                np.where(better[..., None], pt, best[0]),
+                np.where(better, lo, best[1]),
+                np.where(better, f, best[2]),
+                np.where(better, dd, best[3]),
+            ]
+    pt, lo, f, _ = best
+    val = model_val[bi, lo] + f * (model_val[bi, lo + 1] - model_val[bi, lo])
+    return pt, val, (lo + f) / (M - 1)
+
+
+def fit_pcc_to_curve(
+    arm: ArmConfig,
+    T_cam_robot,
+    curve_xy,
+    half_angle,
+    q0,
+    *,
+    f_px: float = 300.0,
+    tip_xy=None,
+    tip_s: float | None = None,
+    sigma_px: float = 1.0,
+    sigma_width_px: float = 0.5,
+    sigma_tip_px: float = 2.0,
+    n_model: int = 37,
+    max_iter: int = 12,
+    loss_scale: float = 3.0,
+) -> PCCFit:
+    """Fit the PCC pose to the 2D skeleton curve and its width profile (Gauss-Newton / LM).
+
+    The model's backbone (root and root tangent fixed by the robot frame, every part at its
+    known length) is projected into normalised image coordinates. Each observed curve point
+    ``o_k`` is matched to the closest point of the projected backbone; its residuals are the
+    image offset ``f (x - o_k) / sigma_px`` (two components) and, where a half-angle ``a_k`` was
+    measured, the width residual ``f (asin(r / rho) - a_k) / sigma_width_px`` with ``rho`` the
+    range of the matched backbone point (the projected half-width ``f r / Z`` in the
+    undistorted, any-direction form). The observed tip pins the model's point at ``tip_s``.
+    A Cauchy loss (scale ``loss_scale``) is applied by iterative reweighting.
+
+    The Jacobian is a forward difference over all parameters at once: the backbone of the
+    ``n + 3`` poses is one batched evaluation (:class:`_Backbone`). Several starting poses may
+    be given; the one with the lowest final cost wins.
+
+    Parameters
+    ----------
+    arm : ArmConfig
+    T_cam_robot : (4, 4) array_like
+    curve_xy : (K, 2) array_like
+        Normalised (undistorted) image coordinates of the skeleton curve, root to tip.
+    half_angle : (K,) array_like
+        Measured half-angle (rad) at each curve point; NaN where not measured.
+    q0 : (n + 2,) or (S, n + 2) array_like
+        Starting pose(s).
+
+    Returns
+    -------
+    PCCFit
+    """
+    T = np.asarray(T_cam_robot, dtype=float)
+    R, t = T[:3, :3], T[:3, 3]
+    O = np.asarray(curve_xy, dtype=float)
+    A = np.asarray(half_angle, dtype=float)
+    has_a = np.isfinite(A)
+    A = np.where(has_a, A, 0.0)
+    n = arm.n_segments
+    use_tip = tip_xy is not None and tip_s is not None
+    s = np.linspace(0.0, arm.length, n_model)
+    chain = _Backbone(arm, np.append(s, tip_s) if use_tip else s)
+    tip_xy = np.asarray(tip_xy, dtype=float) if use_tip else None
+    k_img, k_w, k_tip = f_px / sigma_px, f_px / sigma_width_px, f_px / sigma_tip_px
+    lo = np.concatenate([np.full(n, -arm.bend_limit), [-arm.yaw_limit, -np.inf]])
+    hi = -lo
+
+    def residuals(Q):
+        P = chain(Q) @ R.T + t  # (B, M', 3)
+        z = np.maximum(P[..., 2], 1e-3)
+        xy = P[..., :2] / z[..., None]
+        rho = np.sqrt((P**2).sum(-1))
+        m = len(s)
+        a_model = np.arcsin(np.clip(arm.radius / np.maximum(rho[:, :m], arm.radius), 0, 1))
+        pt, a_at, _ = _closest_on_polylines(O, xy[:, :m], a_model)
+        parts = [((pt - O[None]) * k_img).reshape(len(Q), -1), (a_at - A) * (k_w * has_a)]
+        if use_tip:
+            parts.append((xy[:, -1] - tip_xy) * k_tip)
+        return np.concatenate(parts, axis=1)
+
+    h = 1e-5
+    eye = np.eye(n + 2) * h
+    starts = np.atleast_2d(np.asarray(q0, dtype=float))
+    best = None
+    for x0 in starts:
+        x = np.clip(x0, lo, hi)
+        lam = 1e-3
+        it = 0
+        for it in range(1, max_iter + 1):  # noqa: B007
+            rr = residuals(np.vstack([x, x + eye]))
+            r0 = rr[0]
+            J = (rr[1:] - r0).T / h
+            w = 1.0 / (1.0 + (r0 / loss_scale) ** 2)
+            cost0 = 0.5 * loss_scale**2 * np.log1p((r0 / loss_scale) ** 2).sum()
+            JW = J.T * w
+            H = JW @ J
+            g = JW @ r0
+            improved = False
+            for _ in range(6):
+                step = np.linalg.solve(H + lam * (np.diag(np.diag(H)) + 1e-9 * np.eye(n + 2)), -g)
+                xn = np.clip(x + step, lo, hi)
+                rn = residuals(xn[None])[0]
+                cn = 0.5 * loss_scale**2 * np.log1p((rn / loss_scale) ** 2).sum()
+                if cn < cost0:
+                    x, lam, improved = xn, max(lam / 5.0, 1e-7), True
+                    break
+                lam *= 8.0
+            if not improved or np.max(np.abs(step)) < 1e-5:
+                break
+        r0 = residuals(x[None])[0]
+        cost = 0.5 * loss_scale**2 * np.log1p((r0 / loss_scale) ** 2).sum()
+        if best is None or cost < best[1]:
+            best = (x, cost, it, r0, J, w)
+    x, cost, it, r0, J, w = best
+    q = x.copy()
+    q[-1] = wrap_angle(q[-1])
+    dof = max(r0.size - q.size, 1)
+    try:
+        cov = np.linalg.inv((J.T * w) @ J) * (2.0 * cost / dof)
+        std = np.sqrt(np.clip(np.diag(cov), 0, None))
+    except np.linalg.LinAlgError:
+        std = np.full(q.size, np.nan)
+    return PCCFit(q, std, float(cost), True, int(it), "lm")
+
+
+def signed_edge_distance(mask) -> np.ndarray:
+    """Signed distance (px) to the mask's boundary: positive inside, zero on the edge.
+
+    The edge lies halfway between a boundary pixel's centre and its outside neighbour's, so
+    bilinear interpolation of this field puts the zero crossing at the pixel edge (sub-pixel).
+    Pixels outside the image count as neither inside nor outside (the border is not an edge).
+    """
+    m = np.asarray(mask, np.uint8)
+    pad = cv2.copyMakeBorder(m, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
+    din = cv2.distanceTransform(pad, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+    dout = cv2.distanceTransform(1 - pad, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+    return np.where(m > 0, din - 0.5, 0.5 - dout).astype(np.float64)
+
+
+def _bilinear(field, u, v):
+    """``field`` at sub-pixel ``(u, v)`` (clamped to the field); same shape as ``u``."""
+    H, W = field.shape
+    u = np.clip(u, 0.0, W - 1.000001)
+    v = np.clip(v, 0.0, H - 1.000001)
+    u0, v0 = u.astype(np.int64), v.astype(np.int64)
+    fu, fv = u - u0, v - v0
+    f00 = field[v0, u0]
+    f01 = field[v0, u0 + 1]
+    f10 = field[v0 + 1, u0]
+    f11 = field[v0 + 1, u0 + 1]
+    return (f00 * (1 - fu) + f01 * fu) * (1 - fv) + (f10 * (1 - fu) + f11 * fu) * fv
+
+
+class _Projector:
+    """Batched pinhole + OpenCV distortion (up to k1, k2, p1, p2, k3, k4, k5, k6) to pixels."""
+
+    def __init__(self, camera) -> None:
+        k = np.zeros(8)
+        d = np.asarray(camera.dist, dtype=float).ravel()[:8]
+        k[: d.size] = d
+        self.k = k
+        self.K = np.asarray(camera.K, dtype=float)
+
+    def __call__(self, P) -> np.ndarray:
+        k1, k2, p1, p2, k3, k4, k5, k6 = self.k
+        z = np.maximum(P[..., 2], 1e-3)
+        x, y = P[..., 0] / z, P[..., 1] / z
+        r2 = x * x + y * y
+        rad = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+        xd = x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        K = self.K
+        return np.stack([K[0, 0] * xd + K[0, 2], K[1, 1] * yd + K[1, 2]], axis=-1)
+
+
+def _mask_residuals(
+    arm,
+    T_cam_robot,
+    camera,
+    edge_field,
+    *,
+    curve_px=None,
+    tip_px=None,
+    tip_dir=None,
+    origin_px=(0.0, 0.0),
+    sigma_edge_px: float = 0.5,
+    sigma_curve_px: float = 1.0,
+    sigma_tip_px: float = 1.0,
+    n_model: int = 37,
+    self_occlusion: bool = True,
+):
+    """The residual function of :func:`fit_pcc_to_mask`: poses ``(B, n + 2)`` -> ``(B, R)``."""
+    T = np.asarray(T_cam_robot, dtype=float)
+    R, t = T[:3, :3], T[:3, 3]
+    proj = _Projector(camera)
+    H, W = camera.shape
+    ou, ov = float(origin_px[0]), float(origin_px[1])
+    s = np.linspace(0.0, arm.length, n_model)
+    chain = _Backbone(arm, s)
+    rr = arm.radius
+    use_curve = curve_px is not None and len(curve_px) > 0
+    C = np.asarray(curve_px, dtype=float) if use_curve else None
+    use_tip = tip_px is not None and tip_dir is not None
+    if use_tip:
+        tip_px = np.asarray(tip_px, dtype=float)
+        tip_dir = np.asarray(tip_dir, dtype=float)
+        ang = np.linspace(0.0, 2.0 * np.pi, 12, endpoint=False)
+        ca, sa = np.cos(ang), np.sin(ang)
+
+    def residuals(Q):
+        P = chain(Q) @ R.T + t  # (B, M, 3)
+        tan = np.gradient(P, axis=1)
+        tan /= np.maximum(np.linalg.norm(tan, axis=-1, keepdims=True), 1e-12)
+        # silhouette generators: tangent points of the cross-section circle seen from the
+        # camera centre's projection onto its plane, at distance b from the axis
+        perp = P - (P * tan).sum(-1, keepdims=True) * tan
+        b = np.maximum(np.linalg.norm(perp, axis=-1, keepdims=True), 1e-9)
+        nrm = np.cross(tan, P) / b
+        c = np.minimum(rr / b, 0.99)
+        X0 = P - (rr * c / b) * perp
+        side = rr * np.sqrt(1.0 - c * c) * nrm
+        E = np.concatenate([X0 + side, X0 - side], axis=1)
+        uv = proj(E)
+        u, v = uv[..., 0], uv[..., 1]
+        seen = np.tile(b[..., 0] > 1.05 * rr, (1, 2))
+        inside = (u > 1.0) & (u < W - 2.0) & (v > 1.0) & (v < H - 2.0) & (E[..., 2] > 0.5) & seen
+        g = _bilinear(edge_field, u - ou, v - ov)
+        if self_occlusion:
+            # a generator hidden behind a nearer part of the tube need only be inside the mask
+            m = P.shape[1]
+            cen = 0.5 * (uv[:, :m] + uv[:, m:])
+            wid = 0.5 * np.linalg.norm(uv[:, :m] - uv[:, m:], axis=-1)
+            d2 = ((uv[:, :, None, :] - cen[:, None, :, :]) ** 2).sum(-1)  # (B, 2M, M)
+            zc = np.tile(P[..., 2], (1, 2))
+            nearer = P[:, None, :, 2] < zc[..., None] - 2.0 * rr
+            hidden = np.any(nearer & (d2 < (wid[:, None, :] - 1.0).clip(0) ** 2), axis=-1)
+            g = np.where(hidden, np.minimum(g, 0.0), g)
+        parts = [np.where(inside, g / sigma_edge_px, 0.0)]
+        if use_curve:
+            # coverage: every observed mask point lies inside the model's projected tube
+            m = P.shape[1]
+            axis_uv = 0.5 * (uv[:, :m] + uv[:, m:])
+            half = 0.5 * np.sqrt(((uv[:, :m] - uv[:, m:]) ** 2).sum(-1))
+            pt, w_at, _ = _closest_on_polylines(C, axis_uv, half)
+            dist = np.sqrt(((pt - C[None]) ** 2).sum(-1))
+            parts.append(np.maximum(dist - w_at, 0.0) / sigma_curve_px)
+        if use_tip:
+            Xe, te = P[:, -1], tan[:, -1]  # end disc centre and normal
+            a1 = np.cross(te, [1.0, 0.0, 0.0])
+            a1 = np.where(np.linalg.norm(a1, axis=-1, keepdims=True) < 1e-6, [0.0, 1.0, 0.0], a1)
+            a1 /= np.linalg.norm(a1, axis=-1, keepdims=True)
+            a2 = np.cross(te, a1)
+            rim = Xe[:, None] + rr * (ca[:, None] * a1[:, None] + sa[:, None] * a2[:, None])
+            along = (proj(rim) - tip_px) @ tip_dir
+            parts.append(along.max(axis=1, keepdims=True) / sigma_tip_px)
+        return np.concatenate(parts, axis=1)
+
+    return residuals
+
+
+def grid_starts(
+    arm: ArmConfig,
+    T_cam_robot,
+    camera,
+    edge_field,
+    *,
+    curve_px=None,
+    tip_px=None,
+    tip_dir=None,
+    origin_px=(0.0, 0.0),
+    n_best: int = 3,
+    shape=(6, 7, 3, 12),
+    loss_scale: float = 3.0,
+) -> np.ndarray:
+    """The ``n_best`` poses of a coarse grid with the lowest outline-and-tip cost.
+
+    The grid spans the bends (the first bend over ``[0.05, 1.3]`` after the canonical flip,
+    later ones over ``[-1.2, 1.2]`` rad), the yaw over ``[-0.25, 0.25]`` and the full roll;
+    each pose is scored by the robust cost of :func:`fit_pcc_to_mask`'s outline and tip terms
+    on a coarse backbone (13 samples), all in one batched evaluation.
+
+    Returns
+    -------
+    (n_best, n + 2) ndarray
+    """
+    n = arm.n_segments
+    na, nb, ng, nd = shape
+    axes = [np.linspace(0.05, 1.3, na)]
+    axes += [np.linspace(-1.2, 1.2, nb)] * (n - 1)
+    axes += [np.linspace(-0.25, 0.25, ng), np.linspace(-np.pi, np.pi, nd, endpoint=False)]
+    Q = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, n + 2)
+    res = _mask_residuals(
+        arm,
+        T_cam_robot,
+        camera,
+        edge_field,
+        curve_px=curve_px,
+        tip_px=tip_px,
+        tip_dir=tip_dir,
+        origin_px=origin_px,
+        n_model=13,
+    )
+    cost = np.empty(len(Q))
+    for i in range(0, len(Q), 512):
+        r = res(Q[i : i + 512])
+        cost[i : i + 512] = np.log1p((r / loss_scale) ** 2).sum(-1)
+    return Q[np.argsort(cost)[:n_best]]
+
+
+def fit_pcc_to_mask(
+    arm: ArmConfig,
+    T_cam_robot,
+    camera,
+    edge_field,
+    q0,
+    *,
+    curve_px=None,
+    tip_px=None,
+    tip_dir=None,
+    origin_px=(0.0, 0.0),
+    sigma_edge_px: float = 0.5,
+    sigma_curve_px: float = 1.0,
+    sigma_tip_px: float = 1.0,
+    n_model: int = 37,
+    max_iter: int = 15,
+    loss_scale: float = 3.0,
+    self_occlusion: bool = True,
+) -> PCCFit:
+    """Fit the PCC pose to the mask's outline, the skeleton curve and the tip, in pixels.
+
+    The model is the tube itself: at each of ``n_model`` backbone samples ``X`` (camera frame,
+    root and root tangent fixed by the robot frame, every part at its known length) the two
+    points ``X +- r n`` with ``n`` normal to both the backbone tangent and the viewing ray are
+    where the tube's silhouette is generated (exact for a straight tube). They are projected
+    through the full distortion model and each should lie on the mask's edge: its residual is
+    the signed edge distance there (:func:`signed_edge_distance`, sub-pixel) over
+    ``sigma_edge_px``. Samples that project outside the image (or within a pixel of its border)
+    give no residual. The skeleton curve, where given, adds a weak point-to-polyline term (the
+    skeleton of a foreshortened tube runs off the projected axis by several pixels, hence the
+    large ``sigma_curve_px``); the observed tip, the mask's far end along ``tip_dir``, is matched
+    by the model's end disc's farthest rim point along the same direction. A Cauchy loss of
+    scale ``loss_scale`` (in sigmas) handles edges hidden by the arm itself or cut by occluders.
+
+    Levenberg-Marquardt with a forward-difference Jacobian: the ``n + 3`` poses of one
+    Jacobian are one batched evaluation. Several starting poses may be given (``(S, n + 2)``);
+    the lowest final cost wins.
+
+    Parameters
+    ----------
+    arm : ArmConfig
+    T_cam_robot : (4, 4) array_like
+    camera : Camera
+    edge_field : (h, w) ndarray
+        Signed edge distance of the mask, possibly of a crop whose top-left pixel is
+        ``origin_px`` in the image.
+    q0 : (n + 2,) or (S, n + 2) array_like
+    curve_px : (K, 2) array_like, optional
+        Skeleton curve (image pixels).
+    tip_px, tip_dir : (2,) array_like, optional
+        Observed tip (image pixels) and the unit direction it was searched along.
+
+    Returns
+    -------
+    PCCFit
+    """
+    n = arm.n_segments
+    residuals = _mask_residuals(
+        arm,
+        T_cam_robot,
+        camera,
+        edge_field,
+        curve_px=curve_px,
+        tip_px=tip_px,
+        tip_dir=tip_dir,
+        origin_px=origin_px,
+        sigma_edge_px=sigma_edge_px,
+        sigma_curve_px=sigma_curve_px,
+        sigma_tip_px=sigma_tip_px,
+        n_model=n_model,
+        self_occlusion=self_occlusion,
+    )
+    lo = np.concatenate([np.full(n, -arm.bend_limit), [-arm.yaw_limit, -np.inf]])
+    hi = -lo
+    def robust(r):
+        return 0.5 * loss_scale**2 * np.log1p((r / loss_scale) ** 2).sum(-1)
+
+    h = 1e-5
+    eye = np.eye(n + 2) * h
+    starts = np.atleast_2d(np.asarray(q0, dtype=float))
+    best = None
+    for x0 in starts:
+        x = np.clip(x0, lo, hi)
+        lam = 1e-2
+        it = 0
+        J, w = np.zeros((1, n + 2)), np.ones(1)
+        for it in range(1, max_iter + 1):  # noqa: B007
+            rb = residuals(np.vstack([x, x + eye]))
+            r0 = rb[0]
+            J = (rb[1:] - r0).T / h
+            w = 1.0 / (1.0 + (r0 / loss_scale) ** 2)
+            cost0 = robust(r0)
+            JW = J.T * w
+            Hm = JW @ J
+            g = JW @ r0
+            improved = False
+            for _ in range(6):
+                damp = lam * (np.diag(np.diag(Hm)) + 1e-6 * np.eye(n + 2))
+                step = np.linalg.solve(Hm + damp, -g)
+                xn = np.clip(x + step, lo, hi)
+                if robust(residuals(xn[None])[0]) < cost0:
+                    x, lam, improved = xn, max(lam / 5.0, 1e-7), True
+                    break
+                lam *= 8.0
+            if not improved or np.max(np.abs(step)) < 1e-5:
+                break
+        r0 = residuals(x[None])[0]
+        cost = float(robust(r0))
+        if best is None or cost < best[1]:
+            best = (x, cost, it, r0, J, w)
+    x, cost, it, r0, J, w = best
+    q = x.copy()
+    q[-1] = wrap_angle(q[-1])
+    dof = max(int(np.count_nonzero(r0)) - q.size, 1)
+    try:
+        cov = np.linalg.inv((J.T * w) @ J) * (2.0 * cost / dof)
+        std = np.sqrt(np.clip(np.diag(cov), 0, None))
+    except np.linalg.LinAlgError:
+        std = np.full(q.size, np.nan)
+    return PCCFit(q, std, cost, True, int(it), "lm")
+
+
 # --------------------------------------------------------------------------- estimator
 
 
@@ -661,8 +1125,11 @@ class SkeletonEstimator(FlexEstimator):
         self.min_length_px = float(options.get("min_length_px", 15.0))
         self.tip_offset = float(options.get("tip_offset", 1.0))  # in radii, see _tip
         self.tip_model_offset = float(options.get("tip_model_offset", 0.0))  # radii before the end
-        self.use_tip = bool(options.get("use_tip", True))
-        self.range_scale = float(options.get("range_scale", 1.0))
+        self.use_tip = bool(options.get("use_tip", False))
+        self.n_outline = int(options.get("n_outline", 60))
+        self.grid_stride = int(options.get("grid_stride", 4))
+        self.n_grid = int(options.get("n_grid", 3))
+        self.max_iter = int(options.get("max_iter", 15))
         self.T_robot_cam = invert_transform(scene.T_cam_robot)
 
     def _mask_of(self, frame: FlexFrame):
@@ -710,10 +1177,61 @@ class SkeletonEstimator(FlexEstimator):
             "tip_px": tip_px if tip_ok else None,
             "mask_area": int(mask.sum()),
         }
-        if valid.sum() < 4:
-            # typically the arm curls back over itself and the mask is one blob
-            return FlexResult.failed("no-depth", **extras)
-        P_cam = pts_cam[valid]
+        extras.update(
+            points_cam=np.where(valid[:, None], pts_cam, np.nan),
+            points_robot=np.where(
+                valid[:, None], transform_points(self.T_robot_cam, pts_cam), np.nan
+            ),
+            valid=valid,
+        )
+        starts = []
+        if valid.sum() >= 4:
+            starts.append(self._closed_form(pts_cam[valid], curve[valid], tip_px, tip_ok, path))
+            extras["initial_pose"] = starts[0]
+        if not self.refine:
+            if not starts:
+                # typically the arm curls back over itself and the mask is one blob
+                return FlexResult.failed("no-depth", **extras)
+            return FlexResult(PCCPose.from_array(canonical_array(starts[0])), "ok", extras=extras)
+        use_tip = self.use_tip and tip_ok and not path.tip_on_border
+        tip_dir = None
+        if use_tip:
+            d = bez.tangent(np.array([1.0]))[0]
+            tip_dir = d / max(np.linalg.norm(d), 1e-12)
+        field, origin = self._edge_field(mask)
+        kw = dict(tip_px=tip_px if use_tip else None, tip_dir=tip_dir, origin_px=origin)
+        cover = self._coverage_points(curve, contour, cborder, tip_px if tip_ok else None)
+        if self.n_grid > 0 or not starts:
+            grid = grid_starts(
+                arm,
+                self.scene.T_cam_robot,
+                cam,
+                field,
+                curve_px=cover[:: self.grid_stride],
+                n_best=max(self.n_grid, 1),
+                **kw,
+            )
+            starts.extend(grid)
+        fit = fit_pcc_to_mask(
+            arm,
+            self.scene.T_cam_robot,
+            cam,
+            field,
+            np.array(starts),
+            curve_px=cover,
+            max_iter=self.max_iter,
+            **kw,
+        )
+        q, std, cost = fit.q, fit.std, fit.cost
+        extras.update(fit_cost=fit.cost, fit_nfev=fit.nfev)
+        qc = canonical_array(q)
+        if std is not None and not np.all(np.isfinite(std)):
+            std = None
+        return FlexResult(PCCPose.from_array(qc), "ok", cost, std, extras)
+
+    def _closed_form(self, P_cam, curve_valid, tip_px, tip_ok, path):
+        """Closed-form pose from lifted axis points (see :func:`initial_pose`)."""
+        arm, cam = self.scene.arm, self.scene.camera
         P_rob = transform_points(self.T_robot_cam, P_cam)
         # arc lengths: 3D distances along the lifted curve, counted back from the tip
         seg = np.linalg.norm(np.diff(P_rob, axis=0), axis=1)
@@ -721,42 +1239,29 @@ class SkeletonEstimator(FlexEstimator):
         tip_s = arm.length - self.tip_offset * arm.radius
         if tip_ok and not path.tip_on_border:
             # distance from the last valid point to the tip, at that point's depth
-            gap = np.linalg.norm(P_cam[-1]) * (np.linalg.norm(tip_px - curve[valid][-1]) / cam.fx)
+            gap = np.linalg.norm(P_cam[-1]) * (np.linalg.norm(tip_px - curve_valid[-1]) / cam.fx)
             s_pts = tip_s - (cum[-1] - cum) - gap
         else:
             s_pts = arm.length - (cum[-1] - cum) - arm.tip_length
-        q0 = initial_pose(arm, P_rob, s_pts)
-        q = q0
-        extras.update(
-            points_cam=np.where(valid[:, None], pts_cam, np.nan),
-            points_robot=np.where(
-                valid[:, None], transform_points(self.T_robot_cam, pts_cam), np.nan
-            ),
-            valid=valid,
-            initial_pose=q0,
-        )
-        std = None
-        cost = float("nan")
-        if self.refine:
-            tip_xy = None
-            if self.use_tip and tip_ok and not path.tip_on_border:
-                tip_xy = undistort_points(cam, tip_px[None])[0]
-            fit = fit_pcc_to_points(
-                arm,
-                self.scene.T_cam_robot,
-                P_cam,
-                q0,
-                f_px=cam.fx,
-                tip_xy=tip_xy,
-                tip_s=arm.length - self.tip_model_offset * arm.radius,
-                range_scale=self.range_scale,
-            )
-            q, std, cost = fit.q, fit.std, fit.cost
-            extras.update(fit_cost=fit.cost, fit_nfev=fit.nfev)
-        qc = canonical_array(q)
-        if std is not None and not np.all(np.isfinite(std)):
-            std = None
-        return FlexResult(PCCPose.from_array(qc), "ok", cost, std, extras)
+        return initial_pose(arm, P_rob, s_pts)
+
+    def _coverage_points(self, curve, contour, on_border, tip_px):
+        """Mask points the model's tube must cover: skeleton curve, outline, tip (px)."""
+        c = contour[~on_border]
+        step = max(1, len(c) // self.n_outline)
+        pts = [curve, c[::step]]
+        if tip_px is not None:
+            pts.append(np.asarray(tip_px, dtype=float)[None])
+        return np.vstack(pts)
+
+    @staticmethod
+    def _edge_field(mask, margin: int = 8):
+        """Signed edge distance of the mask's bounding box plus a margin, and its origin."""
+        H, W = mask.shape
+        ys, xs = np.nonzero(mask)
+        y0, y1 = max(int(ys.min()) - margin, 0), min(int(ys.max()) + margin + 1, H)
+        x0, x1 = max(int(xs.min()) - margin, 0), min(int(xs.max()) + margin + 1, W)
+        return signed_edge_distance(mask[y0:y1, x0:x1]), (x0, y0)
 
     def _tip(self, mask, bez: BezierFit):
         """The mask's far end along the curve's end tangent (distorted px), and whether found."""
