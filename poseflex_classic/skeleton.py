@@ -840,8 +840,13 @@ def _mask_residuals(
     sigma_tip_px: float = 1.0,
     n_model: int = 37,
     self_occlusion: bool = True,
+    compiled: bool = True,
 ):
-    """The residual function of :func:`fit_pcc_to_mask`: poses ``(B, n + 2)`` -> ``(B, R)``."""
+    """The residual function of :func:`fit_pcc_to_mask`: poses ``(B, n + 2)`` -> ``(B, R)``.
+
+    ``compiled`` selects the numba kernel (:mod:`poseflex_classic._skeleton_kernel`) where it
+    applies (no tip term); the numpy code below is its reference.
+    """
     T = np.asarray(T_cam_robot, dtype=float)
     R, t = T[:3, :3], T[:3, 3]
     proj = _Projector(camera)
@@ -852,6 +857,7 @@ def _mask_residuals(
     rr = arm.radius
     use_curve = curve_px is not None and len(curve_px) > 0
     C = np.asarray(curve_px, dtype=float) if use_curve else None
+    C2 = (C * C).sum(-1) if use_curve else None
     use_tip = tip_px is not None and tip_dir is not None
     if use_tip:
         tip_px = np.asarray(tip_px, dtype=float)
@@ -859,15 +865,45 @@ def _mask_residuals(
         ang = np.linspace(0.0, 2.0 * np.pi, 12, endpoint=False)
         ca, sa = np.cos(ang), np.sin(ang)
 
+    if compiled and not use_tip:
+        from ._skeleton_kernel import tube_residuals
+
+        args = (
+            np.ascontiguousarray(chain.lengths, dtype=float),
+            np.ascontiguousarray(chain.part, dtype=np.int64),
+            np.ascontiguousarray(chain.u, dtype=float),
+            np.ascontiguousarray(R),
+            np.ascontiguousarray(t),
+            proj.K,
+            proj.k,
+            np.ascontiguousarray(edge_field, dtype=float),
+            ou,
+            ov,
+            float(W),
+            float(H),
+            float(rr),
+            np.ascontiguousarray(C if use_curve else np.zeros((0, 2))),
+            float(sigma_edge_px),
+            float(sigma_curve_px),
+            bool(self_occlusion),
+        )
+
+        def fast(Q):
+            return tube_residuals(np.ascontiguousarray(np.atleast_2d(Q), dtype=float), *args)
+
+        return fast
+
     def residuals(Q):
         P = chain(Q) @ R.T + t  # (B, M, 3)
         tan = np.gradient(P, axis=1)
-        tan /= np.maximum(np.linalg.norm(tan, axis=-1, keepdims=True), 1e-12)
+        tan /= np.maximum(np.sqrt((tan * tan).sum(-1, keepdims=True)), 1e-12)
         # silhouette generators: tangent points of the cross-section circle seen from the
         # camera centre's projection onto its plane, at distance b from the axis
         perp = P - (P * tan).sum(-1, keepdims=True) * tan
-        b = np.maximum(np.linalg.norm(perp, axis=-1, keepdims=True), 1e-9)
-        nrm = np.cross(tan, P) / b
+        b = np.maximum(np.sqrt((perp * perp).sum(-1, keepdims=True)), 1e-9)
+        tx, ty, tz = tan[..., 0], tan[..., 1], tan[..., 2]
+        px, py, pz = P[..., 0], P[..., 1], P[..., 2]
+        nrm = np.stack([ty * pz - tz * py, tz * px - tx * pz, tx * py - ty * px], -1) / b
         c = np.minimum(rr / b, 0.99)
         X0 = P - (rr * c / b) * perp
         side = rr * np.sqrt(1.0 - c * c) * nrm
@@ -877,25 +913,27 @@ def _mask_residuals(
         seen = np.tile(b[..., 0] > 1.05 * rr, (1, 2))
         inside = (u > 1.0) & (u < W - 2.0) & (v > 1.0) & (v < H - 2.0) & (E[..., 2] > 0.5) & seen
         g = _bilinear(edge_field, u - ou, v - ov)
+        m = P.shape[1]
+        cen = 0.5 * (uv[:, :m] + uv[:, m:])  # projected axis and half-width of each sample
+        wid = 0.5 * np.sqrt(((uv[:, :m] - uv[:, m:]) ** 2).sum(-1))
         if self_occlusion:
             # a generator hidden behind a nearer part of the tube need only be inside the mask
-            m = P.shape[1]
-            cen = 0.5 * (uv[:, :m] + uv[:, m:])
-            wid = 0.5 * np.linalg.norm(uv[:, :m] - uv[:, m:], axis=-1)
-            d2 = ((uv[:, :, None, :] - cen[:, None, :, :]) ** 2).sum(-1)  # (B, 2M, M)
-            zc = np.tile(P[..., 2], (1, 2))
-            nearer = P[:, None, :, 2] < zc[..., None] - 2.0 * rr
-            hidden = np.any(nearer & (d2 < (wid[:, None, :] - 1.0).clip(0) ** 2), axis=-1)
+            cc = (cen * cen).sum(-1)
+            d2 = (uv * uv).sum(-1)[:, :, None] + cc[:, None, :]
+            d2 -= 2.0 * np.einsum("bkd,bmd->bkm", uv, cen)  # (B, 2M, M)
+            zc = np.tile(pz, (1, 2))
+            # hidden: inside the disc of a sample nearer by more than a diameter
+            reach = np.where(pz[:, None, :] < zc[..., None] - 2.0 * rr, wid[:, None, :] - 1.0, 0.0)
+            hidden = np.any(d2 < np.maximum(reach, 0.0) ** 2, axis=-1)
             g = np.where(hidden, np.minimum(g, 0.0), g)
         parts = [np.where(inside, g / sigma_edge_px, 0.0)]
         if use_curve:
-            # coverage: every observed mask point lies inside the model's projected tube
-            m = P.shape[1]
-            axis_uv = 0.5 * (uv[:, :m] + uv[:, m:])
-            half = 0.5 * np.sqrt(((uv[:, :m] - uv[:, m:]) ** 2).sum(-1))
-            pt, w_at, _ = _closest_on_polylines(C, axis_uv, half)
-            dist = np.sqrt(((pt - C[None]) ** 2).sum(-1))
-            parts.append(np.maximum(dist - w_at, 0.0) / sigma_curve_px)
+            # coverage: every observed mask point lies inside the model's projected tube (the
+            # union of the samples' discs, dense enough at the default sampling)
+            d2 = C2[None, :, None] + (cen * cen).sum(-1)[:, None, :]
+            d2 -= 2.0 * np.einsum("kd,bmd->bkm", C, cen)
+            gap = np.sqrt(np.maximum(d2, 0.0)) - wid[:, None, :]  # (B, K, M)
+            parts.append(np.maximum(gap.min(-1), 0.0) / sigma_curve_px)
         if use_tip:
             Xe, te = P[:, -1], tan[:, -1]  # end disc centre and normal
             a1 = np.cross(te, [1.0, 0.0, 0.0])
@@ -922,6 +960,7 @@ def grid_starts(
     origin_px=(0.0, 0.0),
     n_best: int = 3,
     shape=(6, 7, 3, 12),
+    n_model: int = 11,
     loss_scale: float = 3.0,
 ) -> np.ndarray:
     """The ``n_best`` poses of a coarse grid with the lowest outline-and-tip cost.
@@ -950,7 +989,8 @@ def grid_starts(
         tip_px=tip_px,
         tip_dir=tip_dir,
         origin_px=origin_px,
-        n_model=13,
+        n_model=n_model,
+        self_occlusion=False,
     )
     cost = np.empty(len(Q))
     for i in range(0, len(Q), 512):
@@ -974,7 +1014,8 @@ def fit_pcc_to_mask(
     sigma_curve_px: float = 1.0,
     sigma_tip_px: float = 1.0,
     n_model: int = 37,
-    max_iter: int = 15,
+    max_iter: int = 12,
+    n_multi: int = 4,
     loss_scale: float = 3.0,
     self_occlusion: bool = True,
 ) -> PCCFit:
@@ -1036,40 +1077,44 @@ def fit_pcc_to_mask(
     def robust(r):
         return 0.5 * loss_scale**2 * np.log1p((r / loss_scale) ** 2).sum(-1)
 
+    p = n + 2
     h = 1e-5
-    eye = np.eye(n + 2) * h
-    starts = np.atleast_2d(np.asarray(q0, dtype=float))
-    best = None
-    for x0 in starts:
-        x = np.clip(x0, lo, hi)
-        lam = 1e-2
-        it = 0
-        J, w = np.zeros((1, n + 2)), np.ones(1)
-        for it in range(1, max_iter + 1):  # noqa: B007
-            rb = residuals(np.vstack([x, x + eye]))
-            r0 = rb[0]
-            J = (rb[1:] - r0).T / h
-            w = 1.0 / (1.0 + (r0 / loss_scale) ** 2)
-            cost0 = robust(r0)
-            JW = J.T * w
-            Hm = JW @ J
-            g = JW @ r0
-            improved = False
-            for _ in range(6):
-                damp = lam * (np.diag(np.diag(Hm)) + 1e-6 * np.eye(n + 2))
-                step = np.linalg.solve(Hm + damp, -g)
-                xn = np.clip(x + step, lo, hi)
-                if robust(residuals(xn[None])[0]) < cost0:
-                    x, lam, improved = xn, max(lam / 5.0, 1e-7), True
-                    break
-                lam *= 8.0
-            if not improved or np.max(np.abs(step)) < 1e-5:
-                break
-        r0 = residuals(x[None])[0]
-        cost = float(robust(r0))
-        if best is None or cost < best[1]:
-            best = (x, cost, it, r0, J, w)
-    x, cost, it, r0, J, w = best
+    offsets = np.vstack([np.zeros(p), np.eye(p) * h])  # each pose and its p perturbations
+
+    def evaluate(X):
+        """Residuals (S, R), Jacobians (S, R, p) and robust costs (S,) of poses X (S, p)."""
+        rb = residuals((X[:, None, :] + offsets[None]).reshape(-1, p)).reshape(len(X), p + 1, -1)
+        r0 = rb[:, 0]
+        J = np.swapaxes(rb[:, 1:] - r0[:, None], 1, 2) / h
+        return r0, J, robust(r0)
+
+    X = np.clip(np.atleast_2d(np.asarray(q0, dtype=float)), lo, hi)
+    r0, J, cost = evaluate(X)
+    lam = np.full(len(X), 1e-2)
+    it = 0
+    for it in range(1, max_iter + 1):
+        if it == n_multi + 1 and len(X) > 1:  # keep only the best start from here on
+            k = int(np.argmin(cost))
+            X, r0, J, cost, lam = X[k : k + 1], r0[k : k + 1], J[k : k + 1], cost[k : k + 1], lam[k : k + 1]
+        w = 1.0 / (1.0 + (r0 / loss_scale) ** 2)
+        JW = np.swapaxes(J, 1, 2) * w[:, None, :]
+        Hm = JW @ J
+        g = (JW @ r0[..., None])[..., 0]
+        diag = np.einsum("sii->si", Hm)
+        damp = lam[:, None, None] * (diag[:, :, None] * np.eye(p) + 1e-6 * np.eye(p))
+        step = np.linalg.solve(Hm + damp, -g[..., None])[..., 0]
+        Xn = np.clip(X + step, lo, hi)
+        rn, Jn, cn = evaluate(Xn)
+        ok = cn < cost
+        X = np.where(ok[:, None], Xn, X)
+        r0 = np.where(ok[:, None], rn, r0)
+        J = np.where(ok[:, None, None], Jn, J)
+        cost = np.where(ok, cn, cost)
+        lam = np.where(ok, np.maximum(lam / 5.0, 1e-7), lam * 8.0)
+        if np.all((np.abs(step).max(-1) < 1e-5) | (lam > 1e6)):
+            break
+    k = int(np.argmin(cost))
+    x, r0, J, w, cost = X[k], r0[k], J[k], 1.0 / (1.0 + (r0[k] / loss_scale) ** 2), float(cost[k])
     q = x.copy()
     q[-1] = wrap_angle(q[-1])
     dof = max(int(np.count_nonzero(r0)) - q.size, 1)
@@ -1127,9 +1172,10 @@ class SkeletonEstimator(FlexEstimator):
         self.tip_model_offset = float(options.get("tip_model_offset", 0.0))  # radii before the end
         self.use_tip = bool(options.get("use_tip", False))
         self.n_outline = int(options.get("n_outline", 60))
-        self.grid_stride = int(options.get("grid_stride", 4))
+        self.grid_stride = int(options.get("grid_stride", 6))
         self.n_grid = int(options.get("n_grid", 3))
-        self.max_iter = int(options.get("max_iter", 15))
+        self.max_iter = int(options.get("max_iter", 12))
+        self.hops = tuple(float(v) for v in options.get("hops", (0.4, 0.8)))
         self.T_robot_cam = invert_transform(scene.T_cam_robot)
 
     def _mask_of(self, frame: FlexFrame):
@@ -1222,6 +1268,27 @@ class SkeletonEstimator(FlexEstimator):
             max_iter=self.max_iter,
             **kw,
         )
+        if self.hops:
+            # the distal bend is the weakly observed one (it moves the tip mostly along the
+            # line of sight): restart from the fit with that bend stepped both ways
+            hop = []
+            for dq in self.hops:
+                for sign in (1.0, -1.0):
+                    x = fit.q.copy()
+                    x[arm.n_segments - 1] += sign * dq
+                    hop.append(x)
+            fit2 = fit_pcc_to_mask(
+                arm,
+                self.scene.T_cam_robot,
+                cam,
+                field,
+                np.array(hop),
+                curve_px=cover,
+                max_iter=self.max_iter,
+                **kw,
+            )
+            if fit2.cost < fit.cost:
+                fit = fit2
         q, std, cost = fit.q, fit.std, fit.cost
         extras.update(fit_cost=fit.cost, fit_nfev=fit.nfev)
         qc = canonical_array(q)

@@ -1,0 +1,167 @@
+"""Compiled residuals of the skeleton estimator's tube fit (numba; installed with skan).
+
+One function, :func:`tube_residuals`, the same residuals as the numpy reference in
+:func:`poseflex_classic.skeleton._mask_residuals` (outline generators on the signed edge
+distance, self-occlusion, coverage of mask points), for a batch of poses. The tests check the
+two against each other; the estimator uses this one because a Levenberg-Marquardt iteration
+on a handful of small arrays is dominated by numpy's per-call overhead.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+__all__ = ["tube_residuals"]
+
+
+@njit(cache=True)
+def _sinc(x):
+    if abs(x) < 1e-6:
+        return 1.0 - x * x / 6.0
+    return math.sin(x) / x
+
+
+@njit(cache=True)
+def _bilinear(field, u, v):
+    H, W = field.shape
+    u = min(max(u, 0.0), W - 1.000001)
+    v = min(max(v, 0.0), H - 1.000001)
+    u0, v0 = int(u), int(v)
+    fu, fv = u - u0, v - v0
+    top = field[v0, u0] * (1 - fu) + field[v0, u0 + 1] * fu
+    bot = field[v0 + 1, u0] * (1 - fu) + field[v0 + 1, u0 + 1] * fu
+    return top * (1 - fv) + bot * fv
+
+
+@njit(cache=True)
+def tube_residuals(
+    Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl
+):
+    """Residuals ``(B, 2M + len(C))`` of poses ``Q`` ``(B, n + 2)``; see the module docstring."""
+    B, p = Q.shape
+    n = p - 2
+    M = part.shape[0]
+    NP = lengths.shape[0]
+    KC = C.shape[0]
+    out = np.zeros((B, 2 * M + KC))
+    theta = np.zeros(NP)
+    bx, by, hd = np.zeros(NP), np.zeros(NP), np.zeros(NP)
+    Pc = np.zeros((M, 3))
+    tan = np.zeros((M, 3))
+    uv = np.zeros((2 * M, 2))
+    zg = np.zeros(2 * M)
+    ok = np.zeros(2 * M, np.bool_)
+    cen = np.zeros((M, 2))
+    wid = np.zeros(M)
+    k1, k2, p1, p2, k3, k4, k5, k6 = k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7]
+    for b in range(B):
+        for j in range(NP):
+            theta[j] = Q[b, j - 1] if 1 <= j <= n else 0.0
+        # base of every part
+        x0 = y0 = h0 = 0.0
+        for j in range(NP):
+            bx[j], by[j], hd[j] = x0, y0, h0
+            L, th = lengths[j], theta[j]
+            ex = L * _sinc(th)
+            ey = L * 0.5 * th * _sinc(0.5 * th) ** 2
+            ch, sh = math.cos(h0), math.sin(h0)
+            x0 += ch * ex - sh * ey
+            y0 += sh * ex + ch * ey
+            h0 += th
+        g, d = Q[b, p - 2], Q[b, p - 1]
+        cg, sg, cd, sd = math.cos(g), math.sin(g), math.cos(d), math.sin(d)
+        # R_e(d) R_y(-g): columns 0 and 1 (the planar x and y axes)
+        e0, e2 = cg, sg
+        # Ry columns: c0 = (cg, 0, sg), c1 = (0, 1, 0)
+        # R_e v = cd v + sd (e x v) + (1 - cd)(e.v) e
+        c0 = (cg, 0.0, sg)  # = e, so R_e c0 = e
+        r0 = (c0[0], c0[1], c0[2])
+        # e x (0,1,0) = (-e2, 0, e0); e.(0,1,0) = 0
+        r1 = (-sd * e2, cd, sd * e0)
+        for m in range(M):
+            jp = part[m]
+            L = lengths[jp]
+            kap = theta[jp] / L if L > 0 else 0.0
+            uu = u_s[m]
+            phi = kap * uu
+            dx = uu * _sinc(phi)
+            dy = uu * 0.5 * phi * _sinc(0.5 * phi) ** 2
+            ch, sh = math.cos(hd[jp]), math.sin(hd[jp])
+            x = bx[jp] + ch * dx - sh * dy
+            y = by[jp] + sh * dx + ch * dy
+            pr0 = x * r0[0] + y * r1[0]
+            pr1 = x * r0[1] + y * r1[1]
+            pr2 = x * r0[2] + y * r1[2]
+            for i in range(3):
+                Pc[m, i] = R[i, 0] * pr0 + R[i, 1] * pr1 + R[i, 2] * pr2 + t[i]
+        for m in range(M):
+            a = m + 1 if m + 1 < M else m
+            c = m - 1 if m > 0 else m
+            s = 0.5 if (m > 0 and m + 1 < M) else 1.0
+            nn = 0.0
+            for i in range(3):
+                tan[m, i] = (Pc[a, i] - Pc[c, i]) * s
+                nn += tan[m, i] ** 2
+            nn = max(math.sqrt(nn), 1e-12)
+            for i in range(3):
+                tan[m, i] /= nn
+        for m in range(M):
+            P0, P1, P2 = Pc[m, 0], Pc[m, 1], Pc[m, 2]
+            t0, t1, t2 = tan[m, 0], tan[m, 1], tan[m, 2]
+            dot = P0 * t0 + P1 * t1 + P2 * t2
+            q0, q1, q2 = P0 - dot * t0, P1 - dot * t1, P2 - dot * t2
+            bb = max(math.sqrt(q0 * q0 + q1 * q1 + q2 * q2), 1e-9)
+            n0 = (t1 * P2 - t2 * P1) / bb
+            n1 = (t2 * P0 - t0 * P2) / bb
+            n2 = (t0 * P1 - t1 * P0) / bb
+            cc = min(radius / bb, 0.99)
+            f = radius * cc / bb
+            X0, X1, X2 = P0 - f * q0, P1 - f * q1, P2 - f * q2
+            sd_ = radius * math.sqrt(1.0 - cc * cc)
+            for sgn in range(2):
+                sg_ = 1.0 if sgn == 0 else -1.0
+                E0, E1, E2 = X0 + sg_ * sd_ * n0, X1 + sg_ * sd_ * n1, X2 + sg_ * sd_ * n2
+                z = max(E2, 1e-3)
+                xx, yy = E0 / z, E1 / z
+                r2 = xx * xx + yy * yy
+                rad = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+                xd = xx * rad + 2 * p1 * xx * yy + p2 * (r2 + 2 * xx * xx)
+                yd = yy * rad + p1 * (r2 + 2 * yy * yy) + 2 * p2 * xx * yy
+                u = K[0, 0] * xd + K[0, 2]
+                v = K[1, 1] * yd + K[1, 2]
+                idx = m + sgn * M
+                uv[idx, 0], uv[idx, 1] = u, v
+                zg[idx] = P2
+                ok[idx] = (
+                    (u > 1.0) and (u < W - 2.0) and (v > 1.0) and (v < H - 2.0)
+                    and (E2 > 0.5) and (bb > 1.05 * radius)
+                )
+        for m in range(M):
+            cen[m, 0] = 0.5 * (uv[m, 0] + uv[m + M, 0])
+            cen[m, 1] = 0.5 * (uv[m, 1] + uv[m + M, 1])
+            du, dv = uv[m, 0] - uv[m + M, 0], uv[m, 1] - uv[m + M, 1]
+            wid[m] = 0.5 * math.sqrt(du * du + dv * dv)
+        for idx in range(2 * M):
+            if not ok[idx]:
+                continue
+            gv = _bilinear(field, uv[idx, 0] - ou, uv[idx, 1] - ov)
+            if occl and gv > 0.0:
+                for m in range(M):
+                    if Pc[m, 2] < zg[idx] - 2.0 * radius and wid[m] > 1.0:
+                        du, dv = uv[idx, 0] - cen[m, 0], uv[idx, 1] - cen[m, 1]
+                        if du * du + dv * dv < (wid[m] - 1.0) ** 2:
+                            gv = 0.0
+                            break
+            out[b, idx] = gv / sig_edge
+        for kk in range(KC):
+            best = 1e30
+            for m in range(M):
+                du, dv = C[kk, 0] - cen[m, 0], C[kk, 1] - cen[m, 1]
+                gap = math.sqrt(du * du + dv * dv) - wid[m]
+                if gap < best:
+                    best = gap
+            out[b, 2 * M + kk] = max(best, 0.0) / sig_cover
+    return out
