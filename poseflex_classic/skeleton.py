@@ -183,10 +183,10 @@ def skeleton_path(
     """
     m = np.asarray(mask, bool)
     H, W = m.shape
-    ys, xs = np.nonzero(m)
-    if ys.size == 0:
+    bx, by, bw, bh = cv2.boundingRect(m.view(np.uint8))
+    if bw == 0 or bh == 0:
         return None
-    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+    y0, y1, x0, x1 = by, by + bh, bx, bx + bw
     crop = m[y0:y1, x0:x1].astype(np.uint8)
     touch = {
         "top": y0 == 0 and crop[0].any(),
@@ -784,8 +784,8 @@ def signed_edge_distance(mask) -> np.ndarray:
     """
     m = np.asarray(mask, np.uint8)
     pad = cv2.copyMakeBorder(m, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
-    din = cv2.distanceTransform(pad, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
-    dout = cv2.distanceTransform(1 - pad, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+    din = cv2.distanceTransform(pad, cv2.DIST_L2, 5)[1:-1, 1:-1]
+    dout = cv2.distanceTransform(1 - pad, cv2.DIST_L2, 5)[1:-1, 1:-1]
     return np.where(m > 0, din - 0.5, 0.5 - dout).astype(np.float64)
 
 
@@ -1172,7 +1172,12 @@ class SkeletonEstimator(FlexEstimator):
         self.tip_model_offset = float(options.get("tip_model_offset", 0.0))  # radii before the end
         self.use_tip = bool(options.get("use_tip", False))
         self.n_outline = int(options.get("n_outline", 60))
+        self.curve_stride = int(options.get("curve_stride", 2))
         self.grid_stride = int(options.get("grid_stride", 6))
+        self.grid_shape = tuple(int(v) for v in options.get("grid_shape", (6, 7, 3, 12)))
+        self.n_model = int(options.get("n_model", 37))
+        self.max_pixels = int(options.get("max_pixels", 30000))
+        self.use_lift_start = bool(options.get("lift_start", True))
         self.n_grid = int(options.get("n_grid", 3))
         self.max_iter = int(options.get("max_iter", 12))
         self.hops = tuple(float(v) for v in options.get("hops", (0.4, 0.8)))
@@ -1197,7 +1202,7 @@ class SkeletonEstimator(FlexEstimator):
         mask, on_border = clean_mask(raw)
         if not mask.any():
             return FlexResult.failed("empty-mask")
-        path = skeleton_path(mask, on_border=on_border)
+        path = skeleton_path(mask, on_border=on_border, max_pixels=self.max_pixels)
         if path is None or _arc_length_px(path.uv_px)[-1] < self.min_length_px:
             return FlexResult.failed("too-short")
         uv = path.uv_px
@@ -1231,7 +1236,7 @@ class SkeletonEstimator(FlexEstimator):
             valid=valid,
         )
         starts = []
-        if valid.sum() >= 4:
+        if valid.sum() >= 4 and (self.use_lift_start or not self.refine):
             starts.append(self._closed_form(pts_cam[valid], curve[valid], tip_px, tip_ok, path))
             extras["initial_pose"] = starts[0]
         if not self.refine:
@@ -1255,6 +1260,7 @@ class SkeletonEstimator(FlexEstimator):
                 field,
                 curve_px=cover[:: self.grid_stride],
                 n_best=max(self.n_grid, 1),
+                shape=self.grid_shape,
                 **kw,
             )
             starts.extend(grid)
@@ -1266,6 +1272,7 @@ class SkeletonEstimator(FlexEstimator):
             np.array(starts),
             curve_px=cover,
             max_iter=self.max_iter,
+            n_model=self.n_model,
             **kw,
         )
         if self.hops:
@@ -1285,6 +1292,7 @@ class SkeletonEstimator(FlexEstimator):
                 np.array(hop),
                 curve_px=cover,
                 max_iter=self.max_iter,
+                n_model=self.n_model,
                 **kw,
             )
             if fit2.cost < fit.cost:
@@ -1316,7 +1324,7 @@ class SkeletonEstimator(FlexEstimator):
         """Mask points the model's tube must cover: skeleton curve, outline, tip (px)."""
         c = contour[~on_border]
         step = max(1, len(c) // self.n_outline)
-        pts = [curve, c[::step]]
+        pts = [curve[:: self.curve_stride], c[::step]]
         if tip_px is not None:
             pts.append(np.asarray(tip_px, dtype=float)[None])
         return np.vstack(pts)
@@ -1325,9 +1333,9 @@ class SkeletonEstimator(FlexEstimator):
     def _edge_field(mask, margin: int = 8):
         """Signed edge distance of the mask's bounding box plus a margin, and its origin."""
         H, W = mask.shape
-        ys, xs = np.nonzero(mask)
-        y0, y1 = max(int(ys.min()) - margin, 0), min(int(ys.max()) + margin + 1, H)
-        x0, x1 = max(int(xs.min()) - margin, 0), min(int(xs.max()) + margin + 1, W)
+        bx, by, bw, bh = cv2.boundingRect(np.asarray(mask, bool).view(np.uint8))
+        y0, y1 = max(by - margin, 0), min(by + bh + margin, H)
+        x0, x1 = max(bx - margin, 0), min(bx + bw + margin, W)
         return signed_edge_distance(mask[y0:y1, x0:x1]), (x0, y0)
 
     def _tip(self, mask, bez: BezierFit):
