@@ -961,6 +961,7 @@ def grid_starts(
     n_best: int = 3,
     shape=(6, 7, 3, 12),
     n_model: int = 11,
+    self_occlusion: bool = True,
     loss_scale: float = 3.0,
 ) -> np.ndarray:
     """The ``n_best`` poses of a coarse grid with the lowest outline-and-tip cost.
@@ -990,7 +991,7 @@ def grid_starts(
         tip_dir=tip_dir,
         origin_px=origin_px,
         n_model=n_model,
-        self_occlusion=False,
+        self_occlusion=self_occlusion,
     )
     cost = np.empty(len(Q))
     for i in range(0, len(Q), 512):
@@ -1017,6 +1018,8 @@ def fit_pcc_to_mask(
     max_iter: int = 12,
     n_multi: int = 4,
     loss_scale: float = 3.0,
+    coarse_scale: float = 4.0,
+    coarse_iter: int = 6,
     self_occlusion: bool = True,
 ) -> PCCFit:
     """Fit the PCC pose to the mask's outline, the skeleton curve and the tip, in pixels.
@@ -1074,45 +1077,54 @@ def fit_pcc_to_mask(
     )
     lo = np.concatenate([np.full(n, -arm.bend_limit), [-arm.yaw_limit, -np.inf]])
     hi = -lo
-    def robust(r):
-        return 0.5 * loss_scale**2 * np.log1p((r / loss_scale) ** 2).sum(-1)
+
+    def robust(r, c=loss_scale):
+        return 0.5 * c**2 * np.log1p((r / c) ** 2).sum(-1)
 
     p = n + 2
     h = 1e-5
     offsets = np.vstack([np.zeros(p), np.eye(p) * h])  # each pose and its p perturbations
 
     def evaluate(X):
-        """Residuals (S, R), Jacobians (S, R, p) and robust costs (S,) of poses X (S, p)."""
+        """Residuals (S, R) and Jacobians (S, R, p) of poses X (S, p)."""
         rb = residuals((X[:, None, :] + offsets[None]).reshape(-1, p)).reshape(len(X), p + 1, -1)
         r0 = rb[:, 0]
-        J = np.swapaxes(rb[:, 1:] - r0[:, None], 1, 2) / h
-        return r0, J, robust(r0)
+        return r0, np.swapaxes(rb[:, 1:] - r0[:, None], 1, 2) / h
 
     X = np.clip(np.atleast_2d(np.asarray(q0, dtype=float)), lo, hi)
-    r0, J, cost = evaluate(X)
-    lam = np.full(len(X), 1e-2)
+    r0, J = evaluate(X)
     it = 0
-    for it in range(1, max_iter + 1):
-        if it == n_multi + 1 and len(X) > 1:  # keep only the best start from here on
-            k = int(np.argmin(cost))
-            X, r0, J, cost, lam = X[k : k + 1], r0[k : k + 1], J[k : k + 1], cost[k : k + 1], lam[k : k + 1]
-        w = 1.0 / (1.0 + (r0 / loss_scale) ** 2)
-        JW = np.swapaxes(J, 1, 2) * w[:, None, :]
-        Hm = JW @ J
-        g = (JW @ r0[..., None])[..., 0]
-        diag = np.einsum("sii->si", Hm)
-        damp = lam[:, None, None] * (diag[:, :, None] * np.eye(p) + 1e-6 * np.eye(p))
-        step = np.linalg.solve(Hm + damp, -g[..., None])[..., 0]
-        Xn = np.clip(X + step, lo, hi)
-        rn, Jn, cn = evaluate(Xn)
-        ok = cn < cost
-        X = np.where(ok[:, None], Xn, X)
-        r0 = np.where(ok[:, None], rn, r0)
-        J = np.where(ok[:, None, None], Jn, J)
-        cost = np.where(ok, cn, cost)
-        lam = np.where(ok, np.maximum(lam / 5.0, 1e-7), lam * 8.0)
-        if np.all((np.abs(step).max(-1) < 1e-5) | (lam > 1e6)):
-            break
+    # graduated robustness: a wide loss first (the outline cost of a far pose saturates at the
+    # narrow one and gives no gradient), then the nominal one
+    stages = [(coarse_scale * loss_scale, coarse_iter)] if coarse_scale > 0 else []
+    stages.append((loss_scale, max_iter))
+    for c, n_it in stages:
+        cost = robust(r0, c)
+        lam = np.full(len(X), 1e-2)
+        for _ in range(n_it):
+            it += 1
+            if it == n_multi + 1 and len(X) > 1:  # keep only the best start from here on
+                k = int(np.argmin(cost))
+                X, r0, J, cost, lam = X[[k]], r0[[k]], J[[k]], cost[[k]], lam[[k]]
+            w = 1.0 / (1.0 + (r0 / c) ** 2)
+            JW = np.swapaxes(J, 1, 2) * w[:, None, :]
+            Hm = JW @ J
+            g = (JW @ r0[..., None])[..., 0]
+            diag = np.einsum("sii->si", Hm)
+            damp = lam[:, None, None] * (diag[:, :, None] * np.eye(p) + 1e-6 * np.eye(p))
+            step = np.linalg.solve(Hm + damp, -g[..., None])[..., 0]
+            Xn = np.clip(X + step, lo, hi)
+            rn, Jn = evaluate(Xn)
+            cn = robust(rn, c)
+            ok = cn < cost
+            X = np.where(ok[:, None], Xn, X)
+            r0 = np.where(ok[:, None], rn, r0)
+            J = np.where(ok[:, None, None], Jn, J)
+            cost = np.where(ok, cn, cost)
+            lam = np.where(ok, np.maximum(lam / 5.0, 1e-7), lam * 8.0)
+            if np.all((np.abs(step).max(-1) < 1e-5) | (lam > 1e6)):
+                break
+    cost = robust(r0)
     k = int(np.argmin(cost))
     x, r0, J, w, cost = X[k], r0[k], J[k], 1.0 / (1.0 + (r0[k] / loss_scale) ** 2), float(cost[k])
     q = x.copy()
@@ -1176,11 +1188,19 @@ class SkeletonEstimator(FlexEstimator):
         self.grid_stride = int(options.get("grid_stride", 6))
         self.grid_shape = tuple(int(v) for v in options.get("grid_shape", (6, 7, 3, 12)))
         self.n_model = int(options.get("n_model", 37))
+        self.grid_model = int(options.get("grid_model", 11))
+        self.grid_occlusion = bool(options.get("grid_occlusion", False))
+        self.smooth_px = int(options.get("smooth_px", 0))
+        self.min_piece_px = int(options.get("min_piece_px", 400))
+        self.partial_px = float(options.get("partial_px", 3.0))
+        self.grid_loss = float(options.get("grid_loss", 3.0))
+        self.coarse_scale = float(options.get("coarse_scale", 4.0))
         self.max_pixels = int(options.get("max_pixels", 30000))
         self.use_lift_start = bool(options.get("lift_start", True))
         self.n_grid = int(options.get("n_grid", 3))
         self.max_iter = int(options.get("max_iter", 12))
         self.hops = tuple(float(v) for v in options.get("hops", (0.4, 0.8)))
+        self.joint_hops = tuple(tuple(map(float, v)) for v in options.get("joint_hops", ()))
         self.T_robot_cam = invert_transform(scene.T_cam_robot)
 
     def _mask_of(self, frame: FlexFrame):
@@ -1202,6 +1222,12 @@ class SkeletonEstimator(FlexEstimator):
         mask, on_border = clean_mask(raw)
         if not mask.any():
             return FlexResult.failed("empty-mask")
+        if self.smooth_px > 1:
+            # a median filter of the mask removes boundary jitter of noisy masks
+            k = self.smooth_px | 1
+            mask = cv2.medianBlur(mask.view(np.uint8), k).view(bool)
+            if not mask.any():
+                return FlexResult.failed("empty-mask")
         path = skeleton_path(mask, on_border=on_border, max_pixels=self.max_pixels)
         if path is None or _arc_length_px(path.uv_px)[-1] < self.min_length_px:
             return FlexResult.failed("too-short")
@@ -1249,9 +1275,16 @@ class SkeletonEstimator(FlexEstimator):
         if use_tip:
             d = bez.tangent(np.array([1.0]))[0]
             tip_dir = d / max(np.linalg.norm(d), 1e-12)
-        field, origin = self._edge_field(mask)
+        # pieces of the arm cut off by an occluder: other large components join the outline
+        pieces, n_more = self._other_pieces(raw, mask)
+        fit_mask = mask | pieces if pieces is not None else mask
+        field, origin = self._edge_field(fit_mask)
         kw = dict(tip_px=tip_px if use_tip else None, tip_dir=tip_dir, origin_px=origin)
         cover = self._coverage_points(curve, contour, cborder, tip_px if tip_ok else None)
+        if pieces is not None:
+            pc, pb = silhouette_contour(pieces)
+            cover = np.vstack([cover, pc[~pb][:: max(1, len(pc) // 20)]])
+        extras["n_pieces"] = 1 + n_more
         if self.n_grid > 0 or not starts:
             grid = grid_starts(
                 arm,
@@ -1261,6 +1294,9 @@ class SkeletonEstimator(FlexEstimator):
                 curve_px=cover[:: self.grid_stride],
                 n_best=max(self.n_grid, 1),
                 shape=self.grid_shape,
+                n_model=self.grid_model,
+                self_occlusion=self.grid_occlusion,
+                loss_scale=self.grid_loss,
                 **kw,
             )
             starts.extend(grid)
@@ -1273,6 +1309,7 @@ class SkeletonEstimator(FlexEstimator):
             curve_px=cover,
             max_iter=self.max_iter,
             n_model=self.n_model,
+            coarse_scale=self.coarse_scale,
             **kw,
         )
         if self.hops:
@@ -1284,6 +1321,13 @@ class SkeletonEstimator(FlexEstimator):
                     x = fit.q.copy()
                     x[arm.n_segments - 1] += sign * dq
                     hop.append(x)
+            for da, db in self.joint_hops:
+                # the first bend traded against the second (the tip stays roughly in place)
+                for sign in (1.0, -1.0):
+                    x = fit.q.copy()
+                    x[0] += sign * da
+                    x[arm.n_segments - 1] += sign * db
+                    hop.append(x)
             fit2 = fit_pcc_to_mask(
                 arm,
                 self.scene.T_cam_robot,
@@ -1293,6 +1337,7 @@ class SkeletonEstimator(FlexEstimator):
                 curve_px=cover,
                 max_iter=self.max_iter,
                 n_model=self.n_model,
+                coarse_scale=self.coarse_scale,
                 **kw,
             )
             if fit2.cost < fit.cost:
@@ -1302,7 +1347,37 @@ class SkeletonEstimator(FlexEstimator):
         qc = canonical_array(q)
         if std is not None and not np.all(np.isfinite(std)):
             std = None
-        return FlexResult(PCCPose.from_array(qc), "ok", cost, std, extras)
+        # the fitted tip must lie on the mask: a distal part over background means the mask
+        # lost it (occluded or cut) and the distal bend is a guess
+        tip_out = self._tip_outside(q, field, origin)
+        extras["tip_outside_px"] = tip_out
+        status = "partial" if tip_out > self.partial_px else "ok"
+        return FlexResult(PCCPose.from_array(qc), status, cost, std, extras)
+
+    def _tip_outside(self, q, field, origin) -> float:
+        """How far (px) the fitted distal end lies outside the mask, 0 when on it."""
+        arm = self.scene.arm
+        s = np.linspace(arm.length - min(8.0, arm.length), arm.length, 5)
+        T = self.scene.T_cam_robot
+        P = _Backbone(arm, s)(q) @ T[:3, :3].T + T[:3, 3]
+        uv = _Projector(self.scene.camera)(P)
+        H, W = self.scene.camera.shape
+        inside = (uv[:, 0] > 1) & (uv[:, 0] < W - 2) & (uv[:, 1] > 1) & (uv[:, 1] < H - 2)
+        if not inside.any():
+            return 0.0
+        g = _bilinear(field, uv[inside, 0] - origin[0], uv[inside, 1] - origin[1])
+        return float(max(0.0, -g.min()))
+
+    def _other_pieces(self, raw, mask):
+        """Union of the raw mask's other components of arm-like size (or None), and their count."""
+        rest = (np.asarray(raw) > 0) & ~mask
+        if not rest.any():
+            return None, 0
+        _, labels, stats, _ = cv2.connectedComponentsWithStats(rest.view(np.uint8), connectivity=8)
+        big = np.nonzero(stats[1:, cv2.CC_STAT_AREA] >= self.min_piece_px)[0] + 1
+        if big.size == 0:
+            return None, 0
+        return np.isin(labels, big), int(big.size)
 
     def _closed_form(self, P_cam, curve_valid, tip_px, tip_ok, path):
         """Closed-form pose from lifted axis points (see :func:`initial_pose`)."""
