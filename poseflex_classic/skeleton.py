@@ -14,20 +14,23 @@ network:
    farthest from it along the graph, which prunes every spur and walks through loops.
 3. **Robust Bezier.** A quintic Bezier is fitted to the path by Huber least squares with
    refined chord-length parameters (:mod:`poseflex_classic.bezier`).
-4. **Lifting.** A tube of radius ``r`` whose axis point lies at range ``rho`` from the camera
-   subtends, from every viewing direction, a half-angle ``a`` with ``sin a = r / rho`` (for a
-   straight tube this is exact: the silhouette planes are tangent to the tube and contain a line
-   through the camera centre parallel to the axis). So the angle from an axis ray to the
-   nearest silhouette ray gives the range, ``rho = r / sin a``, the undistorted form of the
-   paper-style ``Z = f r / w``. Angles are measured between unit rays through the undistorted
-   camera model; contour pixels on the image border (a truncated silhouette) are left out, and
-   so are axis points whose inscribed circle meets the border or which lie on the tip's end
-   disc.
-5. **Angles.** The PCC model (SPEC section 3; the paper's Eq. 8-10) is first fitted in closed
-   form -- bending plane through the known root (yaw and roll), bends from the tangent turning
-   over each known segment length -- and then refined by ``scipy.optimize.least_squares`` on
-   the lifted points, each residual split into an image-plane part (pixel noise) and a range
-   part (the much larger noise of depth from width), plus the observed tip's image position.
+4. **Lifting** (a starting pose only). A tube of radius ``r`` whose axis point lies at range
+   ``rho`` subtends a half-angle ``a`` with ``sin a = r / rho``; the angle from an axis ray to
+   the nearest silhouette ray gives ``rho`` (the undistorted form of the paper-style
+   ``Z = f r / w``), and a closed-form PCC pose follows (bending plane through the known root,
+   bends from the tangent turning over each known segment length). Its range is biased by
+   several per cent, so it only seeds the fit below.
+5. **Tube fit.** The PCC pose is fitted to the 2D evidence directly, with the known geometry:
+   root and root tangent fixed by the robot frame, every part at its known length, the tube's
+   radius known. At each backbone sample the two points where the tube's silhouette is
+   generated (the tangent points of its cross-section seen from the camera) are projected
+   through the distortion model and must lie on the mask's edge (a sub-pixel signed edge
+   distance), unless a nearer part of the tube hides them; every mask outline point, the
+   skeleton curve and the tip must lie inside the projected tube. Levenberg-Marquardt with a
+   Cauchy loss (wide, then narrow) from a coarse grid, the closed-form pose and restarts of
+   the weakly observed distal bend; the residuals are compiled with numba
+   (:mod:`poseflex_classic._skeleton_kernel`, with a numpy reference here). Frames where the
+   mask is one blob (the arm curled toward the camera) are fitted the same way.
 """
 
 from __future__ import annotations
@@ -51,8 +54,11 @@ __all__ = [
     "SkeletonEstimator",
     "SkeletonPath",
     "clean_mask",
+    "fit_pcc_to_mask",
     "fit_pcc_to_points",
+    "grid_starts",
     "lift_curve",
+    "signed_edge_distance",
     "skeleton_path",
 ]
 
@@ -620,161 +626,6 @@ def fit_pcc_to_points(
     return PCCFit(q, std, float(sol.cost), bool(sol.success), int(sol.nfev), str(sol.message))
 
 
-def _closest_on_polylines(obs_xy, model_xy, model_val):
-    """Closest point of each observation on each of ``B`` polylines, and a value there.
-
-    ``obs_xy`` is ``(K, 2)``, ``model_xy`` ``(B, M, 2)``, ``model_val`` ``(B, M)``; returns the
-    closest points ``(B, K, 2)``, the value interpolated there ``(B, K)`` and the fraction of
-    arc length ``(B, K)`` (segment index plus fraction, over ``M - 1``).
-    """
-    B, M, _ = model_xy.shape
-    d2 = (model_xy**2).sum(-1)[:, None, :] - 2.0 * np.einsum("kd,bmd->bkm", obs_xy, model_xy)
-    j = np.argmin(d2, axis=2)
-    bi = np.arange(B)[:, None]
-    best = None
-    for lo in (np.clip(j - 1, 0, M - 2), np.clip(j, 0, M - 2)):
-        a, b = model_xy[bi, lo], model_xy[bi, lo + 1]
-        ab = b - a
-        f = np.clip(
-            ((obs_xy[None] - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-18), 0.0, 1.0
-        )
-        pt = a + f[..., None] * ab
-        dd = ((obs_xy[None] - pt) ** 2).sum(-1)
-        if best is None:
-            best = [pt, lo, f, dd]
-        else:
-            better = dd < best[3]
-            best = [
-                np.where(better[..., None], pt, best[0]),
-                np.where(better, lo, best[1]),
-                np.where(better, f, best[2]),
-                np.where(better, dd, best[3]),
-            ]
-    pt, lo, f, _ = best
-    val = model_val[bi, lo] + f * (model_val[bi, lo + 1] - model_val[bi, lo])
-    return pt, val, (lo + f) / (M - 1)
-
-
-def fit_pcc_to_curve(
-    arm: ArmConfig,
-    T_cam_robot,
-    curve_xy,
-    half_angle,
-    q0,
-    *,
-    f_px: float = 300.0,
-    tip_xy=None,
-    tip_s: float | None = None,
-    sigma_px: float = 1.0,
-    sigma_width_px: float = 0.5,
-    sigma_tip_px: float = 2.0,
-    n_model: int = 37,
-    max_iter: int = 12,
-    loss_scale: float = 3.0,
-) -> PCCFit:
-    """Fit the PCC pose to the 2D skeleton curve and its width profile (Gauss-Newton / LM).
-
-    The model's backbone (root and root tangent fixed by the robot frame, every part at its
-    known length) is projected into normalised image coordinates. Each observed curve point
-    ``o_k`` is matched to the closest point of the projected backbone; its residuals are the
-    image offset ``f (x - o_k) / sigma_px`` (two components) and, where a half-angle ``a_k`` was
-    measured, the width residual ``f (asin(r / rho) - a_k) / sigma_width_px`` with ``rho`` the
-    range of the matched backbone point (the projected half-width ``f r / Z`` in the
-    undistorted, any-direction form). The observed tip pins the model's point at ``tip_s``.
-    A Cauchy loss (scale ``loss_scale``) is applied by iterative reweighting.
-
-    The Jacobian is a forward difference over all parameters at once: the backbone of the
-    ``n + 3`` poses is one batched evaluation (:class:`_Backbone`). Several starting poses may
-    be given; the one with the lowest final cost wins.
-
-    Parameters
-    ----------
-    arm : ArmConfig
-    T_cam_robot : (4, 4) array_like
-    curve_xy : (K, 2) array_like
-        Normalised (undistorted) image coordinates of the skeleton curve, root to tip.
-    half_angle : (K,) array_like
-        Measured half-angle (rad) at each curve point; NaN where not measured.
-    q0 : (n + 2,) or (S, n + 2) array_like
-        Starting pose(s).
-
-    Returns
-    -------
-    PCCFit
-    """
-    T = np.asarray(T_cam_robot, dtype=float)
-    R, t = T[:3, :3], T[:3, 3]
-    O = np.asarray(curve_xy, dtype=float)
-    A = np.asarray(half_angle, dtype=float)
-    has_a = np.isfinite(A)
-    A = np.where(has_a, A, 0.0)
-    n = arm.n_segments
-    use_tip = tip_xy is not None and tip_s is not None
-    s = np.linspace(0.0, arm.length, n_model)
-    chain = _Backbone(arm, np.append(s, tip_s) if use_tip else s)
-    tip_xy = np.asarray(tip_xy, dtype=float) if use_tip else None
-    k_img, k_w, k_tip = f_px / sigma_px, f_px / sigma_width_px, f_px / sigma_tip_px
-    lo = np.concatenate([np.full(n, -arm.bend_limit), [-arm.yaw_limit, -np.inf]])
-    hi = -lo
-
-    def residuals(Q):
-        P = chain(Q) @ R.T + t  # (B, M', 3)
-        z = np.maximum(P[..., 2], 1e-3)
-        xy = P[..., :2] / z[..., None]
-        rho = np.sqrt((P**2).sum(-1))
-        m = len(s)
-        a_model = np.arcsin(np.clip(arm.radius / np.maximum(rho[:, :m], arm.radius), 0, 1))
-        pt, a_at, _ = _closest_on_polylines(O, xy[:, :m], a_model)
-        parts = [((pt - O[None]) * k_img).reshape(len(Q), -1), (a_at - A) * (k_w * has_a)]
-        if use_tip:
-            parts.append((xy[:, -1] - tip_xy) * k_tip)
-        return np.concatenate(parts, axis=1)
-
-    h = 1e-5
-    eye = np.eye(n + 2) * h
-    starts = np.atleast_2d(np.asarray(q0, dtype=float))
-    best = None
-    for x0 in starts:
-        x = np.clip(x0, lo, hi)
-        lam = 1e-3
-        it = 0
-        for it in range(1, max_iter + 1):  # noqa: B007
-            rr = residuals(np.vstack([x, x + eye]))
-            r0 = rr[0]
-            J = (rr[1:] - r0).T / h
-            w = 1.0 / (1.0 + (r0 / loss_scale) ** 2)
-            cost0 = 0.5 * loss_scale**2 * np.log1p((r0 / loss_scale) ** 2).sum()
-            JW = J.T * w
-            H = JW @ J
-            g = JW @ r0
-            improved = False
-            for _ in range(6):
-                step = np.linalg.solve(H + lam * (np.diag(np.diag(H)) + 1e-9 * np.eye(n + 2)), -g)
-                xn = np.clip(x + step, lo, hi)
-                rn = residuals(xn[None])[0]
-                cn = 0.5 * loss_scale**2 * np.log1p((rn / loss_scale) ** 2).sum()
-                if cn < cost0:
-                    x, lam, improved = xn, max(lam / 5.0, 1e-7), True
-                    break
-                lam *= 8.0
-            if not improved or np.max(np.abs(step)) < 1e-5:
-                break
-        r0 = residuals(x[None])[0]
-        cost = 0.5 * loss_scale**2 * np.log1p((r0 / loss_scale) ** 2).sum()
-        if best is None or cost < best[1]:
-            best = (x, cost, it, r0, J, w)
-    x, cost, it, r0, J, w = best
-    q = x.copy()
-    q[-1] = wrap_angle(q[-1])
-    dof = max(r0.size - q.size, 1)
-    try:
-        cov = np.linalg.inv((J.T * w) @ J) * (2.0 * cost / dof)
-        std = np.sqrt(np.clip(np.diag(cov), 0, None))
-    except np.linalg.LinAlgError:
-        std = np.full(q.size, np.nan)
-    return PCCFit(q, std, float(cost), True, int(it), "lm")
-
-
 def signed_edge_distance(mask) -> np.ndarray:
     """Signed distance (px) to the mask's boundary: positive inside, zero on the edge.
 
@@ -1160,16 +1011,28 @@ class SkeletonEstimator(FlexEstimator):
     min_length_px : float
         Shorter skeleton paths fail with status ``too-short`` (default 15).
 
-    Statuses: ``ok``; ``no-input`` (neither mask nor image), ``mask-size``, ``empty-mask``,
-    ``too-short`` (skeleton shorter than ``min_length_px``), ``no-depth`` (fewer than four axis
-    points with an untruncated width on both sides: typically an arm curled back over itself).
+    Statuses: ``ok``; ``partial`` (a pose is given, but the fitted distal end lies more than
+    ``partial_px`` outside the mask: the mask lost the tip, for example under an occluder, and
+    the distal bend is a guess); ``ambiguous`` (a pose is given, but a bend's one-sigma exceeds
+    ``max_bend_std`` [3 deg] or the fit's covariance is singular: the outline does not
+    constrain it, typically the distal segment hidden behind the proximal one); ``no-input`` (neither mask nor image), ``mask-size``,
+    ``empty-mask``, ``too-short`` (skeleton shorter than ``min_length_px``); with
+    ``refine=False`` also ``no-depth`` (fewer than four axis points with an untruncated width on
+    both sides, so no closed-form pose).
+
+    Fit options (defaults in brackets): ``n_grid`` grid starts kept [3], ``grid_shape`` [(6, 7,
+    3, 12)], ``max_iter`` [12], ``n_model`` backbone samples [37], ``hops`` distal-bend restarts
+    [(0.4, 0.8)], ``coarse_scale`` [4.0], ``smooth_px`` median filter of the mask [0, off],
+    ``min_piece_px`` [400], ``partial_px`` [3.0].
 
     Notes
     -----
-    ``extras`` of an ``ok`` result: ``skeleton_px`` (K, 2) main path, ``curve_px`` (M, 2) the
+    ``extras`` of a fitted result: ``skeleton_px`` (K, 2) main path, ``curve_px`` (M, 2) the
     fitted Bezier, ``bezier_control_px``, ``bezier_rms_px``, ``points_cam`` and ``points_robot``
     (M, 3) lifted axis points (NaN where not valid), ``valid`` (M,), ``tip_px``,
-    ``initial_pose`` (the closed-form pose array), ``fit_cost``, ``fit_nfev``.
+    ``initial_pose`` (the closed-form pose array, where there was one), ``backbone_cam`` (37, 3)
+    the fitted backbone in the camera frame, ``fit_cost``, ``fit_nfev`` (LM iterations),
+    ``n_pieces``, ``tip_outside_px``.
     """
 
     name = "skeleton"
@@ -1193,6 +1056,7 @@ class SkeletonEstimator(FlexEstimator):
         self.smooth_px = int(options.get("smooth_px", 0))
         self.min_piece_px = int(options.get("min_piece_px", 400))
         self.partial_px = float(options.get("partial_px", 3.0))
+        self.max_bend_std = float(options.get("max_bend_std", np.radians(3.0)))
         self.grid_loss = float(options.get("grid_loss", 3.0))
         self.coarse_scale = float(options.get("coarse_scale", 4.0))
         self.max_pixels = int(options.get("max_pixels", 30000))
@@ -1351,7 +1215,17 @@ class SkeletonEstimator(FlexEstimator):
         # lost it (occluded or cut) and the distal bend is a guess
         tip_out = self._tip_outside(q, field, origin)
         extras["tip_outside_px"] = tip_out
-        status = "partial" if tip_out > self.partial_px else "ok"
+        s_bb = np.linspace(0.0, arm.length, 37)
+        T = self.scene.T_cam_robot
+        extras["backbone_cam"] = _Backbone(arm, s_bb)(q) @ T[:3, :3].T + T[:3, 3]
+        status = "ok"
+        n = arm.n_segments
+        if tip_out > self.partial_px:
+            status = "partial"
+        elif std is None or np.max(std[:n]) > self.max_bend_std:
+            # a bend the outline does not constrain (typically the distal segment hidden
+            # behind the proximal one when the arm curls toward the camera)
+            status = "ambiguous"
         return FlexResult(PCCPose.from_array(qc), status, cost, std, extras)
 
     def _tip_outside(self, q, field, origin) -> float:
