@@ -37,9 +37,36 @@ def _bilinear(field, u, v):
 
 
 @njit(cache=True)
-def tube_residuals(
-    Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl
-):
+def _side(ax, ay, bx, by, px, py):
+    """Signed distance of p from the line a->b (positive on the left), 0 for a == b."""
+    dx, dy = bx - ax, by - ay
+    n = math.sqrt(dx * dx + dy * dy)
+    if n < 1e-12:
+        return 0.0
+    return (dx * (py - ay) - dy * (px - ax)) / n
+
+
+@njit(cache=True)
+def _in_band(uv, m, M, px, py):
+    """Whether p lies inside the tube's image between samples m and m + 1, a pixel clear of
+    its two silhouette lines (the quadrilateral of their four generator points)."""
+    a0, a1 = uv[m, 0], uv[m, 1]  # + side at m
+    b0, b1 = uv[m + 1, 0], uv[m + 1, 1]  # + side at m + 1
+    c0, c1 = uv[m + 1 + M, 0], uv[m + 1 + M, 1]  # - side at m + 1
+    d0, d1 = uv[m + M, 0], uv[m + M, 1]  # - side at m
+    s1 = _side(a0, a1, b0, b1, px, py)
+    s2 = _side(b0, b1, c0, c1, px, py)
+    s3 = _side(c0, c1, d0, d1, px, py)
+    s4 = _side(d0, d1, a0, a1, px, py)
+    if s1 > 1.0 and s2 >= 0.0 and s3 > 1.0 and s4 >= 0.0:
+        return True
+    if s1 < -1.0 and s2 <= 0.0 and s3 < -1.0 and s4 <= 0.0:
+        return True
+    return False
+
+
+@njit(cache=True)
+def tube_residuals(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl):
     """Residuals ``(B, 2M + len(C))`` of poses ``Q`` ``(B, n + 2)``; see the module docstring."""
     B, p = Q.shape
     n = p - 2
@@ -136,8 +163,7 @@ def tube_residuals(
                 uv[idx, 0], uv[idx, 1] = u, v
                 zg[idx] = P2
                 ok[idx] = (
-                    (u > 1.0) and (u < W - 2.0) and (v > 1.0) and (v < H - 2.0)
-                    and (E2 > 0.5) and (bb > 1.05 * radius)
+                    (u > 1.0) and (u < W - 2.0) and (v > 1.0) and (v < H - 2.0) and (E2 > 0.5) and (bb > 1.05 * radius)
                 )
         for m in range(M):
             cen[m, 0] = 0.5 * (uv[m, 0] + uv[m + M, 0])
@@ -149,12 +175,10 @@ def tube_residuals(
                 continue
             gv = _bilinear(field, uv[idx, 0] - ou, uv[idx, 1] - ov)
             if occl and gv > 0.0:
-                for m in range(M):
-                    if Pc[m, 2] < zg[idx] - 2.0 * radius and wid[m] > 1.0:
-                        du, dv = uv[idx, 0] - cen[m, 0], uv[idx, 1] - cen[m, 1]
-                        if du * du + dv * dv < (wid[m] - 1.0) ** 2:
-                            gv = 0.0
-                            break
+                for m in range(M - 1):
+                    if Pc[m + 1, 2] < zg[idx] - 2.0 * radius and _in_band(uv, m, M, uv[idx, 0], uv[idx, 1]):
+                        gv = 0.0
+                        break
             out[b, idx] = gv / sig_edge
         for kk in range(KC):
             best = 1e30

@@ -768,14 +768,27 @@ def _mask_residuals(
         cen = 0.5 * (uv[:, :m] + uv[:, m:])  # projected axis and half-width of each sample
         wid = 0.5 * np.sqrt(((uv[:, :m] - uv[:, m:]) ** 2).sum(-1))
         if self_occlusion:
-            # a generator hidden behind a nearer part of the tube need only be inside the mask
-            cc = (cen * cen).sum(-1)
-            d2 = (uv * uv).sum(-1)[:, :, None] + cc[:, None, :]
-            d2 -= 2.0 * np.einsum("bkd,bmd->bkm", uv, cen)  # (B, 2M, M)
+            # a generator hidden behind a nearer part of the tube need only be inside the mask:
+            # hidden means inside the tube's image between two samples (the quadrilateral of
+            # their generators, a pixel clear of its silhouette lines) that are nearer to the
+            # camera by more than a diameter
+            A, Bq = uv[:, None, : m - 1], uv[:, None, 1:m]  # + side at j, j + 1
+            Cq, D = uv[:, None, m + 1 :], uv[:, None, m : 2 * m - 1]  # - side at j + 1, j
+            pt = uv[:, :, None, :]
+
+            def side(a, b):
+                d = b - a
+                n_ = np.sqrt((d * d).sum(-1))
+                cr = d[..., 0] * (pt[..., 1] - a[..., 1]) - d[..., 1] * (pt[..., 0] - a[..., 0])
+                return np.where(n_ > 1e-12, cr / np.maximum(n_, 1e-12), 0.0)
+
+            s1, s2, s3, s4 = side(A, Bq), side(Bq, Cq), side(Cq, D), side(D, A)
+            inb = ((s1 > 1) & (s2 >= 0) & (s3 > 1) & (s4 >= 0)) | (
+                (s1 < -1) & (s2 <= 0) & (s3 < -1) & (s4 <= 0)
+            )
             zc = np.tile(pz, (1, 2))
-            # hidden: inside the disc of a sample nearer by more than a diameter
-            reach = np.where(pz[:, None, :] < zc[..., None] - 2.0 * rr, wid[:, None, :] - 1.0, 0.0)
-            hidden = np.any(d2 < np.maximum(reach, 0.0) ** 2, axis=-1)
+            nearer = pz[:, None, 1:] < zc[..., None] - 2.0 * rr
+            hidden = np.any(inb & nearer, axis=-1)
             g = np.where(hidden, np.minimum(g, 0.0), g)
         parts = [np.where(inside, g / sigma_edge_px, 0.0)]
         if use_curve:
@@ -981,11 +994,16 @@ def fit_pcc_to_mask(
     q = x.copy()
     q[-1] = wrap_angle(q[-1])
     dof = max(int(np.count_nonzero(r0)) - q.size, 1)
+    # a parameter no residual depends on (the roll of a straight arm, a bend whose segment is
+    # hidden) has an infinite one-sigma; the others come from the rest of the normal matrix
+    std = np.full(q.size, np.inf)
+    Hn = (J.T * w) @ J
+    live = np.diag(Hn) > 1e-9 * max(float(np.max(np.diag(Hn))), 1e-300)
     try:
-        cov = np.linalg.inv((J.T * w) @ J) * (2.0 * cost / dof)
-        std = np.sqrt(np.clip(np.diag(cov), 0, None))
+        cov = np.linalg.inv(Hn[np.ix_(live, live)]) * (2.0 * cost / dof)
+        std[live] = np.sqrt(np.clip(np.diag(cov), 0, None))
     except np.linalg.LinAlgError:
-        std = np.full(q.size, np.nan)
+        pass
     return PCCFit(q, std, cost, True, int(it), "lm")
 
 
@@ -1207,7 +1225,7 @@ class SkeletonEstimator(FlexEstimator):
             if fit2.cost < fit.cost:
                 fit = fit2
         q, std, cost = fit.q, fit.std, fit.cost
-        extras.update(fit_cost=fit.cost, fit_nfev=fit.nfev)
+        extras.update(fit_cost=fit.cost, fit_nfev=fit.nfev, fit_std=fit.std)
         qc = canonical_array(q)
         if std is not None and not np.all(np.isfinite(std)):
             std = None
@@ -1222,7 +1240,7 @@ class SkeletonEstimator(FlexEstimator):
         n = arm.n_segments
         if tip_out > self.partial_px:
             status = "partial"
-        elif std is None or np.max(std[:n]) > self.max_bend_std:
+        elif not np.max(fit.std[:n]) <= self.max_bend_std:
             # a bend the outline does not constrain (typically the distal segment hidden
             # behind the proximal one when the arm curls toward the camera)
             status = "ambiguous"

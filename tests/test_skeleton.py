@@ -1,9 +1,10 @@
 """Tests of the skeleton estimator: path extraction, Bezier fit, lifting and PCC round trips.
 
 Masks come from the exact renderer at ``supersample=2`` (boundaries within about a quarter
-pixel). Pose tolerances are the skeleton baseline's own accuracy on well-conditioned views,
-where the lifted depth (about 3-8 % range error from the half-width) bounds the bends; they are
-loose on purpose and tight enough to catch a wrong sign, a swapped segment or a lost roll.
+pixel). The tube fit matches the outline to a fraction of a pixel, which on well-conditioned
+views puts every angle within about 1-2 degrees (measured 0.1-1.2); the round-trip tolerances
+of 3 degrees leave room for the pixel quantisation of the mask and are tight enough to catch a
+wrong sign, a swapped segment, a lost roll or a biased silhouette model.
 """
 
 from __future__ import annotations
@@ -21,8 +22,11 @@ from poseflex_classic.scene import default_scene
 from poseflex_classic.skeleton import (
     SkeletonEstimator,
     _Backbone,
+    _bilinear,
+    _mask_residuals,
     clean_mask,
     lift_curve,
+    signed_edge_distance,
     silhouette_contour,
     skeleton_path,
 )
@@ -49,14 +53,10 @@ def test_registered():
     assert get_flex("skeleton") is SkeletonEstimator
 
 
-@pytest.mark.parametrize(
-    "q", [[0.6, -0.45, 0.1, 1.0], [0.0, 0.0, 0.2, -2.0], [1.2, 1.0, -0.3, 3.0]]
-)
+@pytest.mark.parametrize("q", [[0.6, -0.45, 0.1, 1.0], [0.0, 0.0, 0.2, -2.0], [1.2, 1.0, -0.3, 3.0]])
 def test_fast_backbone_matches_arm_frames(q):
     s = np.linspace(0.0, SCENE.arm.length, 50)
-    np.testing.assert_allclose(
-        _Backbone(SCENE.arm, s)(q), arm_frames(SCENE.arm, q, s)[0], atol=1e-9
-    )
+    np.testing.assert_allclose(_Backbone(SCENE.arm, s)(q), arm_frames(SCENE.arm, q, s)[0], atol=1e-9)
 
 
 def test_bezier_exact_and_robust():
@@ -120,10 +120,56 @@ def test_lift_curve_range_from_half_width():
     assert np.all(w_px[valid] > 3)
 
 
-def test_round_trip_home_pose(estimator):
-    q = [0.6, 0.45, 0.1, -0.8]
-    e = _errors(q, _estimate(estimator, q))
-    assert np.all(e < [8.0, 8.0, 5.0, 6.0]), e
+def test_signed_edge_distance_crosses_zero_at_the_pixel_edge():
+    m = np.zeros((20, 30), bool)
+    m[5:15, 4:20] = True  # columns 4..19 inside: the right edge lies at u = 19.5
+    g = signed_edge_distance(m)
+    assert g[10, 12] > 3 and g[10, 25] < -3
+    u = np.array([19.0, 19.5, 20.0, 21.0])
+    np.testing.assert_allclose(_bilinear(g, u, np.full(4, 10.0)), [0.5, 0.0, -0.5, -1.5], atol=1e-6)
+
+
+def _fit_inputs(q):
+    mask = render_mask(SCENE, q, supersample=2)
+    field, origin = SkeletonEstimator._edge_field(mask)
+    contour, border = silhouette_contour(mask)
+    return field, origin, contour[~border][::10]
+
+
+@pytest.mark.parametrize("q", [[0.6, 0.45, 0.1, -0.8], [0.9, -0.7, -0.2, -1.0]])
+def test_silhouette_generators_lie_on_the_rendered_edge(q):
+    """At the true pose the model's outline points sit on the mask's edge (sub-pixel)."""
+    field, origin, cover = _fit_inputs(q)
+    res = _mask_residuals(SCENE.arm, SCENE.T_cam_robot, SCENE.camera, field, curve_px=cover, origin_px=origin)
+    r = res(np.array([q]))[0]
+    m = 2 * 37
+    edge = r[:m][r[:m] != 0] * 0.5  # back to pixels (sigma 0.5 px)
+    assert edge.size > 30
+    # the supersample-2 mask quantises the edge to about 0.25 px, the 5x5 chamfer distance adds a
+    # little; a biased model (tangent points taken as X +- r n) is off by several pixels
+    assert np.median(np.abs(edge)) < 0.5, np.median(np.abs(edge))
+    assert np.mean(r[m:] > 1.0) < 0.05  # outline points covered by the true tube
+    wrong = res(np.add(q, [0.0, 0.15, 0.0, 0.0])[None])[0]
+    assert np.abs(wrong).sum() > 2.0 * np.abs(r).sum()
+
+
+def test_compiled_residuals_match_numpy_reference():
+    q = np.array([0.7, -0.5, 0.15, 1.0])
+    field, origin, cover = _fit_inputs(q)
+    kw = dict(curve_px=cover, origin_px=origin)
+    args = (SCENE.arm, SCENE.T_cam_robot, SCENE.camera, field)
+    Q = q + np.random.default_rng(1).normal(0.0, 0.2, (6, 4))
+    fast = _mask_residuals(*args, compiled=True, **kw)(Q)
+    slow = _mask_residuals(*args, compiled=False, **kw)(Q)
+    np.testing.assert_allclose(fast, slow, atol=1e-8)
+
+
+@pytest.mark.parametrize("q", [[0.6, 0.45, 0.1, -0.8], [0.6, 0.45, 0.1, -2.5], [0.3, 0.8, -0.2, 0.4]])
+def test_round_trip(estimator, q):
+    res = _estimate(estimator, q)
+    e = _errors(q, res)
+    assert np.all(e < 3.0), e
+    assert res.std is not None and np.all(np.degrees(res.std[:2]) < 3.0)
 
 
 def test_round_trip_reports_curve_extras(estimator):
@@ -132,6 +178,8 @@ def test_round_trip_reports_curve_extras(estimator):
     ex = res.extras
     assert ex["curve_px"].shape == (estimator.n_samples, 2)
     assert ex["points_robot"].shape == (estimator.n_samples, 3)
+    assert ex["backbone_cam"].shape == (37, 3)
+    np.testing.assert_allclose(ex["backbone_cam"][0], SCENE.T_cam_robot[:3, 3], atol=1e-9)
     assert np.isfinite(ex["bezier_rms_px"]) and ex["bezier_rms_px"] < 3.0
     assert np.isfinite(res.cost) and res.pose == res.pose.canonical()
 
@@ -139,10 +187,8 @@ def test_round_trip_reports_curve_extras(estimator):
 def test_straight_arm(estimator):
     q = [0.0, 0.0, -0.25, 0.0]
     e = _errors(q, _estimate(estimator, q))
-    # the roll of a straight arm is unobservable (NaN); the bends come out as a small S in the
-    # viewing direction (the depth-from-width bias), measured at about 7 and 14 degrees
-    assert np.isnan(e[3])
-    assert e[2] < 5.0 and e[0] < 10.0 and e[1] < 20.0, e
+    assert np.isnan(e[3])  # the roll of a straight arm is unobservable (NaN)
+    assert np.all(e[:3] < 3.0), e
 
 
 def test_s_shaped_arm(estimator):
@@ -150,24 +196,43 @@ def test_s_shaped_arm(estimator):
     res = _estimate(estimator, q)
     e = _errors(q, res)
     assert res.pose.bends[0] > 0 and res.pose.bends[1] < 0  # opposite signs recovered
-    assert e[0] < 8.0 and e[2] < 5.0 and e[3] < 15.0 and e[1] < 20.0, e
+    # the distal segment bends away from the camera here: its bend is the least observed
+    assert e[0] < 3.0 and e[1] < 8.0 and e[2] < 3.0 and e[3] < 3.0, e
 
 
 def test_curl_back_returns_result_or_clear_failure(estimator):
     res = _estimate(estimator, [1.2, 1.0, 0.0, 1.57])  # curls back down over its own root
-    if res.ok:
-        assert np.all(np.isfinite(res.pose.as_array()))
-    else:
-        assert res.status in ("too-short", "no-depth")
+    # the mask is one blob: the fit still gives a pose from the outline, and says whether the
+    # distal bend (hidden behind the proximal segment) is constrained
+    assert res.pose is not None and np.all(np.isfinite(res.pose.as_array()))
+    assert res.status in ("ok", "ambiguous")
+    e = flex_errors_deg([[1.2, 1.0, 0.0, 1.57]], [res.pose.as_array()])[0]
+    # the visible part is right to within the blob's ambiguity (measured 7, 0.1, 4 degrees)
+    assert e[0] < 12.0 and e[2] < 3.0 and e[3] < 8.0, e
+    if res.status == "ok":
+        assert e[1] < 5.0, e
+
+
+def test_occluded_tip_is_fitted_or_flagged(estimator):
+    q = np.array([0.6, 0.45, 0.1, -0.8])
+    mask = render_mask(SCENE, q, supersample=2)
+    tip = project_points(
+        SCENE.camera, transform_points(SCENE.T_cam_robot, arm_frames(SCENE.arm, q, [SCENE.arm.length - 3.0])[0])
+    )[0]
+    cut = mask.copy()
+    vv, uu = np.mgrid[: mask.shape[0], : mask.shape[1]]
+    cut[(uu - tip[0]) ** 2 + (vv - tip[1]) ** 2 < 12.0**2] = False  # a bubble over the tip
+    res = estimator.estimate(FlexFrame("o", mask=cut))
+    assert res.pose is not None and res.status in ("ok", "partial", "ambiguous")
+    e = flex_errors_deg([q], [res.pose.as_array()])[0]
+    assert e[0] < 5.0 and e[2] < 5.0, e
 
 
 def test_empty_and_missing_input_give_failed_rows(estimator):
     res = estimator.safe_estimate(FlexFrame("e", mask=np.zeros(SCENE.camera.shape, bool)))
     assert not res.ok and res.status == "empty-mask" and res.pose is None
     assert estimator.safe_estimate(FlexFrame("n")).status == "no-input"
-    assert (
-        estimator.safe_estimate(FlexFrame("s", mask=np.ones((10, 10), bool))).status == "mask-size"
-    )
+    assert estimator.safe_estimate(FlexFrame("s", mask=np.ones((10, 10), bool))).status == "mask-size"
     tiny = np.zeros(SCENE.camera.shape, bool)
     tiny[470:480, 300:304] = True
     assert estimator.safe_estimate(FlexFrame("t", mask=tiny)).status == "too-short"
