@@ -7,6 +7,10 @@ Run from the repository root (one core, so ms/frame is comparable):
 Pose accuracy on the conditions of ``poseflex bench`` (same seeds), on the given masks; then
 the same G3 frames estimated from colour images through the segmenter; then the segmenter's
 IoU against the renderer's ground-truth masks, clean and corrupted. Not run by the tests.
+
+Speed is CPU time per frame (``time.process_time``), after one warm-up frame that loads the
+compiled residuals; the machine is shared, so wall-clock time is not used. Frames whose status
+is not ``ok`` (``ambiguous``, ``partial``, failures) count as failures in the tables.
 """
 
 from __future__ import annotations
@@ -29,15 +33,16 @@ SEG_CONDITIONS = ("clean", "occlusion:0.5", "blur:0.5", "dark:0.5", "bright:0.5"
 
 
 def run(estimator, frames, use_image=False):
-    truth, pred, statuses = [], [], {}
-    t0 = time.perf_counter()
+    truth, pred, statuses, cpu = [], [], {}, []
     for f in frames:
         ff = FlexFrame(f.name, image=f.image) if use_image else FlexFrame(f.name, mask=f.mask)
+        t0 = time.process_time()
         r = estimator.safe_estimate(ff)
+        cpu.append(time.process_time() - t0)
         statuses[r.status] = statuses.get(r.status, 0) + 1
         pred.append(r.pose.as_array() if r.ok else [np.nan] * len(f.pose.as_array()))
         truth.append(f.pose.as_array())
-    ms = 1000.0 * (time.perf_counter() - t0) / max(len(frames), 1)
+    ms = 1000.0 * float(np.mean(cpu)) if cpu else float("nan")
     return summarize_flex(truth, pred), ms, statuses
 
 
@@ -49,6 +54,8 @@ def main() -> None:
     cv2.setNumThreads(1)
     scene = default_scene()
     est = SkeletonEstimator(scene)
+    warm = next(iter(simulate_frames(scene, group="G3", n=1, seed=12345)))
+    est.safe_estimate(FlexFrame("warm-up", mask=warm.mask))
     g3 = None
     for k, (label, group, corrupt) in enumerate(CONDITIONS):
         frames = list(
@@ -59,7 +66,7 @@ def main() -> None:
         stats, ms, st = run(est, frames)
         print(
             format_flex_table(
-                stats, title=f"-- skeleton, {label}: {ms:.1f} ms/frame, status {st} --"
+                stats, title=f"-- skeleton, {label}: {ms:.1f} CPU ms/frame, status {st} --"
             )
         )
         if label in PAPER_SKL_MEAN_DEG:
@@ -69,7 +76,7 @@ def main() -> None:
     stats, ms, st = run(est, g3, use_image=True)
     print(
         format_flex_table(
-            stats, title=f"-- skeleton, G3 from colour (segmenter): {ms:.1f} ms/frame, {st} --"
+            stats, title=f"-- skeleton, G3 from colour (segmenter): {ms:.1f} CPU ms/frame, {st} --"
         )
     )
     print()
@@ -78,9 +85,9 @@ def main() -> None:
     for j, cond in enumerate(SEG_CONDITIONS):
         corrupt = None if cond == "clean" else cond
         frames = list(simulate_frames(scene, group="G3", n=args.n, seed=100 + j, corrupt=corrupt))
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         masks = [segment_arm(f.image) for f in frames]
-        ms = 1000.0 * (time.perf_counter() - t0) / len(frames)
+        ms = 1000.0 * (time.process_time() - t0) / len(frames)
         v = np.array([iou(m, f.clean_mask) for m, f in zip(masks, frames, strict=True)])
         print(f"{cond:>16} {v.mean():7.3f} {np.median(v):7.3f} {v.min():7.3f} {ms:6.1f}")
 
