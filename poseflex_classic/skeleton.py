@@ -1077,6 +1077,7 @@ class SkeletonEstimator(FlexEstimator):
         self.max_bend_std = float(options.get("max_bend_std", np.radians(3.0)))
         self.grid_loss = float(options.get("grid_loss", 3.0))
         self.coarse_scale = float(options.get("coarse_scale", 4.0))
+        self.coarse_iter = int(options.get("coarse_iter", 6))
         self.max_pixels = int(options.get("max_pixels", 30000))
         self.use_lift_start = bool(options.get("lift_start", True))
         self.n_grid = int(options.get("n_grid", 3))
@@ -1192,6 +1193,7 @@ class SkeletonEstimator(FlexEstimator):
             max_iter=self.max_iter,
             n_model=self.n_model,
             coarse_scale=self.coarse_scale,
+            coarse_iter=self.coarse_iter,
             **kw,
         )
         if self.hops:
@@ -1220,6 +1222,7 @@ class SkeletonEstimator(FlexEstimator):
                 max_iter=self.max_iter,
                 n_model=self.n_model,
                 coarse_scale=self.coarse_scale,
+                coarse_iter=self.coarse_iter,
                 **kw,
             )
             if fit2.cost < fit.cost:
