@@ -129,10 +129,12 @@ def write_pose_csv(
     w.writerow(header)
     for name, p in zip(frames, poses, strict=True):
         res = p if isinstance(p, FlexResult) else FlexResult(p)
-        q = res.pose.as_array() if res.pose is not None else np.full(n_segments + 2, np.nan)
+        usable = res.pose is not None and (res.ok or not estimate)
+        # SPEC: a frame that fails keeps its row with empty values and its status
+        q = res.pose.as_array() if usable else np.full(n_segments + 2, np.nan)
         row = [name, *(_fmt(v) for v in q)]
         if estimate:
-            std = res.std if res.std is not None and res.pose is not None else np.full(n_segments + 2, np.nan)
+            std = res.std if res.std is not None and usable else np.full(n_segments + 2, np.nan)
             row += [_fmt(v) for v in std] + [_fmt(res.cost), res.status]
         w.writerow(row)
     text = buf.getvalue()

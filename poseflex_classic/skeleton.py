@@ -14,20 +14,23 @@ network:
    farthest from it along the graph, which prunes every spur and walks through loops.
 3. **Robust Bezier.** A quintic Bezier is fitted to the path by Huber least squares with
    refined chord-length parameters (:mod:`poseflex_classic.bezier`).
-4. **Lifting.** A tube of radius ``r`` whose axis point lies at range ``rho`` from the camera
-   subtends, from every viewing direction, a half-angle ``a`` with ``sin a = r / rho`` (for a
-   straight tube this is exact: the silhouette planes are tangent to the tube and contain a line
-   through the camera centre parallel to the axis). So the angle from an axis ray to the
-   nearest silhouette ray gives the range, ``rho = r / sin a``, the undistorted form of the
-   paper-style ``Z = f r / w``. Angles are measured between unit rays through the undistorted
-   camera model; contour pixels on the image border (a truncated silhouette) are left out, and
-   so are axis points whose inscribed circle meets the border or which lie on the tip's end
-   disc.
-5. **Angles.** The PCC model (SPEC section 3; the paper's Eq. 8-10) is first fitted in closed
-   form -- bending plane through the known root (yaw and roll), bends from the tangent turning
-   over each known segment length -- and then refined by ``scipy.optimize.least_squares`` on
-   the lifted points, each residual split into an image-plane part (pixel noise) and a range
-   part (the much larger noise of depth from width), plus the observed tip's image position.
+4. **Lifting** (a starting pose only). A tube of radius ``r`` whose axis point lies at range
+   ``rho`` subtends a half-angle ``a`` with ``sin a = r / rho``; the angle from an axis ray to
+   the nearest silhouette ray gives ``rho`` (the undistorted form of the paper-style
+   ``Z = f r / w``), and a closed-form PCC pose follows (bending plane through the known root,
+   bends from the tangent turning over each known segment length). Its range is biased by
+   several per cent, so it only seeds the fit below.
+5. **Tube fit.** The PCC pose is fitted to the 2D evidence directly, with the known geometry:
+   root and root tangent fixed by the robot frame, every part at its known length, the tube's
+   radius known. At each backbone sample the two points where the tube's silhouette is
+   generated (the tangent points of its cross-section seen from the camera) are projected
+   through the distortion model and must lie on the mask's edge (a sub-pixel signed edge
+   distance), unless a nearer part of the tube hides them; every mask outline point, the
+   skeleton curve and the tip must lie inside the projected tube. Levenberg-Marquardt with a
+   Cauchy loss (wide, then narrow) from a coarse grid, the closed-form pose and restarts of
+   the weakly observed distal bend; the residuals are compiled with numba
+   (:mod:`poseflex_classic._skeleton_kernel`, with a numpy reference here). Frames where the
+   mask is one blob (the arm curled toward the camera) are fitted the same way.
 """
 
 from __future__ import annotations
@@ -42,7 +45,7 @@ from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 from skimage.morphology import skeletonize
 
-from .arm import ArmConfig, PCCPose, canonical_array, wrap_angle
+from .arm import ArmConfig, PCCPose, canonical_array, rotation_yaw_roll, wrap_angle
 from .bezier import BezierFit, fit_bezier
 from .camera import invert_transform, transform_points, undistort_points
 from .estimators import FlexEstimator, FlexFrame, FlexResult
@@ -51,8 +54,11 @@ __all__ = [
     "SkeletonEstimator",
     "SkeletonPath",
     "clean_mask",
+    "fit_pcc_to_mask",
     "fit_pcc_to_points",
+    "grid_starts",
     "lift_curve",
+    "signed_edge_distance",
     "skeleton_path",
 ]
 
@@ -183,10 +189,10 @@ def skeleton_path(
     """
     m = np.asarray(mask, bool)
     H, W = m.shape
-    ys, xs = np.nonzero(m)
-    if ys.size == 0:
+    bx, by, bw, bh = cv2.boundingRect(m.view(np.uint8))
+    if bw == 0 or bh == 0:
         return None
-    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+    y0, y1, x0, x1 = by, by + bh, bx, bx + bw
     crop = m[y0:y1, x0:x1].astype(np.uint8)
     touch = {
         "top": y0 == 0 and crop[0].any(),
@@ -469,28 +475,31 @@ class _Backbone:
         self.n = arm.n_segments
 
     def __call__(self, q) -> np.ndarray:
+        """Backbone points ``(M, 3)`` for a pose ``(n + 2,)``, or ``(B, M, 3)`` for ``(B, n + 2)``."""
         q = np.asarray(q, dtype=float)
-        theta = np.concatenate([[0.0], q[: self.n], [0.0]])
+        Q = np.atleast_2d(q)
+        B, n = len(Q), self.n
+        theta = np.zeros((B, n + 2))
+        theta[:, 1 : n + 1] = Q[:, :n]
         L = self.lengths
-        kappa = np.where(L > 0, theta / np.where(L > 0, L, 1.0), 0.0)
+        kappa = theta * np.where(L > 0, 1.0 / np.where(L > 0, L, 1.0), 0.0)
         # base position and heading of every part
-        heads = np.concatenate([[0.0], np.cumsum(theta)[:-1]])
-        phi_end = theta
-        ex = L * np.sinc(phi_end / np.pi)
-        ey = L * 0.5 * phi_end * np.sinc(0.5 * phi_end / np.pi) ** 2
+        heads = np.concatenate([np.zeros((B, 1)), np.cumsum(theta, axis=1)[:, :-1]], axis=1)
+        ex = L * np.sinc(theta / np.pi)
+        ey = L * 0.5 * theta * np.sinc(0.5 * theta / np.pi) ** 2
         ch, sh = np.cos(heads), np.sin(heads)
-        bx = np.concatenate([[0.0], np.cumsum(ch * ex - sh * ey)[:-1]])
-        by = np.concatenate([[0.0], np.cumsum(sh * ex + ch * ey)[:-1]])
-        p = self.part
-        phi = kappa[p] * self.u
-        dx = self.u * np.sinc(phi / np.pi)
-        dy = self.u * 0.5 * phi * np.sinc(0.5 * phi / np.pi) ** 2
-        x = bx[p] + ch[p] * dx - sh[p] * dy
-        y = by[p] + sh[p] * dx + ch[p] * dy
-        from .arm import rotation_yaw_roll
-
-        R = rotation_yaw_roll(q[-2], q[-1])
-        return np.outer(x, R[:, 0]) + np.outer(y, R[:, 1])
+        zero = np.zeros((B, 1))
+        bx = np.concatenate([zero, np.cumsum(ch * ex - sh * ey, axis=1)[:, :-1]], axis=1)
+        by = np.concatenate([zero, np.cumsum(sh * ex + ch * ey, axis=1)[:, :-1]], axis=1)
+        p, u = self.part, self.u
+        phi = kappa[:, p] * u
+        dx = u * np.sinc(phi / np.pi)
+        dy = u * 0.5 * phi * np.sinc(0.5 * phi / np.pi) ** 2
+        x = bx[:, p] + ch[:, p] * dx - sh[:, p] * dy
+        y = by[:, p] + sh[:, p] * dx + ch[:, p] * dy
+        R = rotation_yaw_roll(Q[:, -2], Q[:, -1])
+        P = x[..., None] * R[:, None, :, 0] + y[..., None] * R[:, None, :, 1]
+        return P[0] if q.ndim == 1 else P
 
 
 def _point_to_polyline(obs_xy, model_xy):
@@ -617,6 +626,387 @@ def fit_pcc_to_points(
     return PCCFit(q, std, float(sol.cost), bool(sol.success), int(sol.nfev), str(sol.message))
 
 
+def signed_edge_distance(mask) -> np.ndarray:
+    """Signed distance (px) to the mask's boundary: positive inside, zero on the edge.
+
+    The edge lies halfway between a boundary pixel's centre and its outside neighbour's, so
+    bilinear interpolation of this field puts the zero crossing at the pixel edge (sub-pixel).
+    Pixels outside the image count as neither inside nor outside (the border is not an edge).
+    """
+    m = np.asarray(mask, np.uint8)
+    pad = cv2.copyMakeBorder(m, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
+    din = cv2.distanceTransform(pad, cv2.DIST_L2, 5)[1:-1, 1:-1]
+    dout = cv2.distanceTransform(1 - pad, cv2.DIST_L2, 5)[1:-1, 1:-1]
+    return np.where(m > 0, din - 0.5, 0.5 - dout).astype(np.float64)
+
+
+def _bilinear(field, u, v):
+    """``field`` at sub-pixel ``(u, v)`` (clamped to the field); same shape as ``u``."""
+    H, W = field.shape
+    u = np.clip(u, 0.0, W - 1.000001)
+    v = np.clip(v, 0.0, H - 1.000001)
+    u0, v0 = u.astype(np.int64), v.astype(np.int64)
+    fu, fv = u - u0, v - v0
+    f00 = field[v0, u0]
+    f01 = field[v0, u0 + 1]
+    f10 = field[v0 + 1, u0]
+    f11 = field[v0 + 1, u0 + 1]
+    return (f00 * (1 - fu) + f01 * fu) * (1 - fv) + (f10 * (1 - fu) + f11 * fu) * fv
+
+
+class _Projector:
+    """Batched pinhole + OpenCV distortion (up to k1, k2, p1, p2, k3, k4, k5, k6) to pixels."""
+
+    def __init__(self, camera) -> None:
+        k = np.zeros(8)
+        d = np.asarray(camera.dist, dtype=float).ravel()[:8]
+        k[: d.size] = d
+        self.k = k
+        self.K = np.asarray(camera.K, dtype=float)
+
+    def __call__(self, P) -> np.ndarray:
+        k1, k2, p1, p2, k3, k4, k5, k6 = self.k
+        z = np.maximum(P[..., 2], 1e-3)
+        x, y = P[..., 0] / z, P[..., 1] / z
+        r2 = x * x + y * y
+        rad = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+        xd = x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        K = self.K
+        return np.stack([K[0, 0] * xd + K[0, 2], K[1, 1] * yd + K[1, 2]], axis=-1)
+
+
+def _mask_residuals(
+    arm,
+    T_cam_robot,
+    camera,
+    edge_field,
+    *,
+    curve_px=None,
+    tip_px=None,
+    tip_dir=None,
+    origin_px=(0.0, 0.0),
+    sigma_edge_px: float = 0.5,
+    sigma_curve_px: float = 1.0,
+    sigma_tip_px: float = 1.0,
+    n_model: int = 37,
+    self_occlusion: bool = True,
+    compiled: bool = True,
+):
+    """The residual function of :func:`fit_pcc_to_mask`: poses ``(B, n + 2)`` -> ``(B, R)``.
+
+    ``compiled`` selects the numba kernel (:mod:`poseflex_classic._skeleton_kernel`) where it
+    applies (no tip term); the numpy code below is its reference.
+    """
+    T = np.asarray(T_cam_robot, dtype=float)
+    R, t = T[:3, :3], T[:3, 3]
+    proj = _Projector(camera)
+    H, W = camera.shape
+    ou, ov = float(origin_px[0]), float(origin_px[1])
+    s = np.linspace(0.0, arm.length, n_model)
+    chain = _Backbone(arm, s)
+    rr = arm.radius
+    use_curve = curve_px is not None and len(curve_px) > 0
+    C = np.asarray(curve_px, dtype=float) if use_curve else None
+    C2 = (C * C).sum(-1) if use_curve else None
+    use_tip = tip_px is not None and tip_dir is not None
+    if use_tip:
+        tip_px = np.asarray(tip_px, dtype=float)
+        tip_dir = np.asarray(tip_dir, dtype=float)
+        ang = np.linspace(0.0, 2.0 * np.pi, 12, endpoint=False)
+        ca, sa = np.cos(ang), np.sin(ang)
+
+    if compiled and not use_tip:
+        from ._skeleton_kernel import tube_residuals
+
+        args = (
+            np.ascontiguousarray(chain.lengths, dtype=float),
+            np.ascontiguousarray(chain.part, dtype=np.int64),
+            np.ascontiguousarray(chain.u, dtype=float),
+            np.ascontiguousarray(R),
+            np.ascontiguousarray(t),
+            proj.K,
+            proj.k,
+            np.ascontiguousarray(edge_field, dtype=float),
+            ou,
+            ov,
+            float(W),
+            float(H),
+            float(rr),
+            np.ascontiguousarray(C if use_curve else np.zeros((0, 2))),
+            float(sigma_edge_px),
+            float(sigma_curve_px),
+            bool(self_occlusion),
+        )
+
+        def fast(Q):
+            return tube_residuals(np.ascontiguousarray(np.atleast_2d(Q), dtype=float), *args)
+
+        return fast
+
+    def residuals(Q):
+        P = chain(Q) @ R.T + t  # (B, M, 3)
+        tan = np.gradient(P, axis=1)
+        tan /= np.maximum(np.sqrt((tan * tan).sum(-1, keepdims=True)), 1e-12)
+        # silhouette generators: tangent points of the cross-section circle seen from the
+        # camera centre's projection onto its plane, at distance b from the axis
+        perp = P - (P * tan).sum(-1, keepdims=True) * tan
+        b = np.maximum(np.sqrt((perp * perp).sum(-1, keepdims=True)), 1e-9)
+        tx, ty, tz = tan[..., 0], tan[..., 1], tan[..., 2]
+        px, py, pz = P[..., 0], P[..., 1], P[..., 2]
+        nrm = np.stack([ty * pz - tz * py, tz * px - tx * pz, tx * py - ty * px], -1) / b
+        c = np.minimum(rr / b, 0.99)
+        X0 = P - (rr * c / b) * perp
+        side = rr * np.sqrt(1.0 - c * c) * nrm
+        E = np.concatenate([X0 + side, X0 - side], axis=1)
+        uv = proj(E)
+        u, v = uv[..., 0], uv[..., 1]
+        seen = np.tile(b[..., 0] > 1.05 * rr, (1, 2))
+        inside = (u > 1.0) & (u < W - 2.0) & (v > 1.0) & (v < H - 2.0) & (E[..., 2] > 0.5) & seen
+        g = _bilinear(edge_field, u - ou, v - ov)
+        m = P.shape[1]
+        cen = 0.5 * (uv[:, :m] + uv[:, m:])  # projected axis and half-width of each sample
+        wid = 0.5 * np.sqrt(((uv[:, :m] - uv[:, m:]) ** 2).sum(-1))
+        if self_occlusion:
+            # a generator hidden behind a nearer part of the tube need only be inside the mask:
+            # hidden means inside the tube's image between two samples (the quadrilateral of
+            # their generators, a pixel clear of its silhouette lines) that are nearer to the
+            # camera by more than a diameter
+            A, Bq = uv[:, None, : m - 1], uv[:, None, 1:m]  # + side at j, j + 1
+            Cq, D = uv[:, None, m + 1 :], uv[:, None, m : 2 * m - 1]  # - side at j + 1, j
+            pt = uv[:, :, None, :]
+
+            def side(a, b):
+                d = b - a
+                n_ = np.sqrt((d * d).sum(-1))
+                cr = d[..., 0] * (pt[..., 1] - a[..., 1]) - d[..., 1] * (pt[..., 0] - a[..., 0])
+                return np.where(n_ > 1e-12, cr / np.maximum(n_, 1e-12), 0.0)
+
+            s1, s2, s3, s4 = side(A, Bq), side(Bq, Cq), side(Cq, D), side(D, A)
+            inb = ((s1 > 1) & (s2 >= 0) & (s3 > 1) & (s4 >= 0)) | (
+                (s1 < -1) & (s2 <= 0) & (s3 < -1) & (s4 <= 0)
+            )
+            zc = np.tile(pz, (1, 2))
+            nearer = pz[:, None, 1:] < zc[..., None] - 2.0 * rr
+            hidden = np.any(inb & nearer, axis=-1)
+            g = np.where(hidden, np.minimum(g, 0.0), g)
+        parts = [np.where(inside, g / sigma_edge_px, 0.0)]
+        if use_curve:
+            # coverage: every observed mask point lies inside the model's projected tube (the
+            # union of the samples' discs, dense enough at the default sampling)
+            d2 = C2[None, :, None] + (cen * cen).sum(-1)[:, None, :]
+            d2 -= 2.0 * np.einsum("kd,bmd->bkm", C, cen)
+            gap = np.sqrt(np.maximum(d2, 0.0)) - wid[:, None, :]  # (B, K, M)
+            parts.append(np.maximum(gap.min(-1), 0.0) / sigma_curve_px)
+        if use_tip:
+            Xe, te = P[:, -1], tan[:, -1]  # end disc centre and normal
+            a1 = np.cross(te, [1.0, 0.0, 0.0])
+            a1 = np.where(np.linalg.norm(a1, axis=-1, keepdims=True) < 1e-6, [0.0, 1.0, 0.0], a1)
+            a1 /= np.linalg.norm(a1, axis=-1, keepdims=True)
+            a2 = np.cross(te, a1)
+            rim = Xe[:, None] + rr * (ca[:, None] * a1[:, None] + sa[:, None] * a2[:, None])
+            along = (proj(rim) - tip_px) @ tip_dir
+            parts.append(along.max(axis=1, keepdims=True) / sigma_tip_px)
+        return np.concatenate(parts, axis=1)
+
+    return residuals
+
+
+def grid_starts(
+    arm: ArmConfig,
+    T_cam_robot,
+    camera,
+    edge_field,
+    *,
+    curve_px=None,
+    tip_px=None,
+    tip_dir=None,
+    origin_px=(0.0, 0.0),
+    n_best: int = 3,
+    shape=(6, 7, 3, 12),
+    n_model: int = 11,
+    self_occlusion: bool = True,
+    loss_scale: float = 3.0,
+) -> np.ndarray:
+    """The ``n_best`` poses of a coarse grid with the lowest outline-and-tip cost.
+
+    The grid spans the bends (the first bend over ``[0.05, 1.3]`` after the canonical flip,
+    later ones over ``[-1.2, 1.2]`` rad), the yaw over ``[-0.25, 0.25]`` and the full roll;
+    each pose is scored by the robust cost of :func:`fit_pcc_to_mask`'s outline and tip terms
+    on a coarse backbone (13 samples), all in one batched evaluation.
+
+    Returns
+    -------
+    (n_best, n + 2) ndarray
+    """
+    n = arm.n_segments
+    na, nb, ng, nd = shape
+    axes = [np.linspace(0.05, 1.3, na)]
+    axes += [np.linspace(-1.2, 1.2, nb)] * (n - 1)
+    axes += [np.linspace(-0.25, 0.25, ng), np.linspace(-np.pi, np.pi, nd, endpoint=False)]
+    Q = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, n + 2)
+    res = _mask_residuals(
+        arm,
+        T_cam_robot,
+        camera,
+        edge_field,
+        curve_px=curve_px,
+        tip_px=tip_px,
+        tip_dir=tip_dir,
+        origin_px=origin_px,
+        n_model=n_model,
+        self_occlusion=self_occlusion,
+    )
+    cost = np.empty(len(Q))
+    for i in range(0, len(Q), 512):
+        r = res(Q[i : i + 512])
+        cost[i : i + 512] = np.log1p((r / loss_scale) ** 2).sum(-1)
+    return Q[np.argsort(cost)[:n_best]]
+
+
+def fit_pcc_to_mask(
+    arm: ArmConfig,
+    T_cam_robot,
+    camera,
+    edge_field,
+    q0,
+    *,
+    curve_px=None,
+    tip_px=None,
+    tip_dir=None,
+    origin_px=(0.0, 0.0),
+    sigma_edge_px: float = 0.5,
+    sigma_curve_px: float = 1.0,
+    sigma_tip_px: float = 1.0,
+    n_model: int = 37,
+    max_iter: int = 12,
+    n_multi: int = 4,
+    loss_scale: float = 3.0,
+    coarse_scale: float = 4.0,
+    coarse_iter: int = 6,
+    self_occlusion: bool = True,
+) -> PCCFit:
+    """Fit the PCC pose to the mask's outline, the skeleton curve and the tip, in pixels.
+
+    The model is the tube itself: at each of ``n_model`` backbone samples ``X`` (camera frame,
+    root and root tangent fixed by the robot frame, every part at its known length) the two
+    points ``X +- r n`` with ``n`` normal to both the backbone tangent and the viewing ray are
+    where the tube's silhouette is generated (exact for a straight tube). They are projected
+    through the full distortion model and each should lie on the mask's edge: its residual is
+    the signed edge distance there (:func:`signed_edge_distance`, sub-pixel) over
+    ``sigma_edge_px``. Samples that project outside the image (or within a pixel of its border)
+    give no residual. The skeleton curve, where given, adds a weak point-to-polyline term (the
+    skeleton of a foreshortened tube runs off the projected axis by several pixels, hence the
+    large ``sigma_curve_px``); the observed tip, the mask's far end along ``tip_dir``, is matched
+    by the model's end disc's farthest rim point along the same direction. A Cauchy loss of
+    scale ``loss_scale`` (in sigmas) handles edges hidden by the arm itself or cut by occluders.
+
+    Levenberg-Marquardt with a forward-difference Jacobian: the ``n + 3`` poses of one
+    Jacobian are one batched evaluation. Several starting poses may be given (``(S, n + 2)``);
+    the lowest final cost wins.
+
+    Parameters
+    ----------
+    arm : ArmConfig
+    T_cam_robot : (4, 4) array_like
+    camera : Camera
+    edge_field : (h, w) ndarray
+        Signed edge distance of the mask, possibly of a crop whose top-left pixel is
+        ``origin_px`` in the image.
+    q0 : (n + 2,) or (S, n + 2) array_like
+    curve_px : (K, 2) array_like, optional
+        Skeleton curve (image pixels).
+    tip_px, tip_dir : (2,) array_like, optional
+        Observed tip (image pixels) and the unit direction it was searched along.
+
+    Returns
+    -------
+    PCCFit
+    """
+    n = arm.n_segments
+    residuals = _mask_residuals(
+        arm,
+        T_cam_robot,
+        camera,
+        edge_field,
+        curve_px=curve_px,
+        tip_px=tip_px,
+        tip_dir=tip_dir,
+        origin_px=origin_px,
+        sigma_edge_px=sigma_edge_px,
+        sigma_curve_px=sigma_curve_px,
+        sigma_tip_px=sigma_tip_px,
+        n_model=n_model,
+        self_occlusion=self_occlusion,
+    )
+    lo = np.concatenate([np.full(n, -arm.bend_limit), [-arm.yaw_limit, -np.inf]])
+    hi = -lo
+
+    def robust(r, c=loss_scale):
+        return 0.5 * c**2 * np.log1p((r / c) ** 2).sum(-1)
+
+    p = n + 2
+    h = 1e-5
+    offsets = np.vstack([np.zeros(p), np.eye(p) * h])  # each pose and its p perturbations
+
+    def evaluate(X):
+        """Residuals (S, R) and Jacobians (S, R, p) of poses X (S, p)."""
+        rb = residuals((X[:, None, :] + offsets[None]).reshape(-1, p)).reshape(len(X), p + 1, -1)
+        r0 = rb[:, 0]
+        return r0, np.swapaxes(rb[:, 1:] - r0[:, None], 1, 2) / h
+
+    X = np.clip(np.atleast_2d(np.asarray(q0, dtype=float)), lo, hi)
+    r0, J = evaluate(X)
+    it = 0
+    # graduated robustness: a wide loss first (the outline cost of a far pose saturates at the
+    # narrow one and gives no gradient), then the nominal one
+    stages = [(coarse_scale * loss_scale, coarse_iter)] if coarse_scale > 0 else []
+    stages.append((loss_scale, max_iter))
+    for c, n_it in stages:
+        cost = robust(r0, c)
+        lam = np.full(len(X), 1e-2)
+        for _ in range(n_it):
+            it += 1
+            if it == n_multi + 1 and len(X) > 1:  # keep only the best start from here on
+                k = int(np.argmin(cost))
+                X, r0, J, cost, lam = X[[k]], r0[[k]], J[[k]], cost[[k]], lam[[k]]
+            w = 1.0 / (1.0 + (r0 / c) ** 2)
+            JW = np.swapaxes(J, 1, 2) * w[:, None, :]
+            Hm = JW @ J
+            g = (JW @ r0[..., None])[..., 0]
+            diag = np.einsum("sii->si", Hm)
+            damp = lam[:, None, None] * (diag[:, :, None] * np.eye(p) + 1e-6 * np.eye(p))
+            step = np.linalg.solve(Hm + damp, -g[..., None])[..., 0]
+            Xn = np.clip(X + step, lo, hi)
+            rn, Jn = evaluate(Xn)
+            cn = robust(rn, c)
+            ok = cn < cost
+            X = np.where(ok[:, None], Xn, X)
+            r0 = np.where(ok[:, None], rn, r0)
+            J = np.where(ok[:, None, None], Jn, J)
+            cost = np.where(ok, cn, cost)
+            lam = np.where(ok, np.maximum(lam / 5.0, 1e-7), lam * 8.0)
+            if np.all((np.abs(step).max(-1) < 1e-5) | (lam > 1e6)):
+                break
+    cost = robust(r0)
+    k = int(np.argmin(cost))
+    x, r0, J, w, cost = X[k], r0[k], J[k], 1.0 / (1.0 + (r0[k] / loss_scale) ** 2), float(cost[k])
+    q = x.copy()
+    q[-1] = wrap_angle(q[-1])
+    dof = max(int(np.count_nonzero(r0)) - q.size, 1)
+    # a parameter no residual depends on (the roll of a straight arm, a bend whose segment is
+    # hidden) has an infinite one-sigma; the others come from the rest of the normal matrix
+    std = np.full(q.size, np.inf)
+    Hn = (J.T * w) @ J
+    live = np.diag(Hn) > 1e-9 * max(float(np.max(np.diag(Hn))), 1e-300)
+    try:
+        cov = np.linalg.inv(Hn[np.ix_(live, live)]) * (2.0 * cost / dof)
+        std[live] = np.sqrt(np.clip(np.diag(cov), 0, None))
+    except np.linalg.LinAlgError:
+        pass
+    return PCCFit(q, std, cost, True, int(it), "lm")
+
+
 # --------------------------------------------------------------------------- estimator
 
 
@@ -639,16 +1029,28 @@ class SkeletonEstimator(FlexEstimator):
     min_length_px : float
         Shorter skeleton paths fail with status ``too-short`` (default 15).
 
-    Statuses: ``ok``; ``no-input`` (neither mask nor image), ``mask-size``, ``empty-mask``,
-    ``too-short`` (skeleton shorter than ``min_length_px``), ``no-depth`` (fewer than four axis
-    points with an untruncated width on both sides: typically an arm curled back over itself).
+    Statuses: ``ok``; ``partial`` (a pose is given, but the fitted distal end lies more than
+    ``partial_px`` outside the mask: the mask lost the tip, for example under an occluder, and
+    the distal bend is a guess); ``ambiguous`` (a pose is given, but a bend's one-sigma exceeds
+    ``max_bend_std`` [3 deg] or the fit's covariance is singular: the outline does not
+    constrain it, typically the distal segment hidden behind the proximal one); ``no-input`` (neither mask nor image), ``mask-size``,
+    ``empty-mask``, ``too-short`` (skeleton shorter than ``min_length_px``); with
+    ``refine=False`` also ``no-depth`` (fewer than four axis points with an untruncated width on
+    both sides, so no closed-form pose).
+
+    Fit options (defaults in brackets): ``n_grid`` grid starts kept [3], ``grid_shape`` [(6, 7,
+    3, 12)], ``max_iter`` [12], ``n_model`` backbone samples [37], ``hops`` distal-bend restarts
+    [(0.4, 0.8)], ``coarse_scale`` [4.0], ``smooth_px`` median filter of the mask [0, off],
+    ``min_piece_px`` [400], ``partial_px`` [3.0].
 
     Notes
     -----
-    ``extras`` of an ``ok`` result: ``skeleton_px`` (K, 2) main path, ``curve_px`` (M, 2) the
+    ``extras`` of a fitted result: ``skeleton_px`` (K, 2) main path, ``curve_px`` (M, 2) the
     fitted Bezier, ``bezier_control_px``, ``bezier_rms_px``, ``points_cam`` and ``points_robot``
     (M, 3) lifted axis points (NaN where not valid), ``valid`` (M,), ``tip_px``,
-    ``initial_pose`` (the closed-form pose array), ``fit_cost``, ``fit_nfev``.
+    ``initial_pose`` (the closed-form pose array, where there was one), ``backbone_cam`` (37, 3)
+    the fitted backbone in the camera frame, ``fit_cost``, ``fit_nfev`` (LM iterations),
+    ``n_pieces``, ``tip_outside_px``.
     """
 
     name = "skeleton"
@@ -661,8 +1063,27 @@ class SkeletonEstimator(FlexEstimator):
         self.min_length_px = float(options.get("min_length_px", 15.0))
         self.tip_offset = float(options.get("tip_offset", 1.0))  # in radii, see _tip
         self.tip_model_offset = float(options.get("tip_model_offset", 0.0))  # radii before the end
-        self.use_tip = bool(options.get("use_tip", True))
-        self.range_scale = float(options.get("range_scale", 1.0))
+        self.use_tip = bool(options.get("use_tip", False))
+        self.n_outline = int(options.get("n_outline", 60))
+        self.curve_stride = int(options.get("curve_stride", 2))
+        self.grid_stride = int(options.get("grid_stride", 6))
+        self.grid_shape = tuple(int(v) for v in options.get("grid_shape", (6, 7, 3, 12)))
+        self.n_model = int(options.get("n_model", 37))
+        self.grid_model = int(options.get("grid_model", 11))
+        self.grid_occlusion = bool(options.get("grid_occlusion", False))
+        self.smooth_px = int(options.get("smooth_px", 0))
+        self.min_piece_px = int(options.get("min_piece_px", 400))
+        self.partial_px = float(options.get("partial_px", 3.0))
+        self.max_bend_std = float(options.get("max_bend_std", np.radians(3.0)))
+        self.grid_loss = float(options.get("grid_loss", 3.0))
+        self.coarse_scale = float(options.get("coarse_scale", 4.0))
+        self.coarse_iter = int(options.get("coarse_iter", 6))
+        self.max_pixels = int(options.get("max_pixels", 30000))
+        self.use_lift_start = bool(options.get("lift_start", True))
+        self.n_grid = int(options.get("n_grid", 3))
+        self.max_iter = int(options.get("max_iter", 12))
+        self.hops = tuple(float(v) for v in options.get("hops", (0.4, 0.8)))
+        self.joint_hops = tuple(tuple(map(float, v)) for v in options.get("joint_hops", ()))
         self.T_robot_cam = invert_transform(scene.T_cam_robot)
 
     def _mask_of(self, frame: FlexFrame):
@@ -684,7 +1105,13 @@ class SkeletonEstimator(FlexEstimator):
         mask, on_border = clean_mask(raw)
         if not mask.any():
             return FlexResult.failed("empty-mask")
-        path = skeleton_path(mask, on_border=on_border)
+        if self.smooth_px > 1:
+            # a median filter of the mask removes boundary jitter of noisy masks
+            k = self.smooth_px | 1
+            mask = cv2.medianBlur(mask.view(np.uint8), k).view(bool)
+            if not mask.any():
+                return FlexResult.failed("empty-mask")
+        path = skeleton_path(mask, on_border=on_border, max_pixels=self.max_pixels)
         if path is None or _arc_length_px(path.uv_px)[-1] < self.min_length_px:
             return FlexResult.failed("too-short")
         uv = path.uv_px
@@ -710,10 +1137,146 @@ class SkeletonEstimator(FlexEstimator):
             "tip_px": tip_px if tip_ok else None,
             "mask_area": int(mask.sum()),
         }
-        if valid.sum() < 4:
-            # typically the arm curls back over itself and the mask is one blob
-            return FlexResult.failed("no-depth", **extras)
-        P_cam = pts_cam[valid]
+        extras.update(
+            points_cam=np.where(valid[:, None], pts_cam, np.nan),
+            points_robot=np.where(
+                valid[:, None], transform_points(self.T_robot_cam, pts_cam), np.nan
+            ),
+            valid=valid,
+        )
+        starts = []
+        if valid.sum() >= 4 and (self.use_lift_start or not self.refine):
+            starts.append(self._closed_form(pts_cam[valid], curve[valid], tip_px, tip_ok, path))
+            extras["initial_pose"] = starts[0]
+        if not self.refine:
+            if not starts:
+                # typically the arm curls back over itself and the mask is one blob
+                return FlexResult.failed("no-depth", **extras)
+            return FlexResult(PCCPose.from_array(canonical_array(starts[0])), "ok", extras=extras)
+        use_tip = self.use_tip and tip_ok and not path.tip_on_border
+        tip_dir = None
+        if use_tip:
+            d = bez.tangent(np.array([1.0]))[0]
+            tip_dir = d / max(np.linalg.norm(d), 1e-12)
+        # pieces of the arm cut off by an occluder: other large components join the outline
+        pieces, n_more = self._other_pieces(raw, mask)
+        fit_mask = mask | pieces if pieces is not None else mask
+        field, origin = self._edge_field(fit_mask)
+        kw = dict(tip_px=tip_px if use_tip else None, tip_dir=tip_dir, origin_px=origin)
+        cover = self._coverage_points(curve, contour, cborder, tip_px if tip_ok else None)
+        if pieces is not None:
+            pc, pb = silhouette_contour(pieces)
+            cover = np.vstack([cover, pc[~pb][:: max(1, len(pc) // 20)]])
+        extras["n_pieces"] = 1 + n_more
+        if self.n_grid > 0 or not starts:
+            grid = grid_starts(
+                arm,
+                self.scene.T_cam_robot,
+                cam,
+                field,
+                curve_px=cover[:: self.grid_stride],
+                n_best=max(self.n_grid, 1),
+                shape=self.grid_shape,
+                n_model=self.grid_model,
+                self_occlusion=self.grid_occlusion,
+                loss_scale=self.grid_loss,
+                **kw,
+            )
+            starts.extend(grid)
+        fit = fit_pcc_to_mask(
+            arm,
+            self.scene.T_cam_robot,
+            cam,
+            field,
+            np.array(starts),
+            curve_px=cover,
+            max_iter=self.max_iter,
+            n_model=self.n_model,
+            coarse_scale=self.coarse_scale,
+            coarse_iter=self.coarse_iter,
+            **kw,
+        )
+        if self.hops:
+            # the distal bend is the weakly observed one (it moves the tip mostly along the
+            # line of sight): restart from the fit with that bend stepped both ways
+            hop = []
+            for dq in self.hops:
+                for sign in (1.0, -1.0):
+                    x = fit.q.copy()
+                    x[arm.n_segments - 1] += sign * dq
+                    hop.append(x)
+            for da, db in self.joint_hops:
+                # the first bend traded against the second (the tip stays roughly in place)
+                for sign in (1.0, -1.0):
+                    x = fit.q.copy()
+                    x[0] += sign * da
+                    x[arm.n_segments - 1] += sign * db
+                    hop.append(x)
+            fit2 = fit_pcc_to_mask(
+                arm,
+                self.scene.T_cam_robot,
+                cam,
+                field,
+                np.array(hop),
+                curve_px=cover,
+                max_iter=self.max_iter,
+                n_model=self.n_model,
+                coarse_scale=self.coarse_scale,
+                coarse_iter=self.coarse_iter,
+                **kw,
+            )
+            if fit2.cost < fit.cost:
+                fit = fit2
+        q, std, cost = fit.q, fit.std, fit.cost
+        extras.update(fit_cost=fit.cost, fit_nfev=fit.nfev, fit_std=fit.std)
+        qc = canonical_array(q)
+        if std is not None and not np.all(np.isfinite(std)):
+            std = None
+        # the fitted tip must lie on the mask: a distal part over background means the mask
+        # lost it (occluded or cut) and the distal bend is a guess
+        tip_out = self._tip_outside(q, field, origin)
+        extras["tip_outside_px"] = tip_out
+        s_bb = np.linspace(0.0, arm.length, 37)
+        T = self.scene.T_cam_robot
+        extras["backbone_cam"] = _Backbone(arm, s_bb)(q) @ T[:3, :3].T + T[:3, 3]
+        status = "ok"
+        n = arm.n_segments
+        if tip_out > self.partial_px:
+            status = "partial"
+        elif not np.max(fit.std[:n]) <= self.max_bend_std:
+            # a bend the outline does not constrain (typically the distal segment hidden
+            # behind the proximal one when the arm curls toward the camera)
+            status = "ambiguous"
+        return FlexResult(PCCPose.from_array(qc), status, cost, std, extras)
+
+    def _tip_outside(self, q, field, origin) -> float:
+        """How far (px) the fitted distal end lies outside the mask, 0 when on it."""
+        arm = self.scene.arm
+        s = np.linspace(arm.length - min(8.0, arm.length), arm.length, 5)
+        T = self.scene.T_cam_robot
+        P = _Backbone(arm, s)(q) @ T[:3, :3].T + T[:3, 3]
+        uv = _Projector(self.scene.camera)(P)
+        H, W = self.scene.camera.shape
+        inside = (uv[:, 0] > 1) & (uv[:, 0] < W - 2) & (uv[:, 1] > 1) & (uv[:, 1] < H - 2)
+        if not inside.any():
+            return 0.0
+        g = _bilinear(field, uv[inside, 0] - origin[0], uv[inside, 1] - origin[1])
+        return float(max(0.0, -g.min()))
+
+    def _other_pieces(self, raw, mask):
+        """Union of the raw mask's other components of arm-like size (or None), and their count."""
+        rest = (np.asarray(raw) > 0) & ~mask
+        if not rest.any():
+            return None, 0
+        _, labels, stats, _ = cv2.connectedComponentsWithStats(rest.view(np.uint8), connectivity=8)
+        big = np.nonzero(stats[1:, cv2.CC_STAT_AREA] >= self.min_piece_px)[0] + 1
+        if big.size == 0:
+            return None, 0
+        return np.isin(labels, big), int(big.size)
+
+    def _closed_form(self, P_cam, curve_valid, tip_px, tip_ok, path):
+        """Closed-form pose from lifted axis points (see :func:`initial_pose`)."""
+        arm, cam = self.scene.arm, self.scene.camera
         P_rob = transform_points(self.T_robot_cam, P_cam)
         # arc lengths: 3D distances along the lifted curve, counted back from the tip
         seg = np.linalg.norm(np.diff(P_rob, axis=0), axis=1)
@@ -721,42 +1284,29 @@ class SkeletonEstimator(FlexEstimator):
         tip_s = arm.length - self.tip_offset * arm.radius
         if tip_ok and not path.tip_on_border:
             # distance from the last valid point to the tip, at that point's depth
-            gap = np.linalg.norm(P_cam[-1]) * (np.linalg.norm(tip_px - curve[valid][-1]) / cam.fx)
+            gap = np.linalg.norm(P_cam[-1]) * (np.linalg.norm(tip_px - curve_valid[-1]) / cam.fx)
             s_pts = tip_s - (cum[-1] - cum) - gap
         else:
             s_pts = arm.length - (cum[-1] - cum) - arm.tip_length
-        q0 = initial_pose(arm, P_rob, s_pts)
-        q = q0
-        extras.update(
-            points_cam=np.where(valid[:, None], pts_cam, np.nan),
-            points_robot=np.where(
-                valid[:, None], transform_points(self.T_robot_cam, pts_cam), np.nan
-            ),
-            valid=valid,
-            initial_pose=q0,
-        )
-        std = None
-        cost = float("nan")
-        if self.refine:
-            tip_xy = None
-            if self.use_tip and tip_ok and not path.tip_on_border:
-                tip_xy = undistort_points(cam, tip_px[None])[0]
-            fit = fit_pcc_to_points(
-                arm,
-                self.scene.T_cam_robot,
-                P_cam,
-                q0,
-                f_px=cam.fx,
-                tip_xy=tip_xy,
-                tip_s=arm.length - self.tip_model_offset * arm.radius,
-                range_scale=self.range_scale,
-            )
-            q, std, cost = fit.q, fit.std, fit.cost
-            extras.update(fit_cost=fit.cost, fit_nfev=fit.nfev)
-        qc = canonical_array(q)
-        if std is not None and not np.all(np.isfinite(std)):
-            std = None
-        return FlexResult(PCCPose.from_array(qc), "ok", cost, std, extras)
+        return initial_pose(arm, P_rob, s_pts)
+
+    def _coverage_points(self, curve, contour, on_border, tip_px):
+        """Mask points the model's tube must cover: skeleton curve, outline, tip (px)."""
+        c = contour[~on_border]
+        step = max(1, len(c) // self.n_outline)
+        pts = [curve[:: self.curve_stride], c[::step]]
+        if tip_px is not None:
+            pts.append(np.asarray(tip_px, dtype=float)[None])
+        return np.vstack(pts)
+
+    @staticmethod
+    def _edge_field(mask, margin: int = 8):
+        """Signed edge distance of the mask's bounding box plus a margin, and its origin."""
+        H, W = mask.shape
+        bx, by, bw, bh = cv2.boundingRect(np.asarray(mask, bool).view(np.uint8))
+        y0, y1 = max(by - margin, 0), min(by + bh + margin, H)
+        x0, x1 = max(bx - margin, 0), min(bx + bw + margin, W)
+        return signed_edge_distance(mask[y0:y1, x0:x1]), (x0, y0)
 
     def _tip(self, mask, bez: BezierFit):
         """The mask's far end along the curve's end tangent (distorted px), and whether found."""
