@@ -12,7 +12,6 @@ Camera files are ROS ``camera_info`` YAML (written by default) or OpenCV FileSto
 from __future__ import annotations
 
 import datetime as _dt
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -427,8 +426,3 @@ def read_camera(path, *, image_size: tuple[int, int] | None = None) -> Camera:
         )
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from exc
-
-
-def relative_path(target, start_dir) -> str:
-    """``target`` relative to ``start_dir`` (for paths written into scene files)."""
-    return os.path.relpath(Path(target), Path(start_dir))

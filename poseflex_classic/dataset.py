@@ -21,13 +21,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .arm import PCCPose, canonical_array
+from .arm import PCCPose
 from .estimators import FlexFrame, FlexResult
 from .scene import Scene, read_scene
 
 __all__ = [
     "DEPTH_SCALE",
     "FlexDataset",
+    "load_image_file",
     "load_mask",
     "read_pose_csv",
     "write_pose_csv",
@@ -66,7 +67,7 @@ def load_mask(path, camera=None) -> np.ndarray:
     return m == 255
 
 
-def load_image(path, camera=None) -> np.ndarray:
+def load_image_file(path, camera=None) -> np.ndarray:
     """Read a colour image as RGB uint8, checking its size against the camera."""
     path = Path(path)
     im = cv2.imread(str(path), cv2.IMREAD_COLOR)
@@ -307,21 +308,9 @@ class FlexDataset:
         return load_mask(p, self.scene.camera)
 
 
-load_image_file = load_image
-
 
 def _short_reason(message: str, root: Path | None = None) -> str:
     """``'bad-frame: masks/<frame>.png: <problem>'`` for a status column (paths made relative)."""
     if root is not None:
         message = message.replace(f"{root}/", "")
     return "bad-frame: " + message.replace(",", ";")[:160]
-
-
-def canonical_table(q) -> np.ndarray:
-    """Canonical form of an (N, n + 2) table, NaN rows kept."""
-    q = np.asarray(q, dtype=float)
-    out = q.copy()
-    ok = np.all(np.isfinite(q), axis=1)
-    if ok.any():
-        out[ok] = canonical_array(q[ok])
-    return out

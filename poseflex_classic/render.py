@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .arm import PCCPose, arm_frames
+from .arm import arm_frames
 from .camera import project_points_fast, transform_points, undistort_points
 from .scene import Scene
 
@@ -321,9 +321,3 @@ def render_frame(scene: Scene, pose, rng=None, *, supersample: int = 4, noise: f
     img = img * 255.0 + rng.normal(0.0, noise, img.shape)
     image = np.clip(np.round(img), 0, 255).astype(np.uint8)
     return RenderedFrame(mask=mask, image=image, depth=depth, coverage=cov)
-
-
-def pose_of(pose) -> PCCPose:
-    """Accept a PCCPose or an array and return a PCCPose."""
-    return pose if isinstance(pose, PCCPose) else PCCPose.from_array(pose)
-
