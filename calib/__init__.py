@@ -4,23 +4,42 @@ Detect the board (:func:`detect_sources`), solve (:func:`calibrate`), read the r
 (:func:`format_report`, :func:`plot_report`) and write it (:func:`write_calibration`).
 """
 
-from ._board import Board, parse_board
-from ._detect import Detection, detect_board, detect_sources, iter_frames, summarize_detections
-from ._files import FORMATS, read_camera_file, write_calibration
-from ._print import board_image, write_board
-from ._report import format_report, grid_coverage, plot_report, ros_coverage, view_params
-from ._solve import (
-    MODELS,
-    Calibration,
-    Outlier,
-    ViewResult,
-    calibrate,
-    flags_for_model,
-    parse_model,
-    plausibility_warnings,
-    select_model,
-)
-from ._undistort import undistort_files, undistort_image, undistorted_camera
+from __future__ import annotations
+
+import importlib
+
+# name -> private module; imported on first use so that `poseflex --help` stays light
+_EXPORTS = {
+    "Board": "._board",
+    "Calibration": "._solve",
+    "Detection": "._detect",
+    "FORMATS": "._files",
+    "MODELS": "._solve",
+    "Outlier": "._solve",
+    "ViewResult": "._solve",
+    "board_image": "._print",
+    "calibrate": "._solve",
+    "detect_board": "._detect",
+    "detect_sources": "._detect",
+    "flags_for_model": "._solve",
+    "format_report": "._report",
+    "grid_coverage": "._report",
+    "iter_frames": "._detect",
+    "parse_board": "._board",
+    "parse_model": "._solve",
+    "plausibility_warnings": "._solve",
+    "plot_report": "._report",
+    "read_camera_file": "._files",
+    "ros_coverage": "._report",
+    "select_model": "._solve",
+    "summarize_detections": "._detect",
+    "undistort_files": "._undistort",
+    "undistort_image": "._undistort",
+    "undistorted_camera": "._undistort",
+    "view_params": "._report",
+    "write_board": "._print",
+    "write_calibration": "._files",
+}
 
 __all__ = [
     "FORMATS",
@@ -53,3 +72,16 @@ __all__ = [
     "write_board",
     "write_calibration",
 ]
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'calib' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module, __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

@@ -111,3 +111,9 @@ def test_unknown_method_and_bad_scene(dataset, tmp_path, capsys):
 def test_console_entry_point_runs():
     r = subprocess.run([sys.executable, "-m", "poseflex_classic", "--version"], capture_output=True, text=True, check=False)
     assert r.returncode == 0 and "poseflex-classic" in r.stdout
+
+
+def test_parsing_arguments_imports_nothing_heavy():
+    code = "import sys; from poseflex_classic.cli import build_parser; build_parser(); print(sorted(m for m in ('cv2', 'numpy', 'scipy', 'casadi', 'torch') if m in sys.modules))"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert r.stdout.strip() == "[]"
