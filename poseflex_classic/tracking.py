@@ -52,12 +52,15 @@ from .arm import PCCPose, canonical_array, wrap_angle
 from .estimators import FlexEstimator, FlexFrame, FlexResult
 
 __all__ = [
+    "BranchTracker",
+    "Measurement",
     "PoseTracker",
     "TrackStep",
     "TrackingEstimator",
     "align_measurement",
     "constant_velocity_model",
     "filter_measurements",
+    "signed_distance_crop",
     "smooth_states",
 ]
 
@@ -160,6 +163,13 @@ def align_measurement(z, q_pred, S=None) -> tuple[np.ndarray, float]:
         if best is None or d2 < best[1]:
             best = (cand, d2)
     return best
+
+
+def _near(a, b, tol: float) -> bool:
+    """Poses within ``tol`` (rad) in every parameter, roll compared on the circle."""
+    d = np.abs(np.asarray(a, dtype=float) - np.asarray(b, dtype=float))
+    d[-1] = abs(wrap_angle(a[-1] - b[-1]))
+    return bool(np.all(d < tol))
 
 
 def gate_threshold(d: int, prob: float) -> float:
@@ -353,8 +363,282 @@ def smooth_states(steps: list[TrackStep], F, Q) -> tuple[np.ndarray, np.ndarray]
     return xs, Ps
 
 
+@dataclass(frozen=True, eq=False)
+class Measurement:
+    """What one fit says about a frame, for :class:`BranchTracker`.
+
+    ``z`` (``(d,)``, any form) and ``R`` (``(d, d)``) are None when the fit is not usable as a
+    measurement (``reason`` says why); ``cost`` is the fit's cost on this frame's mask (NaN when
+    there was none): the costs of competing hypotheses on the same frame are comparable.
+    """
+
+    z: np.ndarray | None
+    R: np.ndarray | None
+    cost: float = float("nan")
+    reason: str = "ok"
+    result: FlexResult | None = None
+
+
+class _Hypothesis:
+    """One branch: a :class:`PoseTracker` and its history (steps and fits since the sequence start)."""
+
+    def __init__(self, tracker: PoseTracker, steps: list, fits: list, born: int) -> None:
+        self.tracker = tracker
+        self.steps = steps
+        self.fits = fits
+        self.score = 0.0
+        self.last_cost = float("nan")
+        self.born = born
+
+
+class BranchTracker:
+    """Competing :class:`PoseTracker` hypotheses on the branches a silhouette cannot tell apart.
+
+    A silhouette often fits two poses nearly equally (the sign of a later bend, the roll mirrored
+    about the view): a single track started on the wrong one stays there, since fits warm-started
+    from it agree with it and the gate never fires. Here up to ``max_hypotheses`` tracks run side
+    by side, each measured by its own warm-started fit; each accumulates the fit cost of its frames
+    (the same mask for all, so the costs compare), and after ``window`` scored frames only the
+    cheapest survives (earlier, a track more than ``margin`` above the best is dropped, and tracks
+    that converge onto each other are merged). New hypotheses come from :meth:`start` (cold fit
+    candidates at the start and at re-acquisition) and :meth:`spawn` (a periodic cold check).
+
+    Parameters
+    ----------
+    n_segments : int
+    max_hypotheses : int
+    window : int
+        Scored frames after which the bank is pruned to its best hypothesis.
+    margin : float
+        Accumulated-cost lead after which a worse hypothesis is dropped before the window ends.
+    merge_tol : float
+        Hypotheses whose poses agree within this (rad, every parameter) are merged.
+    **tracker_options
+        Passed to every :class:`PoseTracker`.
+    """
+
+    def __init__(
+        self,
+        n_segments: int,
+        *,
+        max_hypotheses: int = 3,
+        window: int = 8,
+        margin: float = 150.0,
+        merge_tol: float = 0.05,
+        **tracker_options,
+    ) -> None:
+        if max_hypotheses < 1:
+            raise ValueError(f"max_hypotheses must be >= 1, got {max_hypotheses}")
+        if window < 1:
+            raise ValueError(f"window must be >= 1, got {window}")
+        self.n_segments = int(n_segments)
+        self.max_hypotheses = int(max_hypotheses)
+        self.window = int(window)
+        self.margin = float(margin)
+        self.merge_tol = float(merge_tol)
+        self.tracker_options = tracker_options
+        self.template = PoseTracker(n_segments, **tracker_options)
+        self.reset()
+
+    def reset(self) -> None:
+        self.hyps: list[_Hypothesis] = []
+        self.k = 0  # frames seen
+        self.scored = 0  # frames scored since the last start / spawn
+        self.pre_steps: list[TrackStep] = []  # frames before the first hypothesis
+        self.pre_fits: list = []
+
+    def skip(self, m: Measurement) -> TrackStep:
+        """A frame before any hypothesis exists (no usable measurement yet)."""
+        if self.hyps:
+            raise RuntimeError("skip() is for frames before the first hypothesis; use step()")
+        st = TrackStep(None, None, None, None, False, m.reason)
+        self.pre_steps.append(st)
+        self.pre_fits.append(m.result)
+        self.k += 1
+        return st
+
+    # ------------------------------------------------------------------ queries
+
+    @property
+    def best(self) -> _Hypothesis | None:
+        live = [h for h in self.hyps if h.tracker.initialised]
+        return min(live, key=lambda h: h.score) if live else None
+
+    @property
+    def initialised(self) -> bool:
+        return self.best is not None
+
+    def predictions(self) -> list[np.ndarray]:
+        """The predicted pose ``(d,)`` of every live hypothesis for the next frame."""
+        d = self.template.d
+        return [h.tracker.predict()[0][:d] for h in self.hyps if h.tracker.initialised]
+
+    # ------------------------------------------------------------------ births
+
+    def _new(self, m: Measurement, prefix: list, fprefix: list) -> _Hypothesis:
+        h = _Hypothesis(PoseTracker(self.n_segments, **self.tracker_options), list(prefix), list(fprefix), self.k)
+        h.tracker.step(m.z, m.R, reason=m.reason)
+        x, P = h.tracker.x.copy(), h.tracker.P.copy()
+        h.steps.append(TrackStep(x, P, x, P, True, "init"))
+        h.fits.append(m.result)
+        h.score = h.last_cost = m.cost
+        return h
+
+    def start(self, candidates: list[Measurement], warm: Measurement | None = None) -> TrackStep:
+        """Begin afresh on the current frame from cold-fit ``candidates`` (best first).
+
+        ``warm`` is the running best track's own measurement of this frame (at a re-acquisition):
+        that track competes with the new ones; the others are dropped.
+        """
+        old = self.best
+        bank = []
+        if old is not None and warm is not None:
+            self._advance(old, warm)
+            bank.append(old)
+        prefix = old.steps[: self.k] if old is not None else self.pre_steps
+        fprefix = old.fits[: self.k] if old is not None else self.pre_fits
+        for m in candidates:
+            if len(bank) >= self.max_hypotheses:
+                break
+            if m.z is None or any(self._same(m.z, h) for h in bank):
+                continue
+            bank.append(self._new(m, prefix, fprefix))
+        if not bank:  # nothing usable: advance what there is without a measurement
+            m = candidates[0] if candidates else Measurement(None, None, reason="no-measurement")
+            m = Measurement(None, None, m.cost, m.reason, m.result)
+            return self.step([m] * len(self.hyps)) if self.hyps else self.skip(m)
+        self.hyps = bank
+        for h in bank:
+            h.score = h.last_cost if np.isfinite(h.last_cost) else np.inf
+        self.scored = 1
+        self.k += 1
+        return self._prune()
+
+    def spawn(self, m: Measurement) -> bool:
+        """Add a hypothesis on the frame just stepped (a cold check's find); False when not added.
+
+        Scores restart from this frame's costs, so the newcomer competes on equal terms.
+        """
+        if m.z is None or self.best is None or any(self._same(m.z, h) for h in self.hyps):
+            return False
+        if len(self.hyps) >= self.max_hypotheses:
+            worst = max(self.hyps, key=lambda h: h.score)
+            self.hyps.remove(worst)
+        parent = self.best
+        self.k -= 1
+        h = self._new(m, parent.steps[: self.k], parent.fits[: self.k])
+        self.k += 1
+        self.hyps.append(h)
+        for g in self.hyps:
+            g.score = g.last_cost if np.isfinite(g.last_cost) else np.inf
+        self.scored = 1
+        return True
+
+    # ------------------------------------------------------------------ steps
+
+    def _advance(self, h: _Hypothesis, m: Measurement) -> None:
+        h.steps.append(h.tracker.step(m.z, m.R, reason=m.reason))
+        h.fits.append(m.result)
+        h.last_cost = m.cost
+
+    def step(self, measurements: list[Measurement]) -> TrackStep:
+        """Advance every hypothesis with its own measurement (one per entry of :attr:`hyps`)."""
+        if len(measurements) != len(self.hyps):
+            raise ValueError(f"need one measurement per hypothesis ({len(self.hyps)}), got {len(measurements)}")
+        for h, m in zip(self.hyps, measurements, strict=True):
+            self._advance(h, m)
+        c = np.array([m.cost for m in measurements], dtype=float)
+        if len(self.hyps) > 1 and np.any(np.isfinite(c)):
+            c = np.where(np.isfinite(c), c, np.nanmax(c) + self.margin / 4)  # a failed fit scores worst
+            for h, ci in zip(self.hyps, c, strict=True):
+                h.score += float(ci)
+            self.scored += 1
+        self.k += 1
+        return self._prune()
+
+    def _same(self, z, h: _Hypothesis) -> bool:
+        d = self.template.d
+        za, _ = align_measurement(z, h.tracker.x[:d])
+        return bool(np.all(np.abs(za - h.tracker.x[:d]) < self.merge_tol * 4))
+
+    def _prune(self) -> TrackStep | None:
+        d = self.template.d
+        if len(self.hyps) > 1:
+            best = self.best
+            keep = [best]
+            for h in sorted(self.hyps, key=lambda h: h.score):
+                if h is best:
+                    continue
+                if h.score > best.score + self.margin or self.scored >= self.window:
+                    continue
+                za, _ = align_measurement(h.tracker.x[:d], best.tracker.x[:d])
+                if np.all(np.abs(za - best.tracker.x[:d]) < self.merge_tol):
+                    continue
+                keep.append(h)
+            self.hyps = keep
+        b = self.best
+        if b is None:
+            return TrackStep(None, None, None, None, False, "no-track")
+        return b.steps[-1]
+
+
+def signed_distance_crop(mask, *, pad: int = 48, margin: int = 24) -> np.ndarray:
+    """Signed distance to the mask's outline, computed only around the mask (px, outside > 0).
+
+    The same image as :func:`poseflex_classic.silhouette_fit.mask_signed_distance` (mask extended
+    by replication into the ``pad`` border) inside the mask's bounding box grown by ``margin``,
+    where it is exact; outside that box, the distance to the box of the mask (a lower bound of the
+    true distance, with the right gradient direction). The distance transforms, most of the fit's
+    per-frame set-up, then run on a few per cent of the pixels.
+
+    Parameters
+    ----------
+    mask : (H, W) bool ndarray
+
+    Returns
+    -------
+    sdf : (H + 2 pad, W + 2 pad) float32 ndarray
+
+    Examples
+    --------
+    >>> m = np.zeros((40, 40), bool); m[10:20, 12:18] = True
+    >>> d = signed_distance_crop(m, pad=0, margin=4)
+    >>> float(d[15, 15]), float(d[15, 25]), round(float(d[39, 15]), 1)
+    (-2.5, 7.5, 19.5)
+    """
+    import cv2
+
+    m = np.ascontiguousarray(mask, dtype=np.uint8)
+    if pad:
+        m = cv2.copyMakeBorder(m, pad, pad, pad, pad, cv2.BORDER_REPLICATE)
+    Hp, Wp = m.shape
+    rows = np.flatnonzero(m.any(axis=1))
+    cols = np.flatnonzero(m.any(axis=0))
+    if rows.size == 0:
+        raise ValueError("mask is empty")
+    r0, r1, c0, c1 = rows[0], rows[-1], cols[0], cols[-1]
+    R0, R1 = max(r0 - margin, 0), min(r1 + margin + 1, Hp)
+    C0, C1 = max(c0 - margin, 0), min(c1 + margin + 1, Wp)
+    sub = np.ascontiguousarray(m[R0:R1, C0:C1])
+    inside = cv2.distanceTransform(sub, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    outside = cv2.distanceTransform(1 - sub, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    dy = np.maximum(np.maximum(r0 - np.arange(Hp), np.arange(Hp) - r1), 0).astype(np.float32)
+    dx = np.maximum(np.maximum(c0 - np.arange(Wp), np.arange(Wp) - c1), 0).astype(np.float32)
+    sdf = np.sqrt(dy[:, None] ** 2 + dx[None, :] ** 2) - np.float32(0.5)
+    sdf[R0:R1, C0:C1] = np.where(sub > 0, 0.5 - inside, outside - 0.5)
+    return sdf
+
+
 class TrackingEstimator(FlexEstimator):
     """Kalman tracking of the pose over a sequence, measured by the silhouette fit (method ``track``).
+
+    A :class:`BranchTracker` holds the running hypotheses. At the first frame with a mask, and at
+    a re-acquisition (``cold_after`` frames without a used measurement), the fit's cold search is
+    run and its best distinct basins (up to ``max_hypotheses``) start competing tracks, alongside
+    the running one; every ``check_every`` frames a cheap cold check (the fit's coarse grid and
+    short runs) looks for a basin away from every track whose cost beats the best track's, and
+    spawns it. Each track is measured by the fit warm-started from its own prediction; the
+    cheapest over ``window`` frames survives.
 
     Parameters
     ----------
@@ -363,7 +647,7 @@ class TrackingEstimator(FlexEstimator):
         Frame rate of the sequence (the model's ``dt = 1 / fps``).
     smooth : bool
         Run the RTS smoother over the whole sequence in :meth:`estimate_sequence` (offline; the
-        results come after the last frame).
+        results come after the last frame). The surviving hypothesis's history is smoothed.
     accel_std : float or array_like
         Process noise: acceleration one-sigma per parameter (rad/s^2).
     sigma_scale : float
@@ -377,16 +661,24 @@ class TrackingEstimator(FlexEstimator):
     max_rms_px : float
         A fit whose RMS residual exceeds this is not used as a measurement.
     cold_after : int
-        Frames in a row without a used measurement after which the fit is run cold (its full
-        multi-start search, no warm start) to re-acquire; otherwise the fit is only warm-started
-        from the prediction (``warm_accept_px`` is set to infinity in the fit the tracker builds:
-        the gate, not the fit's RMS, decides whether a warm fit is trusted).
+        Frames in a row without a used measurement after which the cold search runs again.
     unresolved_sigma_deg : float
         Measurement one-sigma (degrees) of a parameter whose fit sigma is not finite, and the
         cap of every measurement sigma.
+    max_hypotheses, window, margin :
+        Of the :class:`BranchTracker`.
+    check_every : int
+        Frames between cold checks (0: never).
+    check_ratio : float
+        A cold-check basin is spawned when its cost is below this times the best track's.
+    cold_starts, cold_finish : int
+        Grid starts refined briefly, and distinct basins refined fully, by the cold search.
     fit : FlexEstimator, optional
-        The per-frame measurement (default: a new ``SilhouetteFitEstimator(scene, **fit_options)``);
-        it must accept ``estimate(frame, init=pose)``.
+        The per-frame measurement (default: a new ``SilhouetteFitEstimator(scene, **fit_options)``).
+        With the silhouette fit, the tracker computes each frame's distance image once (cropped to
+        the mask) and runs the fit's solver from every hypothesis on it; any other estimator (or
+        a silhouette fit whose internals changed) is called as ``estimate(frame, init=pose)``, one
+        hypothesis, cold search by ``estimate(frame)``.
     fit_options : dict, optional
 
     Notes
@@ -411,6 +703,13 @@ class TrackingEstimator(FlexEstimator):
         max_rms_px: float = 3.0,
         cold_after: int = 6,
         unresolved_sigma_deg: float = 30.0,
+        max_hypotheses: int = 3,
+        window: int = 8,
+        margin: float = 150.0,
+        check_every: int = 10,
+        check_ratio: float = 0.8,
+        cold_starts: int = 6,
+        cold_finish: int = 3,
         fit=None,
         fit_options: dict | None = None,
     ) -> None:
@@ -425,50 +724,194 @@ class TrackingEstimator(FlexEstimator):
         self.max_rms_px = float(max_rms_px)
         self.cold_after = int(cold_after)
         self.unresolved_sigma = np.radians(float(unresolved_sigma_deg))
+        self.check_every = int(check_every)
+        self.check_ratio = float(check_ratio)
+        self.cold_starts = int(cold_starts)
+        self.cold_finish = int(cold_finish)
         if fit is None:
             from .silhouette_fit import SilhouetteFitEstimator
 
             fit = SilhouetteFitEstimator(scene, **{"warm_accept_px": np.inf, **(fit_options or {})})
         self.fit = fit
-        self.tracker = PoseTracker(n, dt=1.0 / fps, accel_std=accel_std, gate_prob=gate_prob, max_rejects=max_rejects)
+        self._direct = all(hasattr(fit, a) for a in ("_solve", "_sigma", "_rms", "_score_batch", "_grid"))
+        self.bank = BranchTracker(
+            n,
+            max_hypotheses=max_hypotheses if self._direct else 1,
+            window=window,
+            margin=margin,
+            dt=1.0 / fps,
+            accel_std=accel_std,
+            gate_prob=gate_prob,
+            max_rejects=max_rejects,
+        )
+        self.tracker = self.bank.template  # F, Q, d of the model (for smoothing and callers)
+        self._last_check = 0
 
     def reset(self) -> None:
         """Forget the running track."""
-        self.tracker.reset()
+        self.bank.reset()
+        self._last_check = 0
 
     # ------------------------------------------------------------------ measurement
 
-    def measure(self, frame: FlexFrame, init) -> tuple[np.ndarray | None, np.ndarray | None, FlexResult]:
-        """The fit of ``frame`` warm-started at ``init``, as ``(z, R, fit_result)``; z None if unusable."""
-        if frame.error:
-            return None, None, FlexResult.failed(frame.error)
-        try:
-            # the fit divides by its active-point weight, which is 0 when nothing projects into the
-            # image: a NaN RMS (caught below), not a warning
-            with np.errstate(invalid="ignore", divide="ignore"):
-                r = self.fit.estimate(frame, init=init) if init is not None else self.fit.estimate(frame)
-        except (ValueError, ArithmeticError, RuntimeError) as exc:
-            return None, None, FlexResult.failed(f"error: {str(exc)[:60]}")
+    def _measurement(self, r: FlexResult) -> Measurement:
+        """A fit result as a :class:`Measurement` (unusable when failed or poor)."""
         if not r.ok:
-            return None, None, r
+            return Measurement(None, None, r.cost, r.status, r)
         if not r.extras.get("rms_px", 0.0) <= self.max_rms_px:  # NaN too
-            return None, None, FlexResult(r.pose, "poor-fit", r.cost, r.std, r.extras)
+            return Measurement(None, None, r.cost, "poor-fit", FlexResult(r.pose, "poor-fit", r.cost, r.std, r.extras))
         std = np.full(self.d, np.nan) if r.std is None else np.asarray(r.std, dtype=float)
         # a parameter the fit could not resolve (singular curvature) is measured, but only loosely
         std = np.where(np.isfinite(std), std, self.unresolved_sigma)
         s = np.minimum(np.maximum(self.sigma_scale * std, self.sigma_floor), self.unresolved_sigma)
-        return r.pose.as_array(), np.diag(s**2), r
+        return Measurement(r.pose.as_array(), np.diag(s**2), r.cost, "ok", r)
+
+    def measure(self, frame: FlexFrame, init) -> tuple[np.ndarray | None, np.ndarray | None, FlexResult]:
+        """The fit of ``frame`` warm-started at ``init`` (cold when None), as ``(z, R, fit_result)``."""
+        if frame.error:
+            return None, None, FlexResult.failed(frame.error)
+        m = self._measurement(self._call_fit(frame, init))
+        return m.z, m.R, m.result
+
+    def _call_fit(self, frame, init) -> FlexResult:
+        try:
+            # the fit divides by its active-point weight, which is 0 when nothing projects into the
+            # image: a NaN RMS (caught later), not a warning
+            with np.errstate(invalid="ignore", divide="ignore"):
+                return self.fit.estimate(frame, init=init) if init is not None else self.fit.estimate(frame)
+        except (ValueError, ArithmeticError, RuntimeError) as exc:
+            return FlexResult.failed(f"error: {str(exc)[:60]}")
+
+    def _prepare(self, frame: FlexFrame):
+        """The frame's distance image for the fit's solver, or ``(None, reason)``."""
+        if frame.error:
+            return None, frame.error
+        if frame.mask is None:
+            return None, "no-mask"
+        mask = np.asarray(frame.mask, dtype=bool)
+        if mask.shape != self.scene.camera.shape:
+            return None, f"mask-shape {mask.shape[1]}x{mask.shape[0]}"
+        area = int(mask.sum())
+        if area == 0:
+            return None, "empty-mask"
+        if area < getattr(self.fit, "min_area_px", 0):
+            return None, "tiny-mask"
+        from . import silhouette_fit as sf
+
+        mask = sf.clean_mask(mask) if hasattr(sf, "clean_mask") else mask
+        return signed_distance_crop(mask, pad=getattr(sf, "_PAD", 48)), "ok"
+
+    def _solution(self, sol) -> Measurement:
+        """A solver result ``(q, cost, res, J, act, iters)`` of the fit as a measurement."""
+        q, cost, res, J, act, iters = sol
+        if not np.all(np.isfinite(q)) or not np.isfinite(cost):
+            return Measurement(None, None, float("nan"), "solver-failed: non-finite", FlexResult.failed("solver-failed"))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rms = self.fit._rms(sol)
+            std = self.fit._sigma(res, J, act)
+        extras = {"rms_px": rms, "iterations": iters, "active_points": int(act.sum())}
+        return self._measurement(FlexResult(PCCPose.from_array(q).canonical(), "ok", float(cost), std, extras))
+
+    def _warm(self, q0, sdf) -> Measurement:
+        try:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                return self._solution(self.fit._solve(np.asarray(q0, dtype=float), sdf))
+        except (np.linalg.LinAlgError, ValueError, ArithmeticError, RuntimeError) as exc:
+            reason = f"solver-failed: {str(exc)[:50]}"
+            return Measurement(None, None, float("nan"), reason, FlexResult.failed(reason))
+
+    def _grid_starts(self, sdf, avoid=(), k: int = 4) -> list[np.ndarray]:
+        """The ``k`` best distinct grid poses of the fit's coarse search, away from ``avoid``."""
+        grid = self.fit._grid
+        with np.errstate(invalid="ignore", divide="ignore"):
+            costs = self.fit._score_batch(grid, sdf)
+        picked = []
+        for j in np.argsort(costs):
+            g = grid[j]
+            if any(_near(g, p, 0.5) for p in (*picked, *avoid)):
+                continue
+            picked.append(g)
+            if len(picked) >= k:
+                break
+        return picked
+
+    def _cold(self, frame, sdf) -> list[Measurement]:
+        """Distinct basins of the cold search, cheapest first (the fit's own search, kept whole)."""
+        if not self._direct:
+            return [self._measurement(self._call_fit(frame, None))]
+        starts = self._grid_starts(sdf, k=self.cold_starts)
+        if hasattr(self.fit, "_skeleton_starts"):
+            try:
+                starts = list(self.fit._skeleton_starts(frame)) + starts
+            except Exception:  # an optional helper must not break the track
+                pass
+        with np.errstate(invalid="ignore", divide="ignore"):
+            runs = sorted((self.fit._solve(q, sdf, max_iter=6) for q in starts), key=lambda r: r[1])
+            finished = []
+            for r in runs:
+                if any(_near(r[0], f[0], 0.05) for f in finished):
+                    continue
+                f = self.fit._solve(r[0], sdf)
+                finished.append(f if f[1] <= r[1] else r)
+                if len(finished) >= self.cold_finish:
+                    break
+        out = sorted((self._solution(f) for f in finished), key=lambda m: m.cost)
+        return out or [Measurement(None, None, reason="solver-failed")]
+
+    def _check(self, sdf) -> Measurement | None:
+        """A basin away from every track, cheaper than the best track by ``check_ratio``; or None."""
+        best = self.bank.best
+        if best is None or not np.isfinite(best.last_cost):
+            return None
+        avoid = [canonical_array(h.tracker.x[: self.d]) for h in self.bank.hyps]
+        avoid += [_equivalent(a) for a in avoid]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            runs = [self.fit._solve(q, sdf, max_iter=6) for q in self._grid_starts(sdf, avoid, k=2)]
+        runs = [r for r in runs if np.isfinite(r[1]) and r[1] < self.check_ratio * best.last_cost]
+        if not runs:
+            return None
+        r = min(runs, key=lambda r: r[1])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            f = self.fit._solve(r[0], sdf)
+        m = self._solution(f if f[1] <= r[1] else r)
+        return m if m.z is not None and m.cost < self.check_ratio * best.last_cost else None
 
     # ------------------------------------------------------------------ steps
 
     def _step(self, frame: FlexFrame) -> tuple[TrackStep, FlexResult]:
-        tr = self.tracker
-        init = None
-        if tr.initialised and tr.misses < self.cold_after and tr.rejects < tr.max_rejects:
-            x_prior, _ = tr.predict()
-            init = PCCPose.from_array(x_prior[: self.d])
-        z, R, fr = self.measure(frame, init)
-        return tr.step(z, R, reason=fr.status), fr
+        bank = self.bank
+        best = bank.best
+        if self._direct:
+            sdf, reason = self._prepare(frame)
+            if sdf is None:
+                m = Measurement(None, None, reason=reason, result=FlexResult.failed(reason))
+                step = bank.step([m] * len(bank.hyps)) if bank.hyps else bank.skip(m)
+                return step, m.result
+            warm = lambda h: self._warm(h.tracker.predict()[0][: self.d], sdf)  # noqa: E731
+        else:
+            sdf = None
+            warm = lambda h: self._measurement(  # noqa: E731
+                self._call_fit(frame, PCCPose.from_array(h.tracker.predict()[0][: self.d]))
+            )
+            if frame.error:
+                m = Measurement(None, None, reason=frame.error, result=FlexResult.failed(frame.error))
+                step = bank.step([m] * len(bank.hyps)) if bank.hyps else bank.skip(m)
+                return step, m.result
+        tr = best.tracker if best is not None else None
+        if tr is None or tr.misses >= self.cold_after or tr.rejects >= tr.max_rejects:
+            step = bank.start(self._cold(frame, sdf), warm(best) if best is not None else None)
+            self._last_check = bank.k
+        else:
+            step = bank.step([warm(h) for h in bank.hyps])
+            if self._direct and self.check_every and bank.k - self._last_check >= self.check_every:
+                self._last_check = bank.k
+                m = self._check(sdf)
+                if m is not None:
+                    bank.spawn(m)
+                    step = bank._prune()
+        b = bank.best
+        fr = (b.fits[-1] if b is not None else bank.pre_fits[-1]) or FlexResult.failed(step.reason)
+        return step, fr
 
     def _result(self, step: TrackStep, fr: FlexResult, x=None, P=None) -> FlexResult:
         d = self.d
@@ -501,11 +944,11 @@ class TrackingEstimator(FlexEstimator):
             for frame in frames:
                 yield self.estimate(frame)
             return
-        steps, fits = [], []
         for frame in frames:
-            s, fr = self._step(frame)
-            steps.append(s)
-            fits.append(fr)
+            self._step(frame)
+        b = self.bank.best
+        steps = b.steps if b is not None else self.bank.pre_steps
+        fits = [f or FlexResult.failed(s.reason) for s, f in zip(steps, b.fits if b is not None else self.bank.pre_fits, strict=True)]
         xs, Ps = smooth_states(steps, self.tracker.F, self.tracker.Q)
         for s, fr, x, P in zip(steps, fits, xs, Ps, strict=True):
             yield self._result(s, fr, x, P)
