@@ -12,10 +12,13 @@ from poseflex_classic.metrics import flex_errors_deg
 from poseflex_classic.scene import default_scene
 from poseflex_classic.sequence import plan_sequence, sample_trajectory, simulate_sequence
 from poseflex_classic.tracking import (
+    BranchTracker,
+    Measurement,
     PoseTracker,
     TrackingEstimator,
     align_measurement,
     filter_measurements,
+    signed_distance_crop,
     smooth_states,
 )
 
@@ -122,6 +125,77 @@ def test_smoother_fills_frames_before_the_first_measurement():
     xs, Ps = smooth_states(steps, tr.F, tr.Q)
     assert np.all(np.isfinite(xs)) and np.all(np.isfinite(Ps))
     assert flex_errors_deg(truth[:3], xs[:3, :4]).max() < 10.0
+
+
+# ---------------------------------------------------------------------- branches
+
+
+def _two_branches(T=60, seed=8):
+    """A true trajectory and a wrong branch (bend 2 and roll off by a constant) that fits worse."""
+    truth = sample_trajectory(T, rng=seed)
+    return truth, truth + np.array([0.15, 0.6, 0.0, 0.3])
+
+
+def _warm_measure(q_pred, k, truth, wrong, rng):
+    """A warm fit: it slides into the branch nearest the prediction; the true one is cheaper."""
+    d_t = align_measurement(canonical_array(truth[k]), q_pred)[1]
+    d_w = align_measurement(canonical_array(wrong[k]), q_pred)[1]
+    on_truth = d_t <= d_w
+    z = _noisy((truth if on_truth else wrong)[k], rng)
+    cost = (10.0 if on_truth else 25.0) + rng.normal(0.0, 3.0)
+    return Measurement(z, np.diag(SIGMA**2), cost)
+
+
+def _run_bank(bank, truth, wrong, rng, candidates, spawn_at=None):
+    out = []
+    for k in range(len(truth)):
+        if k == 0:
+            step = bank.start(candidates)
+        else:
+            step = bank.step([_warm_measure(h.tracker.predict()[0][:4], k, truth, wrong, rng) for h in bank.hyps])
+            if k == spawn_at:
+                assert bank.spawn(Measurement(_noisy(truth[k], rng), np.diag(SIGMA**2), 10.0))
+                step = bank.best.steps[-1]
+        out.append(step.x[:4])
+    return flex_errors_deg(truth, np.array(out))
+
+
+def test_wrong_branch_start_is_corrected_within_the_window():
+    truth, wrong = _two_branches()
+    R = np.diag(SIGMA**2)
+    rng = np.random.default_rng(9)
+    # frame 0: the cold fit ranks the wrong branch first (a little cheaper on this one frame)
+    cands = [Measurement(_noisy(wrong[0], rng), R, 9.0), Measurement(_noisy(truth[0], rng), R, 10.0)]
+    single = _run_bank(BranchTracker(2, max_hypotheses=1), truth, wrong, np.random.default_rng(10), cands)
+    assert np.median(single[10:, 1]) > 20.0  # one track locks onto the wrong branch and stays
+    bank = BranchTracker(2, max_hypotheses=3, window=8)
+    err = _run_bank(bank, truth, wrong, np.random.default_rng(10), cands)
+    assert len(bank.hyps) == 1
+    assert np.all(err[8:] < 8.0)  # pruned to the true branch after the 8-frame window
+    assert len(bank.best.steps) == len(truth)
+
+
+def test_spawned_branch_takes_over_when_it_fits_better():
+    truth, wrong = _two_branches(T=50, seed=12)
+    rng = np.random.default_rng(13)
+    bank = BranchTracker(2, window=6)
+    err = _run_bank(bank, truth, wrong, rng, [Measurement(_noisy(wrong[0], rng), np.diag(SIGMA**2), 9.0)], 20)
+    assert np.median(err[5:20, 1]) > 20.0  # wrong until the cold check finds the other branch
+    assert np.all(err[27:] < 8.0)  # and right within the window after it
+
+
+def test_cropped_signed_distance_matches_the_full_one_near_the_mask():
+    from poseflex_classic.silhouette_fit import mask_signed_distance
+
+    m = np.zeros((120, 160), bool)
+    cv2.circle(m.view(np.uint8), (150, 60), 25, 1, -1)  # touches the right image border
+    m[20:30, 40:70] = True
+    full = mask_signed_distance(m, pad=16)
+    crop = signed_distance_crop(m, pad=16, margin=10)
+    assert crop.shape == full.shape
+    rows, cols = np.nonzero(full < 10.5)  # within the margin of the mask: exact
+    np.testing.assert_allclose(crop[rows, cols], full[rows, cols], atol=1e-4)
+    assert np.all(crop <= full + 1e-4)  # elsewhere a lower bound
 
 
 # ---------------------------------------------------------------------- rendered
