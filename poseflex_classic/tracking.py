@@ -805,7 +805,9 @@ class TrackingEstimator(FlexEstimator):
         """A solver result ``(q, cost, res, J, act, iters)`` of the fit as a measurement."""
         q, cost, res, J, act, iters = sol
         if not np.all(np.isfinite(q)) or not np.isfinite(cost):
-            return Measurement(None, None, float("nan"), "solver-failed: non-finite", FlexResult.failed("solver-failed"))
+            return Measurement(
+                None, None, float("nan"), "solver-failed: non-finite", FlexResult.failed("solver-failed")
+            )
         with np.errstate(invalid="ignore", divide="ignore"):
             rms = self.fit._rms(sol)
             std = self.fit._sigma(res, J, act)
@@ -887,16 +889,19 @@ class TrackingEstimator(FlexEstimator):
                 m = Measurement(None, None, reason=reason, result=FlexResult.failed(reason))
                 step = bank.step([m] * len(bank.hyps)) if bank.hyps else bank.skip(m)
                 return step, m.result
-            warm = lambda h: self._warm(h.tracker.predict()[0][: self.d], sdf)  # noqa: E731
         else:
             sdf = None
-            warm = lambda h: self._measurement(  # noqa: E731
-                self._call_fit(frame, PCCPose.from_array(h.tracker.predict()[0][: self.d]))
-            )
             if frame.error:
                 m = Measurement(None, None, reason=frame.error, result=FlexResult.failed(frame.error))
                 step = bank.step([m] * len(bank.hyps)) if bank.hyps else bank.skip(m)
                 return step, m.result
+
+        def warm(h: _Hypothesis) -> Measurement:  # the fit warm-started at h's prediction
+            q_pred = h.tracker.predict()[0][: self.d]
+            if self._direct:
+                return self._warm(q_pred, sdf)
+            return self._measurement(self._call_fit(frame, PCCPose.from_array(q_pred)))
+
         tr = best.tracker if best is not None else None
         if tr is None or tr.misses >= self.cold_after or tr.rejects >= tr.max_rejects:
             step = bank.start(self._cold(frame, sdf), warm(best) if best is not None else None)
@@ -948,7 +953,10 @@ class TrackingEstimator(FlexEstimator):
             self._step(frame)
         b = self.bank.best
         steps = b.steps if b is not None else self.bank.pre_steps
-        fits = [f or FlexResult.failed(s.reason) for s, f in zip(steps, b.fits if b is not None else self.bank.pre_fits, strict=True)]
+        fits = [
+            f or FlexResult.failed(s.reason)
+            for s, f in zip(steps, b.fits if b is not None else self.bank.pre_fits, strict=True)
+        ]
         xs, Ps = smooth_states(steps, self.tracker.F, self.tracker.Q)
         for s, fr, x, P in zip(steps, fits, xs, Ps, strict=True):
             yield self._result(s, fr, x, P)
