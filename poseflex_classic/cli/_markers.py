@@ -36,6 +36,13 @@ def register(top, groups) -> None:
         action="store_true",
         help="write T_cam_base into robot.yaml (default: estimated from the base markers)",
     )
+    p.add_argument(
+        "--markers-fraction",
+        type=float,
+        default=1.0,
+        help="share of frames with the markers visible, the rest show the bare arm "
+        "(training images for the CNN; default 1)",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=run_simulate)
 
@@ -98,6 +105,8 @@ def run_simulate(args) -> int:
         raise UsageError(f"--distance must be > 100 mm, got {args.distance}")
     if args.noise < 0 or args.blur < 0:
         raise UsageError("--noise and --blur must be >= 0")
+    if not 0.0 <= args.markers_fraction <= 1.0:
+        raise UsageError(f"--markers-fraction must be in [0, 1], got {args.markers_fraction}")
     from pathlib import Path
 
     import numpy as np
@@ -118,6 +127,7 @@ def run_simulate(args) -> int:
             known_base=args.known_base,
             noise_sigma=args.noise,
             blur_sigma=args.blur,
+            markers_fraction=args.markers_fraction,
             rng=np.random.default_rng(ss),
             provenance=_provenance(args),
             progress=not args.no_progress,

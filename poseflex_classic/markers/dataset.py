@@ -185,6 +185,7 @@ def simulate_dataset(
     noise_sigma: float = 2.0,
     blur_sigma: float = 0.6,
     supersample: int = 3,
+    markers_fraction: float = 1.0,
     rng=None,
     provenance: dict | None = None,
     progress: bool = False,
@@ -201,6 +202,9 @@ def simulate_dataset(
     robot : Robot, optional
         Default: :func:`default_robot` with ``marker_size`` and ``distance``; its ``T_cam_base`` (or
         ``T_cam_base``) places the camera. ``robot.yaml`` carries it only when ``known_base``.
+    markers_fraction : float
+        The share of frames rendered with the markers visible (the rest show the bare arm, as
+        training images for the learned baseline); 1 by default, and then no extra random draw.
     rng : None, int or Generator
         Everything random (trajectory jitter, background, noise); same seed, same bytes.
     """
@@ -213,6 +217,9 @@ def simulate_dataset(
     renderer = MarkerRenderer(robot, T_cam_base=T, supersample=supersample)
     q = trajectory(experiment, n, rng=rng)
     q = np.clip(q, robot.q_min, robot.q_max)
+    if not 0.0 <= markers_fraction <= 1.0:
+        raise ValueError(f"markers_fraction must be in [0, 1], got {markers_fraction}")
+    show = np.ones(n, bool) if markers_fraction >= 1.0 else rng.random(n) < markers_fraction
     out = Path(out)
     (out / "images").mkdir(parents=True, exist_ok=True)
     info = dict(provenance or {})
@@ -222,6 +229,7 @@ def simulate_dataset(
             "frames": n,
             "noise_sigma": noise_sigma,
             "blur_sigma": blur_sigma,
+            "markers_fraction": markers_fraction,
         }
     )
     info["true_T_cam_base"] = np.asarray(T).round(9).tolist()
@@ -234,8 +242,10 @@ def simulate_dataset(
         from tqdm import tqdm
 
         it = tqdm(it, total=n, desc=f"simulate {experiment}", unit="frame")
-    for name, qk in it:
-        img = renderer.render(qk, rng=rng, noise_sigma=noise_sigma, blur_sigma=blur_sigma)
+    for k, (name, qk) in enumerate(it):
+        img = renderer.render(
+            qk, rng=rng, noise_sigma=noise_sigma, blur_sigma=blur_sigma, markers=bool(show[k])
+        )
         cv2.imwrite(str(out / "images" / f"{name}.png"), img)
     write_joints_csv(out / "joints.csv", names, q)
     return out

@@ -218,6 +218,7 @@ class MarkerRenderer:
         noise_sigma: float = 2.0,
         blur_sigma: float = 0.6,
         background: np.ndarray | None = None,
+        markers: bool = True,
     ) -> np.ndarray:
         """Render the arm at joint angles ``q`` (radians).
 
@@ -232,6 +233,8 @@ class MarkerRenderer:
             Gaussian blur, pixels (0 for none).
         background : (H, W) float array, optional
             Replaces the generated background (values in [0, 1]).
+        markers : bool
+            False hides the markers and their plates (the bare arm, for the learned baseline).
 
         Returns
         -------
@@ -251,6 +254,8 @@ class MarkerRenderer:
         ss = self.ss
         jobs = []
         for f, T in zip(self.faces, self._face_poses(q), strict=True):
+            if f.marker >= 0 and not markers:
+                continue
             n, c = T[:3, 2], T[:3, 3]
             if n @ c >= -1e-9:  # back-facing (or edge-on): hidden
                 continue
