@@ -128,7 +128,7 @@ def find_crop(images: Sequence[np.ndarray], *, threshold: float = 40.0, min_shar
         side = min(h, w)
         return (w - side) // 2, (h - side) // 2, side
     u0, u1, v0, v1 = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
-    side = int(round(max(u1 - u0, v1 - v0) * (1 + 2 * pad)))
+    side = int(np.ceil(max(u1 - u0, v1 - v0) * (1 + 2 * pad)))
     side = min(side, h, w)
     cu, cv = (u0 + u1) / 2, (v0 + v1) / 2
     u0 = int(np.clip(round(cu - side / 2), 0, w - side))
