@@ -39,6 +39,7 @@ FLEX_METHODS: dict[str, str] = {
 MARKER_METHODS: dict[str, str] = {
     "chain": "poseflex_classic.markers.estimator:ChainEstimator",
     "per-marker": "poseflex_classic.markers.estimator:PerMarkerEstimator",
+    "cnn": "poseflex_classic.cnn.estimator:CNNEstimator",  # needs torch and --weights
 }
 _TABLES = {"flex": FLEX_METHODS, "markers": MARKER_METHODS}
 

@@ -21,6 +21,7 @@ from .._version import __version__
 COMMAND_MODULES = (
     "poseflex_classic.cli._flex",
     "poseflex_classic.cli._markers",
+    "poseflex_classic.cli._cnn",
     "poseflex_classic.cli._bench",
     "calib._cli",
 )

@@ -53,7 +53,14 @@ def register(top, groups) -> None:
         "frame,q_1..q_n,ee_x,ee_y,ee_z,markers,status (failed frames keep their row).",
     )
     p.add_argument("dataset", help="folder with robot.yaml and images/")
-    p.add_argument("--method", default="chain", help="chain (default) or per-marker")
+    p.add_argument(
+        "--method", default="chain", help="chain (default), per-marker, or cnn (needs --weights)"
+    )
+    p.add_argument(
+        "--weights",
+        default=None,
+        help="trained weights for a learned method (cnn: from 'poseflex train cnn')",
+    )
     p.add_argument("--out", default=None, help="CSV file (default: standard output)")
     p.add_argument(
         "--refine",
@@ -137,16 +144,28 @@ def run_simulate(args) -> int:
 
 
 def run_estimate(args) -> int:
+    import inspect
     from pathlib import Path
 
     from ..estimators import get_markers
     from ..markers.dataset import iter_frames, write_estimate_csv
     from ..markers.robot import read_robot
+    from . import UsageError
 
     cls = get_markers(args.method)
+    options = {"refine": args.refine, "static_base": not args.per_frame_base}
+    if "weights" in inspect.signature(cls).parameters:
+        if args.weights is None:
+            raise UsageError(f"--method {args.method} needs --weights FILE")
+        options["weights"] = args.weights
+    elif args.weights is not None:
+        raise UsageError(f"--weights is not used by --method {args.method}")
     robot = read_robot(Path(args.dataset))
     names, frames = iter_frames(args.dataset)
-    est = cls(robot, refine=args.refine, static_base=not args.per_frame_base)
+    try:
+        est = cls(robot, **options)
+    except ImportError as exc:  # an optional extra (torch) that is not installed
+        raise UsageError(str(exc).splitlines()[0]) from None
     results = est.estimate_sequence(frames)
     if not args.no_progress:
         from tqdm import tqdm
