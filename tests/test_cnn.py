@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from poseflex_classic.cnn.data import class_windows
+from poseflex_classic.cnn.data import class_windows, find_crop, preprocess, render_training_set
+from poseflex_classic.cnn.metrics import classification_report
 from poseflex_classic.markers.robot import default_robot
 
 torch = pytest.importorskip("torch")
@@ -52,3 +53,223 @@ def test_class_windows_cover_the_joint_ranges():
         for w, lo, hi in zip(ws, r.q_min, r.q_max, strict=True):
             assert w.lo <= lo + 1e-12 and w.lo + w.width >= hi - 1e-12
             assert np.isclose(w.step, np.deg2rad(step))
+
+
+@pytest.fixture(scope="module")
+def frames():
+    """A few rendered frames of the paper's set-up, half without markers."""
+    robot = default_robot(10.0, 700.0, known_base=True)
+    images, q = render_training_set(robot, 24, rng=3)
+    return robot, images, q
+
+
+def test_crop_covers_the_arm(frames):
+    robot, images, q = frames
+    u0, v0, side = find_crop(images)
+    W, H = robot.camera.size
+    assert 0 <= u0 and u0 + side <= W and 0 <= v0 and v0 + side <= H
+    assert side < H  # the arm is a small part of the frame
+    # the projected end effector of every frame lies inside the crop
+    from poseflex_classic.camera import project_points
+
+    uv = project_points(robot.camera, robot.ee_position(q), robot.T_cam_base)
+    assert np.all((uv[:, 0] > u0) & (uv[:, 0] < u0 + side) & (uv[:, 1] > v0) & (uv[:, 1] < v0 + side))
+    x = preprocess(images[0], (u0, v0, side))
+    assert x.shape == (128, 128, 3) and x.dtype == np.uint8
+    assert np.array_equal(x[..., 0], x[..., 2])  # grey replicated to three channels
+
+
+def test_short_training_reduces_the_loss(frames):
+    from poseflex_classic.cnn.train import TrainConfig, train_cnn
+
+    robot, images, q = frames
+    cfg = TrainConfig(epochs=4, mlp_epochs=30, seed=0)
+    model, hist = train_cnn(images, q, robot, cfg)
+    for losses in hist["cnn_loss"]:
+        assert len(losses) == 4
+        assert losses[-1] < losses[0]
+    for losses in hist["mlp_loss"]:
+        assert losses[-1] < losses[0]
+    assert model.config["train"]["epochs"] == 4
+    assert [w["n_classes"] for w in model.config["windows"]] == [12, 12, 12]
+
+
+@pytest.fixture(scope="module")
+def tiny_model(frames):
+    from poseflex_classic.cnn.train import TrainConfig, train_cnn
+
+    robot, images, q = frames
+    model, _ = train_cnn(images, q, robot, TrainConfig(epochs=1, mlp_epochs=2, seed=1))
+    return model
+
+
+def test_save_load_round_trip(tiny_model, frames, tmp_path):
+    from poseflex_classic.cnn.train import CNNModel
+
+    _, images, _ = frames
+    path = tiny_model.save(tmp_path / "w.pt")
+    loaded = CNNModel.load(path)
+    assert loaded.config == tiny_model.config
+    assert loaded.crop == tiny_model.crop
+    a, b = tiny_model.predict(images[:4]), loaded.predict(images[:4])
+    assert np.allclose(a["q"], b["q"], atol=1e-6)
+    assert np.array_equal(a["cls"], b["cls"])
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match=r"bad\.pt"):
+        CNNModel.load(tmp_path / "bad.pt")
+
+
+def test_mlp_learns_angles_from_class_probabilities():
+    """From soft one-hot class probabilities the MLP recovers the angle to within a bin."""
+    from poseflex_classic.cnn.train import _fit
+
+    w = class_windows([-np.pi / 2], [np.pi / 2], 15.0)[0]
+    rng = np.random.default_rng(0)
+    q = rng.uniform(w.lo, w.lo + w.width, 800)
+    k = w.classify(q)
+    P = np.full((q.size, 12), 0.02)
+    P[np.arange(q.size), k] = 1 - 0.02 * 11
+    reg = make_regressor(12, seed=0)
+    Pt = torch.from_numpy(P.astype(np.float32))
+    target = torch.from_numpy(w.normalise(q).astype(np.float32))
+    gen = torch.Generator().manual_seed(0)
+    _fit(
+        torch,
+        reg,
+        Pt,
+        target,
+        torch.nn.functional.mse_loss,
+        lr=0.01,
+        momentum=0.9,
+        batch=16,
+        epochs=60,
+        gen=gen,
+        progress=False,
+        desc="",
+    )
+    with torch.no_grad():
+        q_hat = w.denormalise(reg(Pt).numpy())
+    err = np.abs(q_hat - w.centres()[k])
+    assert np.median(err) < np.deg2rad(3.0)
+    assert np.max(np.abs(q_hat - q)) < np.deg2rad(15.0)
+
+
+def test_classification_report_per_class():
+    r = classification_report([0, 1, 1, 2, 2, 2], [0, 1, 2, 2, 2, 1], 4)
+    assert r["accuracy"] == pytest.approx(4 / 6)
+    assert r["precision"][:3] == pytest.approx([1.0, 0.5, 2 / 3])
+    assert r["recall"][:3] == pytest.approx([1.0, 0.5, 2 / 3])
+    assert r["support"].tolist() == [1, 2, 3, 0]
+    assert np.isnan(r["precision"][3]) and np.isnan(r["f1"][3])
+
+
+def test_cnn_estimator_writes_spec_rows(tiny_model, frames):
+    from poseflex_classic.cnn.estimator import CNNEstimator
+    from poseflex_classic.markers.estimator import MarkerFrame
+
+    robot, images, _ = frames
+    est = CNNEstimator(robot, weights=tiny_model, batch=3, refine="edges")
+    seq = [
+        MarkerFrame("a", images[0]),
+        MarkerFrame("b", error="unreadable-image"),
+        MarkerFrame("c", images[1][:100]),
+        *[MarkerFrame(str(k), im) for k, im in enumerate(images[2:6])],
+    ]
+    res = list(est.estimate_sequence(seq))
+    assert [r.status for r in res[:3]] == ["ok", "unreadable-image", "image-size 1280x100 != 1280x960"]
+    assert all(r.ok for r in res[3:]) and len(res) == 7
+    for r in (res[0], *res[3:]):
+        assert np.all(r.q >= robot.q_min) and np.all(r.q <= robot.q_max)
+        assert np.allclose(r.ee, robot.ee_position(r.q))
+    single = est.estimate(MarkerFrame("a", images[0]))
+    assert np.allclose(single.q, res[0].q, atol=1e-6)
+
+
+def test_cli_train_estimate(tmp_path, capsys):
+    from poseflex_classic.cli import main
+
+    data = tmp_path / "d"
+    assert (
+        main(
+            [
+                "simulate",
+                "markers",
+                "--out",
+                str(data),
+                "--n",
+                "8",
+                "--seed",
+                "4",
+                "--markers-fraction",
+                "0.5",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    w = tmp_path / "w.pt"
+    assert (
+        main(
+            [
+                "train",
+                "cnn",
+                "--data",
+                str(data),
+                "--out",
+                str(w),
+                "--epochs",
+                "1",
+                "--mlp-epochs",
+                "2",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    out = tmp_path / "est.csv"
+    assert (
+        main(
+            [
+                "estimate",
+                "markers",
+                str(data),
+                "--method",
+                "cnn",
+                "--weights",
+                str(w),
+                "--out",
+                str(out),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    lines = out.read_text().splitlines()
+    assert lines[0] == "frame,q_1,q_2,q_3,ee_x,ee_y,ee_z,markers,status"
+    assert len(lines) == 9 and all(line.endswith(",0,ok") for line in lines[1:])
+    capsys.readouterr()
+    assert main(["estimate", "markers", str(data), "--method", "cnn"]) == 2
+    assert "--weights" in capsys.readouterr().err
+
+
+def test_missing_torch_is_one_line_exit_2(monkeypatch, tmp_path, capsys):
+    import builtins
+
+    from poseflex_classic.cli import main
+
+    real_import = builtins.__import__
+
+    def no_torch(name, *args, **kwargs):
+        if name == "torch" or name.startswith("torch."):
+            raise ImportError("No module named 'torch'")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_torch)
+    code = main(["train", "cnn", "--data", str(tmp_path), "--out", str(tmp_path / "w.pt")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1
+    assert "pip install 'poseflex-classic[torch]'" in err[0]
+    from poseflex_classic.cnn.bench import cnn_section
+
+    text = cnn_section(quick=True, progress=False).splitlines()
+    assert len(text) == 2 and "skipped" in text[1] and "torch" in text[1]

@@ -16,6 +16,7 @@ of every joint's two networks; :meth:`CNNModel.load` reads it with ``weights_onl
 from __future__ import annotations
 
 import json
+import pickle
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -62,9 +63,15 @@ class TrainConfig:
             raise ValueError(f"momentum must be in [0, 1), got {self.momentum}")
 
 
+#: Fixed input scaling, grey levels: ``(x - 127.5) / 64`` (about zero mean, unit spread on our
+#: renders; a fixed constant, so a checkpoint needs no dataset statistics).
+INPUT_SHIFT, INPUT_SCALE = 127.5, 64.0
+
+
 def _to_tensor(torch, X: np.ndarray):
-    """``(N, 128, 128, 3)`` uint8 to ``(N, 3, 128, 128)`` float32 in [0, 1]."""
-    return torch.from_numpy(np.ascontiguousarray(X)).permute(0, 3, 1, 2).float().div_(255.0)
+    """``(N, 128, 128, 3)`` uint8 to ``(N, 3, 128, 128)`` float32, scaled by the fixed constants."""
+    x = torch.from_numpy(np.ascontiguousarray(X)).permute(0, 3, 1, 2).float()
+    return x.sub_(INPUT_SHIFT).div_(INPUT_SCALE)
 
 
 class CNNModel:
@@ -134,7 +141,7 @@ class CNNModel:
         path = Path(path)
         try:
             ck = torch.load(path, map_location="cpu", weights_only=True)
-        except (OSError, RuntimeError, EOFError) as exc:
+        except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as exc:
             raise ValueError(f"{path}: cannot read the CNN weights ({exc})") from exc
         if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint")
