@@ -1,0 +1,51 @@
+"""Benchmark of the CNN+MLP baseline (needs torch). Not run by the tests.
+
+Default: the ``poseflex bench`` section ``cnn`` (train on rendered frames, then the CNN+MLP beside
+the chain fit and the per-marker method on the same test frames, with per-class precision, recall
+and F-score). ``--step-study``: the serial-arm paper's Table 2, class widths of 20, 15, 10 and 5
+degrees trained on the same images (training time, accuracy, joint MAE, end-effector error).
+
+    PYTHONPATH=. python benchmarks/bench_cnn.py
+    PYTHONPATH=. python benchmarks/bench_cnn.py --step-study --n-train 600 --epochs 8
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from poseflex_classic.cnn.bench import cnn_section, step_study
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--step-study", action="store_true", help="the paper's Table 2 instead")
+    p.add_argument("--steps", default="20,15,10,5", help="class widths, degrees (step study)")
+    p.add_argument("--n-train", type=int, default=600, help="training frames (step study)")
+    p.add_argument("--n-test", type=int, default=60, help="test frames")
+    p.add_argument("--epochs", type=int, default=8, help="CNN epochs per joint (step study)")
+    p.add_argument("--mlp-epochs", type=int, default=150, help="MLP epochs per joint (step study)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quick", action="store_true", help="a tiny run (section only)")
+    args = p.parse_args()
+    t0 = time.perf_counter()
+    if args.step_study:
+        steps = tuple(float(s) for s in args.steps.split(","))
+        print(
+            step_study(
+                steps=steps,
+                n_train=args.n_train,
+                n_test=args.n_test,
+                epochs=args.epochs,
+                mlp_epochs=args.mlp_epochs,
+                seed=args.seed,
+                progress=True,
+            )
+        )
+    else:
+        print(cnn_section(n=args.n_test, seed=args.seed, quick=args.quick, progress=True))
+    print(f"[{time.perf_counter() - t0:.0f} s]")
+
+
+if __name__ == "__main__":
+    main()
