@@ -74,3 +74,14 @@ def test_rendered_corners_detect_within_noise(robot22, renderer22, q_home, true_
     e0, e1 = np.concatenate(e0), np.concatenate(e1)
     assert e0.max() < 0.8
     assert np.median(e1) < 0.2 and np.median(e1) < np.median(e0)
+
+
+def test_markers_can_be_hidden(robot22, renderer22, q_home):
+    """``markers=False`` renders the bare arm: no marker is found, the arm itself is unchanged."""
+    det = make_detector(robot22.dictionary)
+    shown = renderer22.render(q_home, rng=3)
+    bare = renderer22.render(q_home, rng=3, markers=False)
+    assert len(select_markers(detect_markers(shown, det), robot22.marker_ids)) >= 4
+    assert len(select_markers(detect_markers(bare, det), robot22.marker_ids)) == 0
+    differs = np.abs(shown.astype(int) - bare) > 20
+    assert 0 < differs.mean() < 0.02  # only the small plates change
