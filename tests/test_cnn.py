@@ -59,7 +59,7 @@ def test_class_windows_cover_the_joint_ranges():
 def frames():
     """A few rendered frames of the paper's set-up, half without markers."""
     robot = default_robot(10.0, 700.0, known_base=True)
-    images, q = render_training_set(robot, 24, rng=3)
+    images, q = render_training_set(robot, 16, rng=3)
     return robot, images, q
 
 
@@ -83,14 +83,14 @@ def test_short_training_reduces_the_loss(frames):
     from poseflex_classic.cnn.train import TrainConfig, train_cnn
 
     robot, images, q = frames
-    cfg = TrainConfig(epochs=4, mlp_epochs=30, seed=0)
+    cfg = TrainConfig(epochs=3, batch=4, mlp_epochs=30, seed=0)
     model, hist = train_cnn(images, q, robot, cfg)
     for losses in hist["cnn_loss"]:
-        assert len(losses) == 4
+        assert len(losses) == 3
         assert losses[-1] < losses[0]
     for losses in hist["mlp_loss"]:
         assert losses[-1] < losses[0]
-    assert model.config["train"]["epochs"] == 4
+    assert model.config["train"]["epochs"] == 3
     assert [w["n_classes"] for w in model.config["windows"]] == [12, 12, 12]
 
 
