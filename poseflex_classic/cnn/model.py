@@ -7,7 +7,8 @@ Per joint (the paper trains one network per joint):
   MaxPool 2 - Dropout - Conv 3x3 (64, same) - MaxPool 2 - Dropout - Flatten (15 x 15 x 64 =
   14,400) - Dense 64 - Dense ``n_classes`` (12 classes of 15 degrees). Sizes: 128 -> 126 -> 63 ->
   61 -> 30 -> 30 -> 15. ReLU after every convolution and the hidden dense layer (the paper does not
-  name its activations; ReLU is the usual choice).
+  name its activations; ReLU is the usual choice). Dropout 0.25 by default: the paper does not
+  give its rate either.
 - MLP ``n_classes`` -> 6 -> 8 -> 1 (ReLU hidden, linear output) from the softmax probabilities to
   the joint angle, normalised to [0, 1] over the joint's class window (see
   :class:`~poseflex_classic.cnn.data.ClassWindow`).
