@@ -161,6 +161,7 @@ class SilhouetteFitEstimator(FlexEstimator):
         cover_margin_px: float = 1.0,
         centre_weight: float = 0.5,
         cap_weight: float = 3.0,
+        rescan_bends: tuple = (-0.9, -0.45, 0.45, 0.9),
     ) -> None:
         super().__init__(scene)
         if n_samples < 4:
@@ -176,6 +177,7 @@ class SilhouetteFitEstimator(FlexEstimator):
         self.warm_accept_px = float(warm_accept_px)
         self.init = init
         self.cover_margin_px = float(cover_margin_px)
+        self.rescan_bends = tuple(float(b) for b in rescan_bends)
         arm = scene.arm
         self.n = arm.n_segments
         self._grid = self._start_grid()
@@ -439,7 +441,35 @@ class SilhouetteFitEstimator(FlexEstimator):
             finished.append(fin if fin[1] <= r[1] else r)
             if len(finished) >= self.n_finish:
                 break
-        return min(finished, key=lambda r: r[1])
+        best = min(finished, key=lambda r: r[1])
+        return self._rescan_bends(best, sdf)
+
+    def _rescan_bends(self, best, sdf):
+        """Restart the distal bends from a few values across their range, the rest kept.
+
+        Along a distal bend the cost has separate basins (the bend toward or away from the
+        camera, and folds where part of the arm hides behind the root): from the best
+        solution, short runs start at ``rescan_bends`` (and at the bend's negative); the best
+        of them is finished and kept if its cost is lower.
+        """
+        if self.n < 2 or not self.rescan_bends:
+            return best
+        runs = []
+        for j in range(1, self.n):
+            for b0 in (*self.rescan_bends, -best[0][j]):
+                if abs(b0 - best[0][j]) < 0.2:
+                    continue
+                q = best[0].copy()
+                q[j] = b0
+                runs.append(self._solve(q, sdf, max_iter=6))
+        if not runs:
+            return best
+        cand = min(runs, key=lambda r: r[1])
+        if _close(cand[0], best[0], 0.05):
+            return best
+        fin = self._solve(cand[0], sdf)
+        fin = fin if fin[1] <= cand[1] else cand
+        return fin if fin[1] < best[1] else best
 
     def _rms(self, sol):
         _, _, res, _, act, _ = sol
