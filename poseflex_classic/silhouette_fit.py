@@ -18,8 +18,9 @@ Residuals (pixels), for backbone samples ``i`` that project into the image:
 The Huber cost of these is minimised by a bounded Levenberg-Marquardt (Gauss-Newton with
 iteratively reweighted residuals) from several starts; the best is kept. The one-sigma of each
 parameter comes from the Gauss-Newton curvature at the optimum, ``s^2 (J^T W J)^-1`` with ``s^2``
-the weighted residual variance, times a factor (``sigma_scale``) for the correlation of
-neighbouring boundary residuals, fitted on noisy masks (``benchmarks/bench_fit.py``).
+the weighted residual variance, times a factor per parameter (``sigma_scale``) for the
+correlation of neighbouring boundary residuals and for the remaining model error, fitted on
+boundary-noise masks from held-out seeds (``benchmarks/calibrate_sigma.py``).
 
 Initialisation, in order of preference:
 
@@ -132,8 +133,11 @@ class SilhouetteFitEstimator(FlexEstimator):
         Distinct candidates (best after the short runs) that are refined to convergence.
     min_area_px : int
         Masks with fewer pixels fail with ``tiny-mask`` (``empty-mask`` for none).
-    sigma_scale : float
-        Factor on the Gauss-Newton one-sigma for residual correlation (see the module docstring).
+    sigma_scale : float or (n + 2,) array_like
+        Factor on the Gauss-Newton one-sigma per parameter (see the module docstring). The
+        default was fitted for the default scene's two-segment arm on boundary-noise masks from
+        held-out seeds (``benchmarks/calibrate_sigma.py``: the 68th percentile of
+        ``|error| / sigma``); for another number of segments its median is used.
     use_skeleton : bool
         Use the registered skeleton estimator for initialisation when there is one.
     init : PCCPose, optional
@@ -154,7 +158,7 @@ class SilhouetteFitEstimator(FlexEstimator):
         n_starts: int = 4,
         n_finish: int = 2,
         min_area_px: int = 150,
-        sigma_scale: float = 1.0,
+        sigma_scale=(7.0, 9.3, 4.4, 5.2),
         use_skeleton: bool = True,
         init: PCCPose | None = None,
         warm_accept_px: float = 2.5,
@@ -173,7 +177,10 @@ class SilhouetteFitEstimator(FlexEstimator):
         self.n_starts = int(n_starts)
         self.n_finish = int(n_finish)
         self.min_area_px = int(min_area_px)
-        self.sigma_scale = float(sigma_scale)
+        scale = np.asarray(sigma_scale, dtype=float)
+        if scale.ndim == 1 and scale.size != scene.arm.n_segments + 2:
+            scale = np.full(scene.arm.n_segments + 2, float(np.median(scale)))
+        self.sigma_scale = np.broadcast_to(scale, (scene.arm.n_segments + 2,)).copy()
         self.warm_accept_px = float(warm_accept_px)
         self.init = init
         self.cover_margin_px = float(cover_margin_px)
@@ -196,10 +203,36 @@ class SilhouetteFitEstimator(FlexEstimator):
         seg = np.arange(M - 1)
         self._near = (seg[None, :] >= own[:, None] - 2) & (seg[None, :] <= own[:, None] + 1)
         self._r2max = 0.95 * scene.camera.max_valid_radius() ** 2
+        self._evaluate = self._make_evaluator()
         H, W = scene.camera.shape
         self._W, self._H = W, H
 
     # ------------------------------------------------------------------ set-up
+
+    def _make_evaluator(self):
+        """Evaluate the model through CasADi's zero-copy buffer (no DM conversion per call)."""
+        fn = self.model.silhouette
+        try:
+            buf, ev = fn.buffer()
+        except (AttributeError, RuntimeError, NotImplementedError):
+            return lambda q: np.asarray(fn(q)).ravel()
+        q_in = np.zeros(fn.nnz_in(0))
+        out = np.zeros(fn.nnz_out(0))
+        buf.set_arg(0, memoryview(q_in))
+        buf.set_res(0, memoryview(out))
+        sp = fn.sparsity_out(0)
+        rows = np.asarray(sp.row(), dtype=np.intp)
+        size = sp.size1()
+
+        def evaluate(q):
+            q_in[:] = q
+            ev()
+            dense = np.zeros(size)
+            dense[rows] = out
+            return dense
+
+        self._buffer = (buf, q_in, out)  # keep the memory the buffer points into alive
+        return evaluate
 
     def _start_grid(self) -> np.ndarray:
         n = self.n
@@ -253,7 +286,7 @@ class SilhouetteFitEstimator(FlexEstimator):
 
     def _residuals(self, q, sdf, covered=None):
         """Residuals, Jacobian, active flags and the covered flags used."""
-        uv, Juv, half, J_half, r2, z = self.model.unpack(self.model.silhouette(q))
+        uv, Juv, half, J_half, r2, z = self.model.unpack(self._evaluate(q))
         val, du, dv = _bilinear(sdf, uv[0] + _PAD, uv[1] + _PAD)
         M = self.model.n_samples
         if covered is None:
