@@ -144,6 +144,14 @@ class SilhouetteFitEstimator(FlexEstimator):
         Warm start for the next frames (a tracker may set ``estimator.init`` before each frame).
     warm_accept_px : float
         A warm fit with an RMS residual above this also runs the cold path.
+    rescan_bends : tuple of float
+        Values the distal bends restart from, around the best cold solution (empty: none).
+    rescan_margin : float
+        A restarted bend replaces the solution only if it lowers the cost by this fraction (on
+        noisy masks the basins' costs differ by noise alone).
+    skip_grid_px : float
+        When the fit from the skeleton's starts has an RMS residual below this, the coarse grid
+        of starts is skipped.
     """
 
     name = "fit"
@@ -166,6 +174,8 @@ class SilhouetteFitEstimator(FlexEstimator):
         centre_weight: float = 0.5,
         cap_weight: float = 3.0,
         rescan_bends: tuple = (-0.9, -0.45, 0.45, 0.9),
+        skip_grid_px: float = 0.35,
+        rescan_margin: float = 0.05,
     ) -> None:
         super().__init__(scene)
         if n_samples < 4:
@@ -185,6 +195,8 @@ class SilhouetteFitEstimator(FlexEstimator):
         self.init = init
         self.cover_margin_px = float(cover_margin_px)
         self.rescan_bends = tuple(float(b) for b in rescan_bends)
+        self.skip_grid_px = float(skip_grid_px)
+        self.rescan_margin = float(rescan_margin)
         arm = scene.arm
         self.n = arm.n_segments
         self._grid = self._start_grid()
@@ -450,9 +462,16 @@ class SilhouetteFitEstimator(FlexEstimator):
         return FlexResult(canon, "ok", cost, std, extras)
 
     def _cold(self, frame, sdf):
+        # the skeleton's starts first: when their best fits well, the grid is not needed
+        sk_runs = [self._solve(s, sdf, max_iter=6) for s in self._skeleton_starts(frame)]
+        if sk_runs:
+            r = min(sk_runs, key=lambda r: r[1])
+            fin = self._solve(r[0], sdf)
+            fin = fin if fin[1] <= r[1] else r
+            if self._rms(fin) < self.skip_grid_px:
+                return self._rescan_bends(fin, sdf)
         costs = self._score_batch(self._grid, sdf)
         order = np.argsort(costs)
-        starts = [q for q in self._skeleton_starts(frame)]
         picked = []
         for k in order:
             g = self._grid[k]
@@ -461,9 +480,9 @@ class SilhouetteFitEstimator(FlexEstimator):
             picked.append(g)
             if len(picked) >= self.n_starts:
                 break
-        starts += picked
         # short runs from every start, then finish the best
-        runs = sorted((self._solve(s, sdf, max_iter=6) for s in starts), key=lambda r: r[1])
+        runs = sk_runs + [self._solve(s, sdf, max_iter=6) for s in picked]
+        runs.sort(key=lambda r: r[1])
         # finish the best few distinct basins fully and compare them all by the same cost: a
         # start that is best after a short run can stall in a flat valley short of the minimum
         finished = []
@@ -483,7 +502,7 @@ class SilhouetteFitEstimator(FlexEstimator):
         Along a distal bend the cost has separate basins (the bend toward or away from the
         camera, and folds where part of the arm hides behind the root): from the best
         solution, short runs start at ``rescan_bends`` (and at the bend's negative); the best
-        of them is finished and kept if its cost is lower.
+        of them is finished and kept if its cost is lower by ``rescan_margin``.
         """
         if self.n < 2 or not self.rescan_bends:
             return best
@@ -502,7 +521,7 @@ class SilhouetteFitEstimator(FlexEstimator):
             return best
         fin = self._solve(cand[0], sdf)
         fin = fin if fin[1] <= cand[1] else cand
-        return fin if fin[1] < best[1] else best
+        return fin if fin[1] < (1.0 - self.rescan_margin) * best[1] else best
 
     def _rms(self, sol):
         _, _, res, _, act, _ = sol
