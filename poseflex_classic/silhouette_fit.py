@@ -47,11 +47,14 @@ __all__ = ["SilhouetteFitEstimator", "fit_result_arrays", "mask_signed_distance"
 _PAD = 48
 
 
-def mask_signed_distance(mask, *, pad: int = _PAD) -> np.ndarray:
+def mask_signed_distance(mask, *, pad: int = _PAD, border: int = 3) -> np.ndarray:
     """Signed distance to the mask's outline (px, outside > 0), on the image padded by ``pad``.
 
     The image border is not an outline: the mask is extended by replication before the distance
-    transforms, since the arm continues beyond the image.
+    transforms, since the arm continues beyond the image. The outermost ``border`` pixels are
+    replaced by replication from inside too: a segmentation (or a warp of the mask, as the
+    ``mask-noise`` corruption does) that loses them would otherwise draw an outline along the
+    image's edge, right through the arm's root.
 
     Parameters
     ----------
@@ -65,13 +68,16 @@ def mask_signed_distance(mask, *, pad: int = _PAD) -> np.ndarray:
     Examples
     --------
     >>> m = np.zeros((9, 9), bool); m[3:6, 3:6] = True
-    >>> d = mask_signed_distance(m, pad=0)
+    >>> d = mask_signed_distance(m, pad=0, border=0)
     >>> float(d[4, 4]), float(d[4, 0])
     (-1.5, 2.5)
     """
     m = np.ascontiguousarray(mask, dtype=np.uint8)
-    if pad:
-        m = cv2.copyMakeBorder(m, pad, pad, pad, pad, cv2.BORDER_REPLICATE)
+    b = min(int(border), (min(m.shape) - 1) // 2)
+    if b > 0:  # segmentations often lose or smear the outermost pixels: replicate from inside
+        m = np.ascontiguousarray(m[b:-b, b:-b])
+    if pad + b:
+        m = cv2.copyMakeBorder(m, pad + b, pad + b, pad + b, pad + b, cv2.BORDER_REPLICATE)
     inside = cv2.distanceTransform(m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     outside = cv2.distanceTransform(1 - m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     return np.where(m > 0, 0.5 - inside, outside - 0.5).astype(np.float32)
@@ -100,9 +106,18 @@ def _huber(r, c):
     return np.where(a <= c, 0.5 * r * r, c * (a - 0.5 * c))
 
 
-def clean_mask(mask, *, min_blob_px: int = 60) -> np.ndarray:
-    """Mask without blobs smaller than ``min_blob_px`` and with enclosed holes filled."""
+def clean_mask(mask, *, min_blob_px: int = 60, border: int = 3, close_px: int = 5) -> np.ndarray:
+    """Mask without blobs smaller than ``min_blob_px`` and with enclosed holes filled.
+
+    The outermost ``border`` pixels are first replicated from inside (see
+    :func:`mask_signed_distance`): a strip of lost pixels along the image's edge would otherwise
+    connect the holes near the arm's root to the background, and they would stay open; a
+    morphological closing with a disc of radius ``close_px`` then closes such holes and notches.
+    """
     m = np.ascontiguousarray(mask, dtype=np.uint8)
+    b = min(int(border), (min(m.shape) - 1) // 2)
+    if b > 0:
+        m = cv2.copyMakeBorder(np.ascontiguousarray(m[b:-b, b:-b]), b, b, b, b, cv2.BORDER_REPLICATE)
     n, lab, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
     if n > 2:
         sizes = stats[:, cv2.CC_STAT_AREA]
@@ -112,7 +127,13 @@ def clean_mask(mask, *, min_blob_px: int = 60) -> np.ndarray:
     # holes: background not connected to the (padded) border
     ff = cv2.copyMakeBorder(m, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
     cv2.floodFill(ff, None, (0, 0), 2)
-    return ff[1:-1, 1:-1] != 2
+    filled = (ff[1:-1, 1:-1] != 2).astype(np.uint8)
+    if close_px > 0:  # small holes that touch the image's edge, and notches, are closed too
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * close_px + 1, 2 * close_px + 1))
+        pad = close_px + 1
+        big = cv2.copyMakeBorder(filled, pad, pad, pad, pad, cv2.BORDER_REPLICATE)
+        filled = cv2.morphologyEx(big, cv2.MORPH_CLOSE, k)[pad:-pad, pad:-pad]
+    return filled > 0
 
 
 class SilhouetteFitEstimator(FlexEstimator):
@@ -174,7 +195,7 @@ class SilhouetteFitEstimator(FlexEstimator):
         centre_weight: float = 0.5,
         cap_weight: float = 3.0,
         rescan_bends: tuple = (-0.9, -0.45, 0.45, 0.9),
-        skip_grid_px: float = 0.35,
+        skip_grid_px: float = 0.0,
         rescan_margin: float = 0.05,
     ) -> None:
         super().__init__(scene)
