@@ -106,13 +106,13 @@ def _huber(r, c):
     return np.where(a <= c, 0.5 * r * r, c * (a - 0.5 * c))
 
 
-def clean_mask(mask, *, min_blob_px: int = 60, border: int = 3, close_px: int = 5) -> np.ndarray:
+def clean_mask(mask, *, min_blob_px: int = 60, border: int = 3, max_hole_px: int = 80) -> np.ndarray:
     """Mask without blobs smaller than ``min_blob_px`` and with enclosed holes filled.
 
     The outermost ``border`` pixels are first replicated from inside (see
     :func:`mask_signed_distance`): a strip of lost pixels along the image's edge would otherwise
-    connect the holes near the arm's root to the background, and they would stay open; a
-    morphological closing with a disc of radius ``close_px`` then closes such holes and notches.
+    connect the holes near the arm's root to the background, and they would stay open; holes of
+    fewer than ``max_hole_px`` pixels that still touch the image's edge are filled as well.
     """
     m = np.ascontiguousarray(mask, dtype=np.uint8)
     b = min(int(border), (min(m.shape) - 1) // 2)
@@ -127,13 +127,13 @@ def clean_mask(mask, *, min_blob_px: int = 60, border: int = 3, close_px: int = 
     # holes: background not connected to the (padded) border
     ff = cv2.copyMakeBorder(m, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
     cv2.floodFill(ff, None, (0, 0), 2)
-    filled = (ff[1:-1, 1:-1] != 2).astype(np.uint8)
-    if close_px > 0:  # small holes that touch the image's edge, and notches, are closed too
-        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * close_px + 1, 2 * close_px + 1))
-        pad = close_px + 1
-        big = cv2.copyMakeBorder(filled, pad, pad, pad, pad, cv2.BORDER_REPLICATE)
-        filled = cv2.morphologyEx(big, cv2.MORPH_CLOSE, k)[pad:-pad, pad:-pad]
-    return filled > 0
+    filled = ff[1:-1, 1:-1] != 2
+    if max_hole_px > 0:  # small holes that touch the image's edge are filled too
+        n, lab, stats, _ = cv2.connectedComponentsWithStats((~filled).astype(np.uint8), connectivity=4)
+        small = stats[:, cv2.CC_STAT_AREA] < max_hole_px
+        small[0] = False  # label 0: the mask itself
+        filled |= small[lab]
+    return filled
 
 
 class SilhouetteFitEstimator(FlexEstimator):
