@@ -187,7 +187,7 @@ class SilhouetteFitEstimator(FlexEstimator):
         n_starts: int = 4,
         n_finish: int = 2,
         min_area_px: int = 150,
-        sigma_scale=(7.0, 9.3, 4.4, 5.2),
+        sigma_scale=(6.6, 13.2, 4.9, 6.3),
         use_skeleton: bool = True,
         init: PCCPose | None = None,
         warm_accept_px: float = 2.5,
