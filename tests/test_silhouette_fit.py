@@ -136,3 +136,29 @@ def test_solver_failure_becomes_failed_result(est, monkeypatch):
     monkeypatch.setattr(est, "_solve", boom)
     r = est.estimate(FlexFrame("x", mask=render_mask(SCENE, POSES[0])))
     assert not r.ok and r.status.startswith("solver-failed")
+
+
+def test_lost_edge_pixels_draw_no_outline_through_the_root():
+    from poseflex_classic.silhouette_fit import clean_mask
+
+    m = np.zeros((40, 60), bool)
+    m[15:, 20:40] = True  # the arm leaves the image at the bottom
+    lost = m.copy()
+    lost[-2:] = False  # a segmentation (or a warp) lost the bottom rows
+    lost[-6:-3, 28:31] = False  # and a small hole near the edge joins them
+    lost[-3:-2, 29] = False
+    d_ref = mask_signed_distance(m, pad=8)
+    d = mask_signed_distance(clean_mask(lost), pad=8)
+    # inside the arm near the bottom edge the depth is the distance to the sides, as without loss
+    np.testing.assert_allclose(d[8 + 36 : 8 + 40, 8 + 25 : 8 + 35], d_ref[8 + 36 : 8 + 40, 8 + 25 : 8 + 35])
+    assert clean_mask(lost)[-5, 29]  # the hole that touched the lost strip is filled
+
+
+def test_sigma_scale_is_per_parameter():
+    plain = SilhouetteFitEstimator(SCENE, sigma_scale=1.0)
+    default = SilhouetteFitEstimator(SCENE)
+    assert plain.sigma_scale.shape == (4,) and np.all(plain.sigma_scale == 1.0)
+    mask = render_mask(SCENE, POSES[0])
+    a = plain.estimate(FlexFrame("x", mask=mask))
+    b = default.estimate(FlexFrame("x", mask=mask))
+    np.testing.assert_allclose(b.std / a.std, default.sigma_scale, rtol=1e-6)
