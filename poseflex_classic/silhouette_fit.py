@@ -30,7 +30,16 @@ Initialisation, in order of preference:
 2. the skeleton estimator when it is registered (``"skeleton" in available("flex")``): its pose
    and perturbations of the roll;
 3. always, on the cold path: a coarse grid over roll and bends scored in one batched call; the
-   best few distinct candidates are refined.
+   best few distinct candidates are refined;
+4. from the best cold solution, the distal bends restart across their range (``rescan_bends``):
+   along beta the cost has separate basins (S-shapes, parts hidden behind the root), and the
+   grid's three beta values often start in the wrong one.
+
+The data side is cleaned first (:func:`clean_mask`): small blobs dropped, holes filled, and the
+outermost pixels replicated from inside, since a mask that loses them (as the ``mask-noise``
+warp does) would otherwise draw an outline along the image edge right through the arm's root.
+``benchmarks/diag_fit_truth.py`` compares the cost at the true pose with the cost at the pose
+picked, which separates model mismatches from missed basins.
 """
 
 from __future__ import annotations
