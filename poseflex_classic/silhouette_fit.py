@@ -18,8 +18,9 @@ Residuals (pixels), for backbone samples ``i`` that project into the image:
 The Huber cost of these is minimised by a bounded Levenberg-Marquardt (Gauss-Newton with
 iteratively reweighted residuals) from several starts; the best is kept. The one-sigma of each
 parameter comes from the Gauss-Newton curvature at the optimum, ``s^2 (J^T W J)^-1`` with ``s^2``
-the weighted residual variance, times a factor (``sigma_scale``) for the correlation of
-neighbouring boundary residuals, fitted on noisy masks (``benchmarks/bench_fit.py``).
+the weighted residual variance, times a factor per parameter (``sigma_scale``) for the
+correlation of neighbouring boundary residuals and for the remaining model error, fitted on
+boundary-noise masks from held-out seeds (``benchmarks/calibrate_sigma.py``).
 
 Initialisation, in order of preference:
 
@@ -29,7 +30,16 @@ Initialisation, in order of preference:
 2. the skeleton estimator when it is registered (``"skeleton" in available("flex")``): its pose
    and perturbations of the roll;
 3. always, on the cold path: a coarse grid over roll and bends scored in one batched call; the
-   best few distinct candidates are refined.
+   best few distinct candidates are refined;
+4. from the best cold solution, the distal bends restart across their range (``rescan_bends``):
+   along beta the cost has separate basins (S-shapes, parts hidden behind the root), and the
+   grid's three beta values often start in the wrong one.
+
+The data side is cleaned first (:func:`clean_mask`): small blobs dropped, holes filled, and the
+outermost pixels replicated from inside, since a mask that loses them (as the ``mask-noise``
+warp does) would otherwise draw an outline along the image edge right through the arm's root.
+``benchmarks/diag_fit_truth.py`` compares the cost at the true pose with the cost at the pose
+picked, which separates model mismatches from missed basins.
 """
 
 from __future__ import annotations
@@ -46,11 +56,14 @@ __all__ = ["SilhouetteFitEstimator", "fit_result_arrays", "mask_signed_distance"
 _PAD = 48
 
 
-def mask_signed_distance(mask, *, pad: int = _PAD) -> np.ndarray:
+def mask_signed_distance(mask, *, pad: int = _PAD, border: int = 3) -> np.ndarray:
     """Signed distance to the mask's outline (px, outside > 0), on the image padded by ``pad``.
 
     The image border is not an outline: the mask is extended by replication before the distance
-    transforms, since the arm continues beyond the image.
+    transforms, since the arm continues beyond the image. The outermost ``border`` pixels are
+    replaced by replication from inside too: a segmentation (or a warp of the mask, as the
+    ``mask-noise`` corruption does) that loses them would otherwise draw an outline along the
+    image's edge, right through the arm's root.
 
     Parameters
     ----------
@@ -64,13 +77,16 @@ def mask_signed_distance(mask, *, pad: int = _PAD) -> np.ndarray:
     Examples
     --------
     >>> m = np.zeros((9, 9), bool); m[3:6, 3:6] = True
-    >>> d = mask_signed_distance(m, pad=0)
+    >>> d = mask_signed_distance(m, pad=0, border=0)
     >>> float(d[4, 4]), float(d[4, 0])
     (-1.5, 2.5)
     """
     m = np.ascontiguousarray(mask, dtype=np.uint8)
-    if pad:
-        m = cv2.copyMakeBorder(m, pad, pad, pad, pad, cv2.BORDER_REPLICATE)
+    b = min(int(border), (min(m.shape) - 1) // 2)
+    if b > 0:  # segmentations often lose or smear the outermost pixels: replicate from inside
+        m = np.ascontiguousarray(m[b:-b, b:-b])
+    if pad + b:
+        m = cv2.copyMakeBorder(m, pad + b, pad + b, pad + b, pad + b, cv2.BORDER_REPLICATE)
     inside = cv2.distanceTransform(m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     outside = cv2.distanceTransform(1 - m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     return np.where(m > 0, 0.5 - inside, outside - 0.5).astype(np.float32)
@@ -99,9 +115,18 @@ def _huber(r, c):
     return np.where(a <= c, 0.5 * r * r, c * (a - 0.5 * c))
 
 
-def clean_mask(mask, *, min_blob_px: int = 60) -> np.ndarray:
-    """Mask without blobs smaller than ``min_blob_px`` and with enclosed holes filled."""
+def clean_mask(mask, *, min_blob_px: int = 60, border: int = 3, max_hole_px: int = 80) -> np.ndarray:
+    """Mask without blobs smaller than ``min_blob_px`` and with enclosed holes filled.
+
+    The outermost ``border`` pixels are first replicated from inside (see
+    :func:`mask_signed_distance`): a strip of lost pixels along the image's edge would otherwise
+    connect the holes near the arm's root to the background, and they would stay open; holes of
+    fewer than ``max_hole_px`` pixels that still touch the image's edge are filled as well.
+    """
     m = np.ascontiguousarray(mask, dtype=np.uint8)
+    b = min(int(border), (min(m.shape) - 1) // 2)
+    if b > 0:
+        m = cv2.copyMakeBorder(np.ascontiguousarray(m[b:-b, b:-b]), b, b, b, b, cv2.BORDER_REPLICATE)
     n, lab, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
     if n > 2:
         sizes = stats[:, cv2.CC_STAT_AREA]
@@ -111,7 +136,13 @@ def clean_mask(mask, *, min_blob_px: int = 60) -> np.ndarray:
     # holes: background not connected to the (padded) border
     ff = cv2.copyMakeBorder(m, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
     cv2.floodFill(ff, None, (0, 0), 2)
-    return ff[1:-1, 1:-1] != 2
+    filled = ff[1:-1, 1:-1] != 2
+    if max_hole_px > 0:  # small holes that touch the image's edge are filled too
+        n, lab, stats, _ = cv2.connectedComponentsWithStats((~filled).astype(np.uint8), connectivity=4)
+        small = stats[:, cv2.CC_STAT_AREA] < max_hole_px
+        small[0] = False  # label 0: the mask itself
+        filled |= small[lab]
+    return filled
 
 
 class SilhouetteFitEstimator(FlexEstimator):
@@ -132,14 +163,25 @@ class SilhouetteFitEstimator(FlexEstimator):
         Distinct candidates (best after the short runs) that are refined to convergence.
     min_area_px : int
         Masks with fewer pixels fail with ``tiny-mask`` (``empty-mask`` for none).
-    sigma_scale : float
-        Factor on the Gauss-Newton one-sigma for residual correlation (see the module docstring).
+    sigma_scale : float or (n + 2,) array_like
+        Factor on the Gauss-Newton one-sigma per parameter (see the module docstring). The
+        default was fitted for the default scene's two-segment arm on boundary-noise masks from
+        held-out seeds (``benchmarks/calibrate_sigma.py``: the 68th percentile of
+        ``|error| / sigma``); for another number of segments its median is used.
     use_skeleton : bool
         Use the registered skeleton estimator for initialisation when there is one.
     init : PCCPose, optional
         Warm start for the next frames (a tracker may set ``estimator.init`` before each frame).
     warm_accept_px : float
         A warm fit with an RMS residual above this also runs the cold path.
+    rescan_bends : tuple of float
+        Values the distal bends restart from, around the best cold solution (empty: none).
+    rescan_margin : float
+        A restarted bend replaces the solution only if it lowers the cost by this fraction (on
+        noisy masks the basins' costs differ by noise alone).
+    skip_grid_px : float
+        When the fit from the skeleton's starts has an RMS residual below this, the coarse grid
+        of starts is skipped.
     """
 
     name = "fit"
@@ -154,13 +196,16 @@ class SilhouetteFitEstimator(FlexEstimator):
         n_starts: int = 4,
         n_finish: int = 2,
         min_area_px: int = 150,
-        sigma_scale: float = 1.0,
+        sigma_scale=(6.6, 13.2, 4.9, 6.3),
         use_skeleton: bool = True,
         init: PCCPose | None = None,
         warm_accept_px: float = 2.5,
         cover_margin_px: float = 1.0,
         centre_weight: float = 0.5,
         cap_weight: float = 3.0,
+        rescan_bends: tuple = (-0.9, -0.45, 0.45, 0.9),
+        skip_grid_px: float = 0.0,
+        rescan_margin: float = 0.05,
     ) -> None:
         super().__init__(scene)
         if n_samples < 4:
@@ -172,10 +217,16 @@ class SilhouetteFitEstimator(FlexEstimator):
         self.n_starts = int(n_starts)
         self.n_finish = int(n_finish)
         self.min_area_px = int(min_area_px)
-        self.sigma_scale = float(sigma_scale)
+        scale = np.asarray(sigma_scale, dtype=float)
+        if scale.ndim == 1 and scale.size != scene.arm.n_segments + 2:
+            scale = np.full(scene.arm.n_segments + 2, float(np.median(scale)))
+        self.sigma_scale = np.broadcast_to(scale, (scene.arm.n_segments + 2,)).copy()
         self.warm_accept_px = float(warm_accept_px)
         self.init = init
         self.cover_margin_px = float(cover_margin_px)
+        self.rescan_bends = tuple(float(b) for b in rescan_bends)
+        self.skip_grid_px = float(skip_grid_px)
+        self.rescan_margin = float(rescan_margin)
         arm = scene.arm
         self.n = arm.n_segments
         self._grid = self._start_grid()
@@ -194,10 +245,36 @@ class SilhouetteFitEstimator(FlexEstimator):
         seg = np.arange(M - 1)
         self._near = (seg[None, :] >= own[:, None] - 2) & (seg[None, :] <= own[:, None] + 1)
         self._r2max = 0.95 * scene.camera.max_valid_radius() ** 2
+        self._evaluate = self._make_evaluator()
         H, W = scene.camera.shape
         self._W, self._H = W, H
 
     # ------------------------------------------------------------------ set-up
+
+    def _make_evaluator(self):
+        """Evaluate the model through CasADi's zero-copy buffer (no DM conversion per call)."""
+        fn = self.model.silhouette
+        try:
+            buf, ev = fn.buffer()
+        except (AttributeError, RuntimeError, NotImplementedError):
+            return lambda q: np.asarray(fn(q)).ravel()
+        q_in = np.zeros(fn.nnz_in(0))
+        out = np.zeros(fn.nnz_out(0))
+        buf.set_arg(0, memoryview(q_in))
+        buf.set_res(0, memoryview(out))
+        sp = fn.sparsity_out(0)
+        rows = np.asarray(sp.row(), dtype=np.intp)
+        size = sp.size1()
+
+        def evaluate(q):
+            q_in[:] = q
+            ev()
+            dense = np.zeros(size)
+            dense[rows] = out
+            return dense
+
+        self._buffer = (buf, q_in, out)  # keep the memory the buffer points into alive
+        return evaluate
 
     def _start_grid(self) -> np.ndarray:
         n = self.n
@@ -251,7 +328,7 @@ class SilhouetteFitEstimator(FlexEstimator):
 
     def _residuals(self, q, sdf, covered=None):
         """Residuals, Jacobian, active flags and the covered flags used."""
-        uv, Juv, half, J_half, r2, z = self.model.unpack(self.model.silhouette(q))
+        uv, Juv, half, J_half, r2, z = self.model.unpack(self._evaluate(q))
         val, du, dv = _bilinear(sdf, uv[0] + _PAD, uv[1] + _PAD)
         M = self.model.n_samples
         if covered is None:
@@ -415,9 +492,16 @@ class SilhouetteFitEstimator(FlexEstimator):
         return FlexResult(canon, "ok", cost, std, extras)
 
     def _cold(self, frame, sdf):
+        # the skeleton's starts first: when their best fits well, the grid is not needed
+        sk_runs = [self._solve(s, sdf, max_iter=6) for s in self._skeleton_starts(frame)]
+        if sk_runs:
+            r = min(sk_runs, key=lambda r: r[1])
+            fin = self._solve(r[0], sdf)
+            fin = fin if fin[1] <= r[1] else r
+            if self._rms(fin) < self.skip_grid_px:
+                return self._rescan_bends(fin, sdf)
         costs = self._score_batch(self._grid, sdf)
         order = np.argsort(costs)
-        starts = [q for q in self._skeleton_starts(frame)]
         picked = []
         for k in order:
             g = self._grid[k]
@@ -426,9 +510,9 @@ class SilhouetteFitEstimator(FlexEstimator):
             picked.append(g)
             if len(picked) >= self.n_starts:
                 break
-        starts += picked
         # short runs from every start, then finish the best
-        runs = sorted((self._solve(s, sdf, max_iter=6) for s in starts), key=lambda r: r[1])
+        runs = sk_runs + [self._solve(s, sdf, max_iter=6) for s in picked]
+        runs.sort(key=lambda r: r[1])
         # finish the best few distinct basins fully and compare them all by the same cost: a
         # start that is best after a short run can stall in a flat valley short of the minimum
         finished = []
@@ -439,7 +523,35 @@ class SilhouetteFitEstimator(FlexEstimator):
             finished.append(fin if fin[1] <= r[1] else r)
             if len(finished) >= self.n_finish:
                 break
-        return min(finished, key=lambda r: r[1])
+        best = min(finished, key=lambda r: r[1])
+        return self._rescan_bends(best, sdf)
+
+    def _rescan_bends(self, best, sdf):
+        """Restart the distal bends from a few values across their range, the rest kept.
+
+        Along a distal bend the cost has separate basins (the bend toward or away from the
+        camera, and folds where part of the arm hides behind the root): from the best
+        solution, short runs start at ``rescan_bends`` (and at the bend's negative); the best
+        of them is finished and kept if its cost is lower by ``rescan_margin``.
+        """
+        if self.n < 2 or not self.rescan_bends:
+            return best
+        runs = []
+        for j in range(1, self.n):
+            for b0 in (*self.rescan_bends, -best[0][j]):
+                if abs(b0 - best[0][j]) < 0.2:
+                    continue
+                q = best[0].copy()
+                q[j] = b0
+                runs.append(self._solve(q, sdf, max_iter=6))
+        if not runs:
+            return best
+        cand = min(runs, key=lambda r: r[1])
+        if _close(cand[0], best[0], 0.05):
+            return best
+        fin = self._solve(cand[0], sdf)
+        fin = fin if fin[1] <= cand[1] else cand
+        return fin if fin[1] < (1.0 - self.rescan_margin) * best[1] else best
 
     def _rms(self, sol):
         _, _, res, _, act, _ = sol
