@@ -582,7 +582,7 @@ class BranchTracker:
         return b.steps[-1]
 
 
-def signed_distance_crop(mask, *, pad: int = 48, margin: int = 24) -> np.ndarray:
+def signed_distance_crop(mask, *, pad: int = 48, margin: int = 24, border: int = 3) -> np.ndarray:
     """Signed distance to the mask's outline, computed only around the mask (px, outside > 0).
 
     The same image as :func:`poseflex_classic.silhouette_fit.mask_signed_distance` (mask extended
@@ -602,15 +602,18 @@ def signed_distance_crop(mask, *, pad: int = 48, margin: int = 24) -> np.ndarray
     Examples
     --------
     >>> m = np.zeros((40, 40), bool); m[10:20, 12:18] = True
-    >>> d = signed_distance_crop(m, pad=0, margin=4)
+    >>> d = signed_distance_crop(m, pad=0, margin=4, border=0)
     >>> float(d[15, 15]), float(d[15, 25]), round(float(d[39, 15]), 1)
     (-2.5, 7.5, 19.5)
     """
     import cv2
 
     m = np.ascontiguousarray(mask, dtype=np.uint8)
-    if pad:
-        m = cv2.copyMakeBorder(m, pad, pad, pad, pad, cv2.BORDER_REPLICATE)
+    b = min(int(border), (min(m.shape) - 1) // 2)
+    if b > 0:  # as mask_signed_distance: the outermost pixels are replicated from inside
+        m = np.ascontiguousarray(m[b:-b, b:-b])
+    if pad + b:
+        m = cv2.copyMakeBorder(m, pad + b, pad + b, pad + b, pad + b, cv2.BORDER_REPLICATE)
     Hp, Wp = m.shape
     rows = np.flatnonzero(m.any(axis=1))
     cols = np.flatnonzero(m.any(axis=0))
