@@ -83,6 +83,9 @@ def tube_residuals(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radiu
     ok = np.zeros(2 * M, np.bool_)
     cen = np.zeros((M, 2))
     wid = np.zeros(M)
+    box = np.zeros((M, 4))  # u min, u max, v min, v max of each band's quadrilateral
+    ch_p, sh_p = np.zeros(NP), np.zeros(NP)
+    last = np.zeros(KC, np.int64)  # each mask point's nearest sample at the previous pose
     k1, k2, p1, p2, k3, k4, k5, k6 = k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7]
     for b in range(B):
         for j in range(NP):
@@ -98,6 +101,8 @@ def tube_residuals(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radiu
             x0 += ch * ex - sh * ey
             y0 += sh * ex + ch * ey
             h0 += th
+        for j in range(NP):
+            ch_p[j], sh_p[j] = math.cos(hd[j]), math.sin(hd[j])
         g, d = Q[b, p - 2], Q[b, p - 1]
         cg, sg, cd, sd = math.cos(g), math.sin(g), math.cos(d), math.sin(d)
         # R_e(d) R_y(-g): columns 0 and 1 (the planar x and y axes)
@@ -116,7 +121,7 @@ def tube_residuals(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radiu
             phi = kap * uu
             dx = uu * _sinc(phi)
             dy = uu * 0.5 * phi * _sinc(0.5 * phi) ** 2
-            ch, sh = math.cos(hd[jp]), math.sin(hd[jp])
+            ch, sh = ch_p[jp], sh_p[jp]
             x = bx[jp] + ch * dx - sh * dy
             y = by[jp] + sh * dx + ch * dy
             pr0 = x * r0[0] + y * r1[0]
@@ -170,22 +175,48 @@ def tube_residuals(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radiu
             cen[m, 1] = 0.5 * (uv[m, 1] + uv[m + M, 1])
             du, dv = uv[m, 0] - uv[m + M, 0], uv[m, 1] - uv[m + M, 1]
             wid[m] = 0.5 * math.sqrt(du * du + dv * dv)
+        if occl:
+            for m in range(M - 1):
+                # a point inside the band's quadrilateral lies inside these bounds
+                i0, i1, i2, i3 = m, m + 1, m + 1 + M, m + M
+                box[m, 0] = min(min(uv[i0, 0], uv[i1, 0]), min(uv[i2, 0], uv[i3, 0]))
+                box[m, 1] = max(max(uv[i0, 0], uv[i1, 0]), max(uv[i2, 0], uv[i3, 0]))
+                box[m, 2] = min(min(uv[i0, 1], uv[i1, 1]), min(uv[i2, 1], uv[i3, 1]))
+                box[m, 3] = max(max(uv[i0, 1], uv[i1, 1]), max(uv[i2, 1], uv[i3, 1]))
         for idx in range(2 * M):
             if not ok[idx]:
                 continue
-            gv = _bilinear(field, uv[idx, 0] - ou, uv[idx, 1] - ov)
+            pu, pv = uv[idx, 0], uv[idx, 1]
+            gv = _bilinear(field, pu - ou, pv - ov)
             if occl and gv > 0.0:
                 for m in range(M - 1):
-                    if Pc[m + 1, 2] < zg[idx] - 2.0 * radius and _in_band(uv, m, M, uv[idx, 0], uv[idx, 1]):
+                    if (
+                        Pc[m + 1, 2] < zg[idx] - 2.0 * radius
+                        and box[m, 0] <= pu <= box[m, 1]
+                        and box[m, 2] <= pv <= box[m, 3]
+                        and _in_band(uv, m, M, pu, pv)
+                    ):
                         gv = 0.0
                         break
             out[b, idx] = gv / sig_edge
         for kk in range(KC):
+            # min over samples of (distance - half-width), clipped at 0: stop at the first
+            # covering sample, start from last pose's nearest, compare squares before a sqrt
+            cu, cv = C[kk, 0], C[kk, 1]
+            m0 = last[kk]
             best = 1e30
-            for m in range(M):
-                du, dv = C[kk, 0] - cen[m, 0], C[kk, 1] - cen[m, 1]
-                gap = math.sqrt(du * du + dv * dv) - wid[m]
-                if gap < best:
-                    best = gap
+            for jj in range(M):
+                m = m0 + jj
+                if m >= M:
+                    m -= M
+                du, dv = cu - cen[m, 0], cv - cen[m, 1]
+                d2 = du * du + dv * dv
+                lim = best + wid[m]
+                if lim <= 0.0 or d2 >= lim * lim:
+                    continue
+                best = math.sqrt(d2) - wid[m]
+                last[kk] = m
+                if best <= 0.0:
+                    break
             out[b, 2 * M + kk] = max(best, 0.0) / sig_cover
     return out
