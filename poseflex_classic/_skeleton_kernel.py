@@ -14,7 +14,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["tube_residuals"]
+__all__ = ["lm_fit", "tube_residuals"]
 
 
 @njit(cache=True)
@@ -220,3 +220,118 @@ def tube_residuals(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radiu
                     break
             out[b, 2 * M + kk] = max(best, 0.0) / sig_cover
     return out
+
+
+@njit(cache=True)
+def _robust(r, c):
+    s = 0.0
+    for i in range(r.shape[0]):
+        s += math.log1p((r[i] / c) ** 2)
+    return 0.5 * c * c * s
+
+
+@njit(cache=True)
+def _evaluate(X, h, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl):
+    """Residuals (S, R) and forward-difference Jacobians (S, R, p) of poses X (S, p)."""
+    S, p = X.shape
+    Xb = np.empty((S * (p + 1), p))
+    for s in range(S):
+        for i in range(p + 1):
+            for j in range(p):
+                Xb[s * (p + 1) + i, j] = X[s, j] + (h if i == j + 1 else 0.0)
+    rb = tube_residuals(Xb, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl)
+    NR = rb.shape[1]
+    r0 = np.empty((S, NR))
+    J = np.empty((S, NR, p))
+    for s in range(S):
+        base = s * (p + 1)
+        for q in range(NR):
+            r0[s, q] = rb[base, q]
+            for j in range(p):
+                J[s, q, j] = (rb[base + 1 + j, q] - rb[base, q]) / h
+    return r0, J
+
+
+@njit(cache=True)
+def lm_fit(
+    X0, lo, hi, stage_c, stage_it, n_multi, h,
+    lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl,
+):
+    """Levenberg-Marquardt of :func:`poseflex_classic.skeleton.fit_pcc_to_mask`, compiled.
+
+    Same steps as the numpy loop there: Cauchy-weighted normal equations with Marquardt
+    damping, stages of decreasing loss scale ``stage_c`` with ``stage_it`` iterations each,
+    every start iterated until iteration ``n_multi``, then only the cheapest. Returns the
+    final poses ``(S, p)``, residuals ``(S, R)``, Jacobians ``(S, R, p)`` and the iteration
+    count.
+    """
+    X = X0.copy()
+    S, p = X.shape
+    r0, J = _evaluate(X, h, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl)
+    NR = r0.shape[1]
+    it = 0
+    for st in range(stage_c.shape[0]):
+        c = stage_c[st]
+        S = X.shape[0]
+        cost = np.empty(S)
+        for s in range(S):
+            cost[s] = _robust(r0[s], c)
+        lam = np.full(S, 1e-2)
+        for _ in range(stage_it[st]):
+            it += 1
+            if it == n_multi + 1 and S > 1:
+                kb = int(np.argmin(cost))
+                X, r0, J = X[kb : kb + 1].copy(), r0[kb : kb + 1].copy(), J[kb : kb + 1].copy()
+                cost, lam = cost[kb : kb + 1].copy(), lam[kb : kb + 1].copy()
+                S = 1
+            Xn = np.empty((S, p))
+            mxs = np.empty(S)
+            for s in range(S):
+                Hm = np.zeros((p, p))
+                g = np.zeros(p)
+                for q in range(NR):
+                    rq = r0[s, q]
+                    if rq == 0.0:
+                        skip = True
+                        for j in range(p):
+                            if J[s, q, j] != 0.0:
+                                skip = False
+                                break
+                        if skip:
+                            continue
+                    w = 1.0 / (1.0 + (rq / c) ** 2)
+                    for i in range(p):
+                        wi = w * J[s, q, i]
+                        g[i] += wi * rq
+                        for j in range(i, p):
+                            Hm[i, j] += wi * J[s, q, j]
+                for i in range(p):
+                    for j in range(i):
+                        Hm[i, j] = Hm[j, i]
+                A = Hm.copy()
+                for i in range(p):
+                    A[i, i] += lam[s] * (Hm[i, i] + 1e-6)
+                step = np.linalg.solve(A, -g)
+                mx = 0.0
+                for j in range(p):
+                    Xn[s, j] = min(max(X[s, j] + step[j], lo[j]), hi[j])
+                    mx = max(mx, abs(step[j]))
+                mxs[s] = mx
+            rn, Jn = _evaluate(Xn, h, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl)
+            for s in range(S):
+                cn = _robust(rn[s], c)
+                if cn < cost[s]:
+                    X[s] = Xn[s]
+                    r0[s] = rn[s]
+                    J[s] = Jn[s]
+                    cost[s] = cn
+                    lam[s] = max(lam[s] / 5.0, 1e-7)
+                else:
+                    lam[s] = lam[s] * 8.0
+            small = True
+            for s in range(S):
+                if not (mxs[s] < 1e-5 or lam[s] > 1e6):
+                    small = False
+            if small:
+                break
+    return X, r0, J, it

@@ -742,6 +742,7 @@ def _mask_residuals(
         def fast(Q):
             return tube_residuals(np.ascontiguousarray(np.atleast_2d(Q), dtype=float), *args)
 
+        fast.kernel_args = args  # lets fit_pcc_to_mask run its whole loop compiled
         return fast
 
     def residuals(Q):
@@ -885,6 +886,7 @@ def fit_pcc_to_mask(
     coarse_scale: float = 4.0,
     coarse_iter: int = 6,
     self_occlusion: bool = True,
+    compiled: bool = True,
 ) -> PCCFit:
     """Fit the PCC pose to the mask's outline, the skeleton curve and the tip, in pixels.
 
@@ -938,6 +940,7 @@ def fit_pcc_to_mask(
         sigma_tip_px=sigma_tip_px,
         n_model=n_model,
         self_occlusion=self_occlusion,
+        compiled=compiled,
     )
     lo = np.concatenate([np.full(n, -arm.bend_limit), [-arm.yaw_limit, -np.inf]])
     hi = -lo
@@ -956,12 +959,29 @@ def fit_pcc_to_mask(
         return r0, np.swapaxes(rb[:, 1:] - r0[:, None], 1, 2) / h
 
     X = np.clip(np.atleast_2d(np.asarray(q0, dtype=float)), lo, hi)
-    r0, J = evaluate(X)
-    it = 0
     # graduated robustness: a wide loss first (the outline cost of a far pose saturates at the
     # narrow one and gives no gradient), then the nominal one
     stages = [(coarse_scale * loss_scale, coarse_iter)] if coarse_scale > 0 else []
     stages.append((loss_scale, max_iter))
+    kernel_args = getattr(residuals, "kernel_args", None) if compiled else None
+    if kernel_args is not None:
+        # the same loop as below, compiled (numpy's per-call overhead dominates it otherwise)
+        from ._skeleton_kernel import lm_fit
+
+        X, r0, J, it = lm_fit(
+            np.ascontiguousarray(X),
+            lo,
+            hi,
+            np.array([c for c, _ in stages], dtype=float),
+            np.array([n_it for _, n_it in stages], dtype=np.int64),
+            int(n_multi),
+            h,
+            *kernel_args,
+        )
+        stages = []
+    else:
+        r0, J = evaluate(X)
+        it = 0
     for c, n_it in stages:
         cost = robust(r0, c)
         lam = np.full(len(X), 1e-2)

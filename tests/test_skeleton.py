@@ -25,6 +25,7 @@ from poseflex_classic.skeleton import (
     _bilinear,
     _mask_residuals,
     clean_mask,
+    fit_pcc_to_mask,
     lift_curve,
     signed_edge_distance,
     silhouette_contour,
@@ -236,3 +237,20 @@ def test_empty_and_missing_input_give_failed_rows(estimator):
     tiny = np.zeros(SCENE.camera.shape, bool)
     tiny[470:480, 300:304] = True
     assert estimator.safe_estimate(FlexFrame("t", mask=tiny)).status == "too-short"
+
+
+def test_compiled_fit_matches_numpy_loop():
+    """The compiled Levenberg-Marquardt loop takes the same steps as the numpy one."""
+    q = np.array([0.7, -0.5, 0.15, 1.0])
+    field, origin, cover = _fit_inputs(q)
+    starts = q + np.array([[0.2, -0.3, 0.05, 0.4], [-0.1, 0.4, -0.05, -0.3]])
+    kw = dict(curve_px=cover, origin_px=origin, max_iter=6, coarse_iter=3, n_multi=2)
+    args = (SCENE.arm, SCENE.T_cam_robot, SCENE.camera, field, starts)
+    fast = fit_pcc_to_mask(*args, compiled=True, **kw)
+    slow = fit_pcc_to_mask(*args, compiled=False, **kw)
+    assert fast.nfev == slow.nfev
+    np.testing.assert_allclose(fast.q, slow.q, atol=1e-6)
+    np.testing.assert_allclose(fast.cost, slow.cost, rtol=1e-6)
+    res = _mask_residuals(SCENE.arm, SCENE.T_cam_robot, SCENE.camera, field, curve_px=cover, origin_px=origin)
+    start_cost = 4.5 * np.log1p((res(starts) / 3.0) ** 2).sum(-1)
+    assert fast.cost < 0.5 * start_cost.min()  # it got somewhere
