@@ -14,7 +14,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["lm_fit", "tube_residuals"]
+__all__ = ["grid_costs", "lm_fit", "tube_residuals"]
 
 
 @njit(cache=True)
@@ -68,6 +68,22 @@ def _in_band(uv, m, M, px, py):
 @njit(cache=True)
 def tube_residuals(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl):
     """Residuals ``(B, 2M + len(C))`` of poses ``Q`` ``(B, n + 2)``; see the module docstring."""
+    return _tube(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl, 0.0, 0)[0]
+
+
+@njit(cache=True)
+def grid_costs(
+    Q, loss_c, n_keep, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl
+):
+    """Cauchy costs ``sum log1p((r / loss_c)^2)`` ``(B,)`` of poses ``Q``, exact for the ``n_keep``
+    cheapest; a pose whose partial sum already exceeds the ``n_keep``-th cheapest so far is
+    abandoned (``inf``): the terms are non-negative, so it cannot be among them."""
+    return _tube(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl, loss_c, n_keep)[1]
+
+
+@njit(cache=True)
+def _tube(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl, loss_c, n_keep):
+    """Residuals ``(B, R)`` and, for ``loss_c > 0``, bounded costs ``(B,)`` (see grid_costs)."""
     B, p = Q.shape
     n = p - 2
     M = part.shape[0]
@@ -86,6 +102,9 @@ def tube_residuals(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radiu
     box = np.zeros((M, 4))  # u min, u max, v min, v max of each band's quadrilateral
     ch_p, sh_p = np.zeros(NP), np.zeros(NP)
     last = np.zeros(KC, np.int64)  # each mask point's nearest sample at the previous pose
+    costs = np.zeros(B)
+    top = np.full(max(n_keep, 1), np.inf)  # the n_keep cheapest complete costs, ascending
+    bounded = loss_c > 0.0
     k1, k2, p1, p2, k3, k4, k5, k6 = k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7]
     for b in range(B):
         for j in range(NP):
@@ -183,6 +202,7 @@ def tube_residuals(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radiu
                 box[m, 1] = max(max(uv[i0, 0], uv[i1, 0]), max(uv[i2, 0], uv[i3, 0]))
                 box[m, 2] = min(min(uv[i0, 1], uv[i1, 1]), min(uv[i2, 1], uv[i3, 1]))
                 box[m, 3] = max(max(uv[i0, 1], uv[i1, 1]), max(uv[i2, 1], uv[i3, 1]))
+        acc = 0.0
         for idx in range(2 * M):
             if not ok[idx]:
                 continue
@@ -199,6 +219,13 @@ def tube_residuals(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radiu
                         gv = 0.0
                         break
             out[b, idx] = gv / sig_edge
+            if bounded:
+                acc += math.log1p((out[b, idx] / loss_c) ** 2)
+                if acc > top[n_keep - 1]:
+                    break
+        if bounded and acc > top[n_keep - 1]:
+            costs[b] = np.inf
+            continue
         for kk in range(KC):
             # min over samples of (distance - half-width), clipped at 0: stop at the first
             # covering sample, start from last pose's nearest, compare squares before a sqrt
@@ -219,7 +246,19 @@ def tube_residuals(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radiu
                 if best <= 0.0:
                     break
             out[b, 2 * M + kk] = max(best, 0.0) / sig_cover
-    return out
+            if bounded:
+                acc += math.log1p((out[b, 2 * M + kk] / loss_c) ** 2)
+                if acc > top[n_keep - 1]:
+                    break
+        if bounded:
+            costs[b] = acc if acc <= top[n_keep - 1] else np.inf
+            if acc < top[n_keep - 1]:
+                j = n_keep - 1
+                while j > 0 and top[j - 1] > acc:
+                    top[j] = top[j - 1]
+                    j -= 1
+                top[j] = acc
+    return out, costs
 
 
 @njit(cache=True)

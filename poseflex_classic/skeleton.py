@@ -858,11 +858,18 @@ def grid_starts(
         n_model=n_model,
         self_occlusion=self_occlusion,
     )
-    cost = np.empty(len(Q))
-    for i in range(0, len(Q), 512):
-        r = res(Q[i : i + 512])
-        cost[i : i + 512] = np.log1p((r / loss_scale) ** 2).sum(-1)
-    return Q[np.argsort(cost)[:n_best]]
+    kernel_args = getattr(res, "kernel_args", None)
+    if kernel_args is not None:
+        # compiled, and a pose is dropped as soon as it cannot be among the n_best
+        from ._skeleton_kernel import grid_costs
+
+        cost = grid_costs(Q, float(loss_scale), int(n_best), *kernel_args)
+    else:
+        cost = np.empty(len(Q))
+        for i in range(0, len(Q), 512):
+            r = res(Q[i : i + 512])
+            cost[i : i + 512] = np.log1p((r / loss_scale) ** 2).sum(-1)
+    return Q[np.argsort(cost, kind="stable")[:n_best]]
 
 
 def fit_pcc_to_mask(

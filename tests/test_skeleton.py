@@ -254,3 +254,22 @@ def test_compiled_fit_matches_numpy_loop():
     res = _mask_residuals(SCENE.arm, SCENE.T_cam_robot, SCENE.camera, field, curve_px=cover, origin_px=origin)
     start_cost = 4.5 * np.log1p((res(starts) / 3.0) ** 2).sum(-1)
     assert fast.cost < 0.5 * start_cost.min()  # it got somewhere
+
+
+def test_bounded_grid_costs_keep_the_cheapest():
+    """The compiled grid drops hopeless poses early but ranks the cheapest exactly."""
+    from poseflex_classic._skeleton_kernel import grid_costs
+
+    q = np.array([0.7, -0.5, 0.15, 1.0])
+    field, origin, cover = _fit_inputs(q)
+    res = _mask_residuals(
+        SCENE.arm, SCENE.T_cam_robot, SCENE.camera, field, curve_px=cover, origin_px=origin, n_model=11
+    )
+    Q = q + np.random.default_rng(2).normal(0.0, 0.4, (300, 4))
+    full = np.log1p((res(Q) / 3.0) ** 2).sum(-1)
+    bounded = grid_costs(Q, 3.0, 5, *res.kernel_args)
+    best = np.argsort(full)[:5]
+    np.testing.assert_allclose(bounded[best], full[best], rtol=1e-12)
+    assert np.array_equal(np.argsort(bounded, kind="stable")[:5], best)
+    assert np.isinf(bounded).sum() > 100  # most poses were abandoned
+    assert np.all(bounded[np.isfinite(bounded)] >= full[np.isfinite(bounded)] - 1e-9)
