@@ -293,7 +293,7 @@ def _evaluate(X, h, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius,
 
 @njit(cache=True)
 def lm_fit(
-    X0, lo, hi, stage_c, stage_it, n_multi, h,
+    X0, lo, hi, stage_c, stage_it, n_multi, h, xtol,
     lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl,
 ):
     """Levenberg-Marquardt of :func:`poseflex_classic.skeleton.fit_pcc_to_mask`, compiled.
@@ -369,7 +369,7 @@ def lm_fit(
                     lam[s] = lam[s] * 8.0
             small = True
             for s in range(S):
-                if not (mxs[s] < 1e-5 or lam[s] > 1e6):
+                if not (mxs[s] < xtol or lam[s] > 1e6):
                     small = False
             if small:
                 break

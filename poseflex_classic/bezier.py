@@ -14,12 +14,20 @@ The parameters start from the chord length of the ordered points.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
-from scipy.special import comb
 
 __all__ = ["BezierFit", "bernstein", "bezier_points", "fit_bezier"]
+
+
+@lru_cache(maxsize=32)
+def _binomials(degree: int) -> np.ndarray:
+    out = np.array([math.comb(degree, k) for k in range(degree + 1)], dtype=float)
+    out.flags.writeable = False
+    return out
 
 
 def bernstein(t, degree: int) -> np.ndarray:
@@ -32,7 +40,7 @@ def bernstein(t, degree: int) -> np.ndarray:
     """
     t = np.asarray(t, dtype=float).reshape(-1, 1)
     k = np.arange(degree + 1)[None, :]
-    return comb(degree, k) * t**k * (1.0 - t) ** (degree - k)
+    return _binomials(degree) * t**k * (1.0 - t) ** (degree - k)
 
 
 def bezier_points(control, t) -> np.ndarray:

@@ -889,6 +889,7 @@ def fit_pcc_to_mask(
     n_model: int = 37,
     max_iter: int = 12,
     n_multi: int = 4,
+    xtol: float = 1e-5,
     loss_scale: float = 3.0,
     coarse_scale: float = 4.0,
     coarse_iter: int = 6,
@@ -983,6 +984,7 @@ def fit_pcc_to_mask(
             np.array([n_it for _, n_it in stages], dtype=np.int64),
             int(n_multi),
             h,
+            float(xtol),
             *kernel_args,
         )
         stages = []
@@ -1013,7 +1015,7 @@ def fit_pcc_to_mask(
             J = np.where(ok[:, None, None], Jn, J)
             cost = np.where(ok, cn, cost)
             lam = np.where(ok, np.maximum(lam / 5.0, 1e-7), lam * 8.0)
-            if np.all((np.abs(step).max(-1) < 1e-5) | (lam > 1e6)):
+            if np.all((np.abs(step).max(-1) < xtol) | (lam > 1e6)):
                 break
     cost = robust(r0)
     k = int(np.argmin(cost))
@@ -1105,10 +1107,13 @@ class SkeletonEstimator(FlexEstimator):
         self.grid_loss = float(options.get("grid_loss", 3.0))
         self.coarse_scale = float(options.get("coarse_scale", 4.0))
         self.coarse_iter = int(options.get("coarse_iter", 6))
+        self.hop_coarse_iter = int(options.get("hop_coarse_iter", self.coarse_iter))
+        self.xtol = float(options.get("xtol", 1e-5))
         self.max_pixels = int(options.get("max_pixels", 30000))
         self.use_lift_start = bool(options.get("lift_start", True))
         self.n_grid = int(options.get("n_grid", 3))
         self.max_iter = int(options.get("max_iter", 12))
+        self.hop_iter = int(options.get("hop_iter", self.max_iter))
         self.hops = tuple(float(v) for v in options.get("hops", (0.4, 0.8)))
         self.joint_hops = tuple(tuple(map(float, v)) for v in options.get("joint_hops", ()))
         self.T_robot_cam = invert_transform(scene.T_cam_robot)
@@ -1221,6 +1226,7 @@ class SkeletonEstimator(FlexEstimator):
             n_model=self.n_model,
             coarse_scale=self.coarse_scale,
             coarse_iter=self.coarse_iter,
+            xtol=self.xtol,
             **kw,
         )
         if self.hops:
@@ -1246,10 +1252,11 @@ class SkeletonEstimator(FlexEstimator):
                 field,
                 np.array(hop),
                 curve_px=cover,
-                max_iter=self.max_iter,
+                max_iter=self.hop_iter,
                 n_model=self.n_model,
                 coarse_scale=self.coarse_scale,
-                coarse_iter=self.coarse_iter,
+                coarse_iter=self.hop_coarse_iter,
+                xtol=self.xtol,
                 **kw,
             )
             if fit2.cost < fit.cost:
