@@ -1070,7 +1070,11 @@ class SkeletonEstimator(FlexEstimator):
     Fit options (defaults in brackets): ``n_grid`` grid starts kept [3], ``grid_shape`` [(6, 7,
     3, 12)], ``max_iter`` [12], ``n_model`` backbone samples [37], ``hops`` distal-bend restarts
     [(0.4, 0.8)], ``coarse_scale`` [4.0], ``smooth_px`` median filter of the mask [0, off],
-    ``min_piece_px`` [400], ``partial_px`` [3.0].
+    ``min_piece_px`` [400], ``partial_px`` [3.0], ``early_cost`` [25: the closed-form start is
+    fitted alone first and the grid is skipped when that fit's cost is at most this, about
+    0.3 px RMS over the ~150 live edge residuals, the mask's quantisation; 0 fits every start
+    together], ``xtol`` [1e-5 rad, LM step that counts as converged], ``hop_iter`` and
+    ``hop_coarse_iter`` [as ``max_iter`` and ``coarse_iter``] for the distal-bend restarts.
 
     Notes
     -----
@@ -1079,7 +1083,7 @@ class SkeletonEstimator(FlexEstimator):
     (M, 3) lifted axis points (NaN where not valid), ``valid`` (M,), ``tip_px``,
     ``initial_pose`` (the closed-form pose array, where there was one), ``backbone_cam`` (37, 3)
     the fitted backbone in the camera frame, ``fit_cost``, ``fit_nfev`` (LM iterations),
-    ``n_pieces``, ``tip_outside_px``.
+    ``n_pieces``, ``tip_outside_px``, ``grid_skipped``.
     """
 
     name = "skeleton"
@@ -1109,6 +1113,7 @@ class SkeletonEstimator(FlexEstimator):
         self.coarse_iter = int(options.get("coarse_iter", 6))
         self.hop_coarse_iter = int(options.get("hop_coarse_iter", self.coarse_iter))
         self.xtol = float(options.get("xtol", 1e-5))
+        self.early_cost = float(options.get("early_cost", 25.0))
         self.max_pixels = int(options.get("max_pixels", 30000))
         self.use_lift_start = bool(options.get("lift_start", True))
         self.n_grid = int(options.get("n_grid", 3))
@@ -1200,7 +1205,31 @@ class SkeletonEstimator(FlexEstimator):
             pc, pb = silhouette_contour(pieces)
             cover = np.vstack([cover, pc[~pb][:: max(1, len(pc) // 20)]])
         extras["n_pieces"] = 1 + n_more
-        if self.n_grid > 0 or not starts:
+        def run(X, max_iter=self.max_iter, coarse_iter=self.coarse_iter):
+            return fit_pcc_to_mask(
+                arm,
+                self.scene.T_cam_robot,
+                cam,
+                field,
+                np.array(X),
+                curve_px=cover,
+                max_iter=max_iter,
+                n_model=self.n_model,
+                coarse_scale=self.coarse_scale,
+                coarse_iter=coarse_iter,
+                xtol=self.xtol,
+                **kw,
+            )
+
+        fit = None
+        if starts and self.early_cost > 0:
+            # the closed-form start alone first: where its fit already sits at the noise level
+            # the grid cannot do better and is skipped; otherwise the grid's starts are fitted
+            # and the cheaper of the two fits is kept
+            fit = run(starts)
+        skip_grid = fit is not None and fit.cost <= self.early_cost
+        extras["grid_skipped"] = skip_grid
+        if not skip_grid and (self.n_grid > 0 or not starts):
             grid = grid_starts(
                 arm,
                 self.scene.T_cam_robot,
@@ -1214,21 +1243,14 @@ class SkeletonEstimator(FlexEstimator):
                 loss_scale=self.grid_loss,
                 **kw,
             )
-            starts.extend(grid)
-        fit = fit_pcc_to_mask(
-            arm,
-            self.scene.T_cam_robot,
-            cam,
-            field,
-            np.array(starts),
-            curve_px=cover,
-            max_iter=self.max_iter,
-            n_model=self.n_model,
-            coarse_scale=self.coarse_scale,
-            coarse_iter=self.coarse_iter,
-            xtol=self.xtol,
-            **kw,
-        )
+            if fit is None:
+                fit = run([*starts, *grid])
+            else:
+                fit_grid = run(grid)
+                if fit_grid.cost < fit.cost:
+                    fit = fit_grid
+        if fit is None:
+            fit = run(starts)
         if self.hops:
             # the distal bend is the weakly observed one (it moves the tip mostly along the
             # line of sight): restart from the fit with that bend stepped both ways
@@ -1245,20 +1267,7 @@ class SkeletonEstimator(FlexEstimator):
                     x[0] += sign * da
                     x[arm.n_segments - 1] += sign * db
                     hop.append(x)
-            fit2 = fit_pcc_to_mask(
-                arm,
-                self.scene.T_cam_robot,
-                cam,
-                field,
-                np.array(hop),
-                curve_px=cover,
-                max_iter=self.hop_iter,
-                n_model=self.n_model,
-                coarse_scale=self.coarse_scale,
-                coarse_iter=self.hop_coarse_iter,
-                xtol=self.xtol,
-                **kw,
-            )
+            fit2 = run(hop, max_iter=self.hop_iter, coarse_iter=self.hop_coarse_iter)
             if fit2.cost < fit.cost:
                 fit = fit2
         q, std, cost = fit.q, fit.std, fit.cost

@@ -273,3 +273,14 @@ def test_bounded_grid_costs_keep_the_cheapest():
     assert np.array_equal(np.argsort(bounded, kind="stable")[:5], best)
     assert np.isinf(bounded).sum() > 100  # most poses were abandoned
     assert np.all(bounded[np.isfinite(bounded)] >= full[np.isfinite(bounded)] - 1e-9)
+
+
+def test_early_exit_skips_grid_only_at_noise_level(estimator):
+    """A clean view's closed-form fit is at the noise level: no grid, the same pose as with it."""
+    q = [0.6, 0.45, 0.1, -0.8]
+    res = _estimate(estimator, q)
+    assert res.extras["grid_skipped"] and res.extras["fit_cost"] <= estimator.early_cost
+    full = _estimate(SkeletonEstimator(SCENE, early_cost=0.0), q)
+    assert not full.extras["grid_skipped"]
+    np.testing.assert_allclose(np.degrees(res.pose.as_array()), np.degrees(full.pose.as_array()), atol=0.5)
+    assert np.all(_errors(q, res) < 3.0)
