@@ -1122,6 +1122,11 @@ class SkeletonEstimator(FlexEstimator):
         self.hops = tuple(float(v) for v in options.get("hops", (0.4, 0.8)))
         self.joint_hops = tuple(tuple(map(float, v)) for v in options.get("joint_hops", ()))
         self.T_robot_cam = invert_transform(scene.T_cam_robot)
+        # fixed arc lengths of the reported backbone (37) and of the distal-end check (the last 8 mm)
+        L = scene.arm.length
+        s_out = np.concatenate([np.linspace(0.0, L, 37), np.linspace(L - min(8.0, L), L, 5)])
+        self._chain_out = _Backbone(scene.arm, s_out)
+        self._project = _Projector(scene.camera)
 
     def _mask_of(self, frame: FlexFrame):
         if frame.mask is not None:
@@ -1277,11 +1282,11 @@ class SkeletonEstimator(FlexEstimator):
             std = None
         # the fitted tip must lie on the mask: a distal part over background means the mask
         # lost it (occluded or cut) and the distal bend is a guess
-        tip_out = self._tip_outside(q, field, origin)
-        extras["tip_outside_px"] = tip_out
-        s_bb = np.linspace(0.0, arm.length, 37)
         T = self.scene.T_cam_robot
-        extras["backbone_cam"] = _Backbone(arm, s_bb)(q) @ T[:3, :3].T + T[:3, 3]
+        P_out = self._chain_out(q) @ T[:3, :3].T + T[:3, 3]  # 37 backbone points, then 5 distal
+        tip_out = self._tip_outside(P_out[37:], field, origin)
+        extras["tip_outside_px"] = tip_out
+        extras["backbone_cam"] = P_out[:37]
         status = "ok"
         n = arm.n_segments
         if tip_out > self.partial_px:
@@ -1292,13 +1297,9 @@ class SkeletonEstimator(FlexEstimator):
             status = "ambiguous"
         return FlexResult(PCCPose.from_array(qc), status, cost, std, extras)
 
-    def _tip_outside(self, q, field, origin) -> float:
-        """How far (px) the fitted distal end lies outside the mask, 0 when on it."""
-        arm = self.scene.arm
-        s = np.linspace(arm.length - min(8.0, arm.length), arm.length, 5)
-        T = self.scene.T_cam_robot
-        P = _Backbone(arm, s)(q) @ T[:3, :3].T + T[:3, 3]
-        uv = _Projector(self.scene.camera)(P)
+    def _tip_outside(self, P_distal, field, origin) -> float:
+        """How far (px) the fitted distal end (camera-frame points) lies outside the mask, 0 when on it."""
+        uv = self._project(P_distal)
         H, W = self.scene.camera.shape
         inside = (uv[:, 0] > 1) & (uv[:, 0] < W - 2) & (uv[:, 1] > 1) & (uv[:, 1] < H - 2)
         if not inside.any():
