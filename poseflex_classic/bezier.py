@@ -107,6 +107,17 @@ def _project(control: np.ndarray, points: np.ndarray, t: np.ndarray, steps: int 
     return t
 
 
+def _weighted_lstsq(B: np.ndarray, p: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Control points minimising ``sum w_i |B_i C - p_i|^2``: the (d + 1)-square normal equations
+    (the Bernstein basis on [0, 1] is well conditioned at these degrees), lstsq if singular."""
+    Bw = B * w[:, None]
+    try:
+        return np.linalg.solve(Bw.T @ B, Bw.T @ p)
+    except np.linalg.LinAlgError:
+        sw = np.sqrt(w)[:, None]
+        return np.linalg.lstsq(B * sw, p * sw, rcond=None)[0]
+
+
 def fit_bezier(
     points, degree: int = 5, *, f_scale: float = 1.0, n_refine: int = 2, n_irls: int = 4
 ) -> BezierFit:
@@ -152,15 +163,15 @@ def fit_bezier(
         raise ValueError(f"points must hold more than degree = {degree} points, got {len(p)}")
     t = _chord_params(p)
     B = bernstein(t, degree)
-    control = np.linalg.lstsq(B, p, rcond=None)[0]
+    control = _weighted_lstsq(B, p, np.ones(len(p)))
     for _ in range(max(int(n_refine), 0) + 1):
         B = bernstein(t, degree)
         # Huber by iteratively reweighted least squares (weight min(1, f_scale / |residual|)
         # per point, both coordinates alike); a few rounds suffice from the plain fit
         for _ in range(n_irls):
             r = np.sqrt(((B @ control - p) ** 2).sum(1))
-            w = np.sqrt(np.minimum(1.0, f_scale / np.maximum(r, 1e-12)))
-            control = np.linalg.lstsq(B * w[:, None], p * w[:, None], rcond=None)[0]
+            w = np.minimum(1.0, f_scale / np.maximum(r, 1e-12))
+            control = _weighted_lstsq(B, p, w)
         t = _project(control, p, t)
     res = np.linalg.norm(bezier_points(control, t) - p, axis=1)
     return BezierFit(control, t, res, float(np.sqrt(np.mean(res**2))))
