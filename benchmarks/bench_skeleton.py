@@ -26,6 +26,7 @@ from poseflex_classic.estimators import FlexFrame
 from poseflex_classic.metrics import format_flex_table, summarize_flex
 from poseflex_classic.scene import default_scene
 from poseflex_classic.segment import iou, segment_arm
+from poseflex_classic.sequence import simulate_sequence
 from poseflex_classic.simulate import simulate_frames
 from poseflex_classic.skeleton import SkeletonEstimator
 
@@ -58,9 +59,12 @@ def main() -> None:
     est.safe_estimate(FlexFrame("warm-up", mask=warm.mask))
     g3 = None
     for k, (label, group, corrupt) in enumerate(CONDITIONS):
-        frames = list(
-            simulate_frames(scene, group=group, n=args.n, seed=args.seed + k, corrupt=corrupt)
-        )
+        if group == "sequence":  # as poseflex bench: a simulated sequence of 3 n frames
+            frames = list(simulate_sequence(scene, T=3 * args.n, seed=args.seed + k))
+        else:
+            frames = list(
+                simulate_frames(scene, group=group, n=args.n, seed=args.seed + k, corrupt=corrupt)
+            )
         if label == "G3":
             g3 = frames
         stats, ms, st = run(est, frames)
