@@ -1,10 +1,14 @@
 """Compiled residuals of the skeleton estimator's tube fit (numba; installed with skan).
 
-One function, :func:`tube_residuals`, the same residuals as the numpy reference in
+:func:`tube_residuals` gives the same residuals as the numpy reference in
 :func:`poseflex_classic.skeleton._mask_residuals` (outline generators on the signed edge
-distance, self-occlusion, coverage of mask points), for a batch of poses. The tests check the
-two against each other; the estimator uses this one because a Levenberg-Marquardt iteration
-on a handful of small arrays is dominated by numpy's per-call overhead.
+distance, self-occlusion, coverage of mask points), for a batch of poses; :func:`grid_costs`
+their Cauchy costs for the coarse grid, abandoning a pose as soon as its partial sum exceeds
+the ``n_keep``-th best so far; :func:`lm_fit` the Levenberg-Marquardt loop of
+:func:`poseflex_classic.skeleton.fit_pcc_to_mask` around them. The tests check each against
+its numpy counterpart; the estimator uses these because a Levenberg-Marquardt iteration on a
+handful of small arrays is dominated by numpy's per-call overhead. All are cached
+(``cache=True``): the first process compiles them once (about 15-20 s), later ones load them.
 """
 
 from __future__ import annotations

@@ -27,9 +27,11 @@ network:
    through the distortion model and must lie on the mask's edge (a sub-pixel signed edge
    distance), unless a nearer part of the tube hides them; every mask outline point, the
    skeleton curve and the tip must lie inside the projected tube. Levenberg-Marquardt with a
-   Cauchy loss (wide, then narrow) from a coarse grid, the closed-form pose and restarts of
-   the weakly observed distal bend; the residuals are compiled with numba
-   (:mod:`poseflex_classic._skeleton_kernel`, with a numpy reference here). Frames where the
+   Cauchy loss (wide, then narrow) from the closed-form pose (alone first: where that fit is
+   already at the noise level the grid is skipped), a coarse grid, and restarts of the weakly
+   observed distal bend; the residuals, the grid's costs (a pose is dropped once it cannot be
+   among the best) and the LM loop are compiled with numba
+   (:mod:`poseflex_classic._skeleton_kernel`, with numpy references here). Frames where the
    mask is one blob (the arm curled toward the camera) are fitted the same way.
 """
 
