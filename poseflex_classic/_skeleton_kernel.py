@@ -1,10 +1,14 @@
 """Compiled residuals of the skeleton estimator's tube fit (numba; installed with skan).
 
-One function, :func:`tube_residuals`, the same residuals as the numpy reference in
+:func:`tube_residuals` gives the same residuals as the numpy reference in
 :func:`poseflex_classic.skeleton._mask_residuals` (outline generators on the signed edge
-distance, self-occlusion, coverage of mask points), for a batch of poses. The tests check the
-two against each other; the estimator uses this one because a Levenberg-Marquardt iteration
-on a handful of small arrays is dominated by numpy's per-call overhead.
+distance, self-occlusion, coverage of mask points), for a batch of poses; :func:`grid_costs`
+their Cauchy costs for the coarse grid, abandoning a pose as soon as its partial sum exceeds
+the ``n_keep``-th best so far; :func:`lm_fit` the Levenberg-Marquardt loop of
+:func:`poseflex_classic.skeleton.fit_pcc_to_mask` around them. The tests check each against
+its numpy counterpart; the estimator uses these because a Levenberg-Marquardt iteration on a
+handful of small arrays is dominated by numpy's per-call overhead. All are cached
+(``cache=True``): the first process compiles them once (about 15-20 s), later ones load them.
 """
 
 from __future__ import annotations
@@ -14,7 +18,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["tube_residuals"]
+__all__ = ["grid_costs", "lm_fit", "tube_residuals"]
 
 
 @njit(cache=True)
@@ -68,6 +72,22 @@ def _in_band(uv, m, M, px, py):
 @njit(cache=True)
 def tube_residuals(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl):
     """Residuals ``(B, 2M + len(C))`` of poses ``Q`` ``(B, n + 2)``; see the module docstring."""
+    return _tube(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl, 0.0, 0)[0]
+
+
+@njit(cache=True)
+def grid_costs(
+    Q, loss_c, n_keep, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl
+):
+    """Cauchy costs ``sum log1p((r / loss_c)^2)`` ``(B,)`` of poses ``Q``, exact for the ``n_keep``
+    cheapest; a pose whose partial sum already exceeds the ``n_keep``-th cheapest so far is
+    abandoned (``inf``): the terms are non-negative, so it cannot be among them."""
+    return _tube(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl, loss_c, n_keep)[1]
+
+
+@njit(cache=True)
+def _tube(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl, loss_c, n_keep):
+    """Residuals ``(B, R)`` and, for ``loss_c > 0``, bounded costs ``(B,)`` (see grid_costs)."""
     B, p = Q.shape
     n = p - 2
     M = part.shape[0]
@@ -83,6 +103,12 @@ def tube_residuals(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radiu
     ok = np.zeros(2 * M, np.bool_)
     cen = np.zeros((M, 2))
     wid = np.zeros(M)
+    box = np.zeros((M, 4))  # u min, u max, v min, v max of each band's quadrilateral
+    ch_p, sh_p = np.zeros(NP), np.zeros(NP)
+    last = np.zeros(KC, np.int64)  # each mask point's nearest sample at the previous pose
+    costs = np.zeros(B)
+    top = np.full(max(n_keep, 1), np.inf)  # the n_keep cheapest complete costs, ascending
+    bounded = loss_c > 0.0
     k1, k2, p1, p2, k3, k4, k5, k6 = k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7]
     for b in range(B):
         for j in range(NP):
@@ -98,6 +124,8 @@ def tube_residuals(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radiu
             x0 += ch * ex - sh * ey
             y0 += sh * ex + ch * ey
             h0 += th
+        for j in range(NP):
+            ch_p[j], sh_p[j] = math.cos(hd[j]), math.sin(hd[j])
         g, d = Q[b, p - 2], Q[b, p - 1]
         cg, sg, cd, sd = math.cos(g), math.sin(g), math.cos(d), math.sin(d)
         # R_e(d) R_y(-g): columns 0 and 1 (the planar x and y axes)
@@ -116,7 +144,7 @@ def tube_residuals(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radiu
             phi = kap * uu
             dx = uu * _sinc(phi)
             dy = uu * 0.5 * phi * _sinc(0.5 * phi) ** 2
-            ch, sh = math.cos(hd[jp]), math.sin(hd[jp])
+            ch, sh = ch_p[jp], sh_p[jp]
             x = bx[jp] + ch * dx - sh * dy
             y = by[jp] + sh * dx + ch * dy
             pr0 = x * r0[0] + y * r1[0]
@@ -170,22 +198,183 @@ def tube_residuals(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radiu
             cen[m, 1] = 0.5 * (uv[m, 1] + uv[m + M, 1])
             du, dv = uv[m, 0] - uv[m + M, 0], uv[m, 1] - uv[m + M, 1]
             wid[m] = 0.5 * math.sqrt(du * du + dv * dv)
+        if occl:
+            for m in range(M - 1):
+                # a point inside the band's quadrilateral lies inside these bounds
+                i0, i1, i2, i3 = m, m + 1, m + 1 + M, m + M
+                box[m, 0] = min(min(uv[i0, 0], uv[i1, 0]), min(uv[i2, 0], uv[i3, 0]))
+                box[m, 1] = max(max(uv[i0, 0], uv[i1, 0]), max(uv[i2, 0], uv[i3, 0]))
+                box[m, 2] = min(min(uv[i0, 1], uv[i1, 1]), min(uv[i2, 1], uv[i3, 1]))
+                box[m, 3] = max(max(uv[i0, 1], uv[i1, 1]), max(uv[i2, 1], uv[i3, 1]))
+        acc = 0.0
         for idx in range(2 * M):
             if not ok[idx]:
                 continue
-            gv = _bilinear(field, uv[idx, 0] - ou, uv[idx, 1] - ov)
+            pu, pv = uv[idx, 0], uv[idx, 1]
+            gv = _bilinear(field, pu - ou, pv - ov)
             if occl and gv > 0.0:
                 for m in range(M - 1):
-                    if Pc[m + 1, 2] < zg[idx] - 2.0 * radius and _in_band(uv, m, M, uv[idx, 0], uv[idx, 1]):
+                    if (
+                        Pc[m + 1, 2] < zg[idx] - 2.0 * radius
+                        and box[m, 0] <= pu <= box[m, 1]
+                        and box[m, 2] <= pv <= box[m, 3]
+                        and _in_band(uv, m, M, pu, pv)
+                    ):
                         gv = 0.0
                         break
             out[b, idx] = gv / sig_edge
+            if bounded:
+                acc += math.log1p((out[b, idx] / loss_c) ** 2)
+                if acc > top[n_keep - 1]:
+                    break
+        if bounded and acc > top[n_keep - 1]:
+            costs[b] = np.inf
+            continue
         for kk in range(KC):
+            # min over samples of (distance - half-width), clipped at 0: stop at the first
+            # covering sample, start from last pose's nearest, compare squares before a sqrt
+            cu, cv = C[kk, 0], C[kk, 1]
+            m0 = last[kk]
             best = 1e30
-            for m in range(M):
-                du, dv = C[kk, 0] - cen[m, 0], C[kk, 1] - cen[m, 1]
-                gap = math.sqrt(du * du + dv * dv) - wid[m]
-                if gap < best:
-                    best = gap
+            for jj in range(M):
+                m = m0 + jj
+                if m >= M:
+                    m -= M
+                du, dv = cu - cen[m, 0], cv - cen[m, 1]
+                d2 = du * du + dv * dv
+                lim = best + wid[m]
+                if lim <= 0.0 or d2 >= lim * lim:
+                    continue
+                best = math.sqrt(d2) - wid[m]
+                last[kk] = m
+                if best <= 0.0:
+                    break
             out[b, 2 * M + kk] = max(best, 0.0) / sig_cover
-    return out
+            if bounded:
+                acc += math.log1p((out[b, 2 * M + kk] / loss_c) ** 2)
+                if acc > top[n_keep - 1]:
+                    break
+        if bounded:
+            costs[b] = acc if acc <= top[n_keep - 1] else np.inf
+            if acc < top[n_keep - 1]:
+                j = n_keep - 1
+                while j > 0 and top[j - 1] > acc:
+                    top[j] = top[j - 1]
+                    j -= 1
+                top[j] = acc
+    return out, costs
+
+
+@njit(cache=True)
+def _robust(r, c):
+    s = 0.0
+    for i in range(r.shape[0]):
+        s += math.log1p((r[i] / c) ** 2)
+    return 0.5 * c * c * s
+
+
+@njit(cache=True)
+def _evaluate(X, h, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl):
+    """Residuals (S, R) and forward-difference Jacobians (S, R, p) of poses X (S, p)."""
+    S, p = X.shape
+    Xb = np.empty((S * (p + 1), p))
+    for s in range(S):
+        for i in range(p + 1):
+            for j in range(p):
+                Xb[s * (p + 1) + i, j] = X[s, j] + (h if i == j + 1 else 0.0)
+    rb = tube_residuals(Xb, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl)
+    NR = rb.shape[1]
+    r0 = np.empty((S, NR))
+    J = np.empty((S, NR, p))
+    for s in range(S):
+        base = s * (p + 1)
+        for q in range(NR):
+            r0[s, q] = rb[base, q]
+            for j in range(p):
+                J[s, q, j] = (rb[base + 1 + j, q] - rb[base, q]) / h
+    return r0, J
+
+
+@njit(cache=True)
+def lm_fit(
+    X0, lo, hi, stage_c, stage_it, n_multi, h, xtol,
+    lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl,
+):
+    """Levenberg-Marquardt of :func:`poseflex_classic.skeleton.fit_pcc_to_mask`, compiled.
+
+    Same steps as the numpy loop there: Cauchy-weighted normal equations with Marquardt
+    damping, stages of decreasing loss scale ``stage_c`` with ``stage_it`` iterations each,
+    every start iterated until iteration ``n_multi``, then only the cheapest. Returns the
+    final poses ``(S, p)``, residuals ``(S, R)``, Jacobians ``(S, R, p)`` and the iteration
+    count.
+    """
+    X = X0.copy()
+    S, p = X.shape
+    r0, J = _evaluate(X, h, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl)
+    NR = r0.shape[1]
+    it = 0
+    for st in range(stage_c.shape[0]):
+        c = stage_c[st]
+        S = X.shape[0]
+        cost = np.empty(S)
+        for s in range(S):
+            cost[s] = _robust(r0[s], c)
+        lam = np.full(S, 1e-2)
+        for _ in range(stage_it[st]):
+            it += 1
+            if it == n_multi + 1 and S > 1:
+                kb = int(np.argmin(cost))
+                X, r0, J = X[kb : kb + 1].copy(), r0[kb : kb + 1].copy(), J[kb : kb + 1].copy()
+                cost, lam = cost[kb : kb + 1].copy(), lam[kb : kb + 1].copy()
+                S = 1
+            Xn = np.empty((S, p))
+            mxs = np.empty(S)
+            for s in range(S):
+                Hm = np.zeros((p, p))
+                g = np.zeros(p)
+                for q in range(NR):
+                    rq = r0[s, q]
+                    if rq == 0.0:
+                        skip = True
+                        for j in range(p):
+                            if J[s, q, j] != 0.0:
+                                skip = False
+                                break
+                        if skip:
+                            continue
+                    w = 1.0 / (1.0 + (rq / c) ** 2)
+                    for i in range(p):
+                        wi = w * J[s, q, i]
+                        g[i] += wi * rq
+                        for j in range(i, p):
+                            Hm[i, j] += wi * J[s, q, j]
+                for i in range(p):
+                    for j in range(i):
+                        Hm[i, j] = Hm[j, i]
+                A = Hm.copy()
+                for i in range(p):
+                    A[i, i] += lam[s] * (Hm[i, i] + 1e-6)
+                step = np.linalg.solve(A, -g)
+                mx = 0.0
+                for j in range(p):
+                    Xn[s, j] = min(max(X[s, j] + step[j], lo[j]), hi[j])
+                    mx = max(mx, abs(step[j]))
+                mxs[s] = mx
+            rn, Jn = _evaluate(Xn, h, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl)
+            for s in range(S):
+                cn = _robust(rn[s], c)
+                if cn < cost[s]:
+                    X[s] = Xn[s]
+                    r0[s] = rn[s]
+                    J[s] = Jn[s]
+                    cost[s] = cn
+                    lam[s] = max(lam[s] / 5.0, 1e-7)
+                else:
+                    lam[s] = lam[s] * 8.0
+            small = True
+            for s in range(S):
+                if not (mxs[s] < xtol or lam[s] > 1e6):
+                    small = False
+            if small:
+                break
+    return X, r0, J, it

@@ -27,9 +27,11 @@ network:
    through the distortion model and must lie on the mask's edge (a sub-pixel signed edge
    distance), unless a nearer part of the tube hides them; every mask outline point, the
    skeleton curve and the tip must lie inside the projected tube. Levenberg-Marquardt with a
-   Cauchy loss (wide, then narrow) from a coarse grid, the closed-form pose and restarts of
-   the weakly observed distal bend; the residuals are compiled with numba
-   (:mod:`poseflex_classic._skeleton_kernel`, with a numpy reference here). Frames where the
+   Cauchy loss (wide, then narrow) from the closed-form pose (alone first: where that fit is
+   already at the noise level the grid is skipped), a coarse grid, and restarts of the weakly
+   observed distal bend; the residuals, the grid's costs (a pose is dropped once it cannot be
+   among the best) and the LM loop are compiled with numba
+   (:mod:`poseflex_classic._skeleton_kernel`, with numpy references here). Frames where the
    mask is one blob (the arm curled toward the camera) are fitted the same way.
 """
 
@@ -742,6 +744,7 @@ def _mask_residuals(
         def fast(Q):
             return tube_residuals(np.ascontiguousarray(np.atleast_2d(Q), dtype=float), *args)
 
+        fast.kernel_args = args  # lets fit_pcc_to_mask run its whole loop compiled
         return fast
 
     def residuals(Q):
@@ -857,11 +860,18 @@ def grid_starts(
         n_model=n_model,
         self_occlusion=self_occlusion,
     )
-    cost = np.empty(len(Q))
-    for i in range(0, len(Q), 512):
-        r = res(Q[i : i + 512])
-        cost[i : i + 512] = np.log1p((r / loss_scale) ** 2).sum(-1)
-    return Q[np.argsort(cost)[:n_best]]
+    kernel_args = getattr(res, "kernel_args", None)
+    if kernel_args is not None:
+        # compiled, and a pose is dropped as soon as it cannot be among the n_best
+        from ._skeleton_kernel import grid_costs
+
+        cost = grid_costs(Q, float(loss_scale), int(n_best), *kernel_args)
+    else:
+        cost = np.empty(len(Q))
+        for i in range(0, len(Q), 512):
+            r = res(Q[i : i + 512])
+            cost[i : i + 512] = np.log1p((r / loss_scale) ** 2).sum(-1)
+    return Q[np.argsort(cost, kind="stable")[:n_best]]
 
 
 def fit_pcc_to_mask(
@@ -881,10 +891,12 @@ def fit_pcc_to_mask(
     n_model: int = 37,
     max_iter: int = 12,
     n_multi: int = 4,
+    xtol: float = 1e-5,
     loss_scale: float = 3.0,
     coarse_scale: float = 4.0,
     coarse_iter: int = 6,
     self_occlusion: bool = True,
+    compiled: bool = True,
 ) -> PCCFit:
     """Fit the PCC pose to the mask's outline, the skeleton curve and the tip, in pixels.
 
@@ -938,6 +950,7 @@ def fit_pcc_to_mask(
         sigma_tip_px=sigma_tip_px,
         n_model=n_model,
         self_occlusion=self_occlusion,
+        compiled=compiled,
     )
     lo = np.concatenate([np.full(n, -arm.bend_limit), [-arm.yaw_limit, -np.inf]])
     hi = -lo
@@ -956,12 +969,30 @@ def fit_pcc_to_mask(
         return r0, np.swapaxes(rb[:, 1:] - r0[:, None], 1, 2) / h
 
     X = np.clip(np.atleast_2d(np.asarray(q0, dtype=float)), lo, hi)
-    r0, J = evaluate(X)
-    it = 0
     # graduated robustness: a wide loss first (the outline cost of a far pose saturates at the
     # narrow one and gives no gradient), then the nominal one
     stages = [(coarse_scale * loss_scale, coarse_iter)] if coarse_scale > 0 else []
     stages.append((loss_scale, max_iter))
+    kernel_args = getattr(residuals, "kernel_args", None) if compiled else None
+    if kernel_args is not None:
+        # the same loop as below, compiled (numpy's per-call overhead dominates it otherwise)
+        from ._skeleton_kernel import lm_fit
+
+        X, r0, J, it = lm_fit(
+            np.ascontiguousarray(X),
+            lo,
+            hi,
+            np.array([c for c, _ in stages], dtype=float),
+            np.array([n_it for _, n_it in stages], dtype=np.int64),
+            int(n_multi),
+            h,
+            float(xtol),
+            *kernel_args,
+        )
+        stages = []
+    else:
+        r0, J = evaluate(X)
+        it = 0
     for c, n_it in stages:
         cost = robust(r0, c)
         lam = np.full(len(X), 1e-2)
@@ -986,7 +1017,7 @@ def fit_pcc_to_mask(
             J = np.where(ok[:, None, None], Jn, J)
             cost = np.where(ok, cn, cost)
             lam = np.where(ok, np.maximum(lam / 5.0, 1e-7), lam * 8.0)
-            if np.all((np.abs(step).max(-1) < 1e-5) | (lam > 1e6)):
+            if np.all((np.abs(step).max(-1) < xtol) | (lam > 1e6)):
                 break
     cost = robust(r0)
     k = int(np.argmin(cost))
@@ -1041,7 +1072,11 @@ class SkeletonEstimator(FlexEstimator):
     Fit options (defaults in brackets): ``n_grid`` grid starts kept [3], ``grid_shape`` [(6, 7,
     3, 12)], ``max_iter`` [12], ``n_model`` backbone samples [37], ``hops`` distal-bend restarts
     [(0.4, 0.8)], ``coarse_scale`` [4.0], ``smooth_px`` median filter of the mask [0, off],
-    ``min_piece_px`` [400], ``partial_px`` [3.0].
+    ``min_piece_px`` [400], ``partial_px`` [3.0], ``early_cost`` [25: the closed-form start is
+    fitted alone first and the grid is skipped when that fit's cost is at most this, about
+    0.3 px RMS over the ~150 live edge residuals, the mask's quantisation; 0 fits every start
+    together], ``xtol`` [1e-5 rad, LM step that counts as converged], ``hop_iter`` and
+    ``hop_coarse_iter`` [as ``max_iter`` and ``coarse_iter``] for the distal-bend restarts.
 
     Notes
     -----
@@ -1050,7 +1085,7 @@ class SkeletonEstimator(FlexEstimator):
     (M, 3) lifted axis points (NaN where not valid), ``valid`` (M,), ``tip_px``,
     ``initial_pose`` (the closed-form pose array, where there was one), ``backbone_cam`` (37, 3)
     the fitted backbone in the camera frame, ``fit_cost``, ``fit_nfev`` (LM iterations),
-    ``n_pieces``, ``tip_outside_px``.
+    ``n_pieces``, ``tip_outside_px``, ``grid_skipped``.
     """
 
     name = "skeleton"
@@ -1078,13 +1113,22 @@ class SkeletonEstimator(FlexEstimator):
         self.grid_loss = float(options.get("grid_loss", 3.0))
         self.coarse_scale = float(options.get("coarse_scale", 4.0))
         self.coarse_iter = int(options.get("coarse_iter", 6))
+        self.hop_coarse_iter = int(options.get("hop_coarse_iter", self.coarse_iter))
+        self.xtol = float(options.get("xtol", 1e-5))
+        self.early_cost = float(options.get("early_cost", 25.0))
         self.max_pixels = int(options.get("max_pixels", 30000))
         self.use_lift_start = bool(options.get("lift_start", True))
         self.n_grid = int(options.get("n_grid", 3))
         self.max_iter = int(options.get("max_iter", 12))
+        self.hop_iter = int(options.get("hop_iter", self.max_iter))
         self.hops = tuple(float(v) for v in options.get("hops", (0.4, 0.8)))
         self.joint_hops = tuple(tuple(map(float, v)) for v in options.get("joint_hops", ()))
         self.T_robot_cam = invert_transform(scene.T_cam_robot)
+        # fixed arc lengths of the reported backbone (37) and of the distal-end check (the last 8 mm)
+        L = scene.arm.length
+        s_out = np.concatenate([np.linspace(0.0, L, 37), np.linspace(L - min(8.0, L), L, 5)])
+        self._chain_out = _Backbone(scene.arm, s_out)
+        self._project = _Projector(scene.camera)
 
     def _mask_of(self, frame: FlexFrame):
         if frame.mask is not None:
@@ -1168,7 +1212,31 @@ class SkeletonEstimator(FlexEstimator):
             pc, pb = silhouette_contour(pieces)
             cover = np.vstack([cover, pc[~pb][:: max(1, len(pc) // 20)]])
         extras["n_pieces"] = 1 + n_more
-        if self.n_grid > 0 or not starts:
+        def run(X, max_iter=self.max_iter, coarse_iter=self.coarse_iter):
+            return fit_pcc_to_mask(
+                arm,
+                self.scene.T_cam_robot,
+                cam,
+                field,
+                np.array(X),
+                curve_px=cover,
+                max_iter=max_iter,
+                n_model=self.n_model,
+                coarse_scale=self.coarse_scale,
+                coarse_iter=coarse_iter,
+                xtol=self.xtol,
+                **kw,
+            )
+
+        fit = None
+        if starts and self.early_cost > 0:
+            # the closed-form start alone first: where its fit already sits at the noise level
+            # the grid cannot do better and is skipped; otherwise the grid's starts are fitted
+            # and the cheaper of the two fits is kept
+            fit = run(starts)
+        skip_grid = fit is not None and fit.cost <= self.early_cost
+        extras["grid_skipped"] = skip_grid
+        if not skip_grid and (self.n_grid > 0 or not starts):
             grid = grid_starts(
                 arm,
                 self.scene.T_cam_robot,
@@ -1182,20 +1250,14 @@ class SkeletonEstimator(FlexEstimator):
                 loss_scale=self.grid_loss,
                 **kw,
             )
-            starts.extend(grid)
-        fit = fit_pcc_to_mask(
-            arm,
-            self.scene.T_cam_robot,
-            cam,
-            field,
-            np.array(starts),
-            curve_px=cover,
-            max_iter=self.max_iter,
-            n_model=self.n_model,
-            coarse_scale=self.coarse_scale,
-            coarse_iter=self.coarse_iter,
-            **kw,
-        )
+            if fit is None:
+                fit = run([*starts, *grid])
+            else:
+                fit_grid = run(grid)
+                if fit_grid.cost < fit.cost:
+                    fit = fit_grid
+        if fit is None:
+            fit = run(starts)
         if self.hops:
             # the distal bend is the weakly observed one (it moves the tip mostly along the
             # line of sight): restart from the fit with that bend stepped both ways
@@ -1212,19 +1274,7 @@ class SkeletonEstimator(FlexEstimator):
                     x[0] += sign * da
                     x[arm.n_segments - 1] += sign * db
                     hop.append(x)
-            fit2 = fit_pcc_to_mask(
-                arm,
-                self.scene.T_cam_robot,
-                cam,
-                field,
-                np.array(hop),
-                curve_px=cover,
-                max_iter=self.max_iter,
-                n_model=self.n_model,
-                coarse_scale=self.coarse_scale,
-                coarse_iter=self.coarse_iter,
-                **kw,
-            )
+            fit2 = run(hop, max_iter=self.hop_iter, coarse_iter=self.hop_coarse_iter)
             if fit2.cost < fit.cost:
                 fit = fit2
         q, std, cost = fit.q, fit.std, fit.cost
@@ -1234,11 +1284,11 @@ class SkeletonEstimator(FlexEstimator):
             std = None
         # the fitted tip must lie on the mask: a distal part over background means the mask
         # lost it (occluded or cut) and the distal bend is a guess
-        tip_out = self._tip_outside(q, field, origin)
-        extras["tip_outside_px"] = tip_out
-        s_bb = np.linspace(0.0, arm.length, 37)
         T = self.scene.T_cam_robot
-        extras["backbone_cam"] = _Backbone(arm, s_bb)(q) @ T[:3, :3].T + T[:3, 3]
+        P_out = self._chain_out(q) @ T[:3, :3].T + T[:3, 3]  # 37 backbone points, then 5 distal
+        tip_out = self._tip_outside(P_out[37:], field, origin)
+        extras["tip_outside_px"] = tip_out
+        extras["backbone_cam"] = P_out[:37]
         status = "ok"
         n = arm.n_segments
         if tip_out > self.partial_px:
@@ -1249,13 +1299,9 @@ class SkeletonEstimator(FlexEstimator):
             status = "ambiguous"
         return FlexResult(PCCPose.from_array(qc), status, cost, std, extras)
 
-    def _tip_outside(self, q, field, origin) -> float:
-        """How far (px) the fitted distal end lies outside the mask, 0 when on it."""
-        arm = self.scene.arm
-        s = np.linspace(arm.length - min(8.0, arm.length), arm.length, 5)
-        T = self.scene.T_cam_robot
-        P = _Backbone(arm, s)(q) @ T[:3, :3].T + T[:3, 3]
-        uv = _Projector(self.scene.camera)(P)
+    def _tip_outside(self, P_distal, field, origin) -> float:
+        """How far (px) the fitted distal end (camera-frame points) lies outside the mask, 0 when on it."""
+        uv = self._project(P_distal)
         H, W = self.scene.camera.shape
         inside = (uv[:, 0] > 1) & (uv[:, 0] < W - 2) & (uv[:, 1] > 1) & (uv[:, 1] < H - 2)
         if not inside.any():

@@ -25,6 +25,7 @@ from poseflex_classic.skeleton import (
     _bilinear,
     _mask_residuals,
     clean_mask,
+    fit_pcc_to_mask,
     lift_curve,
     signed_edge_distance,
     silhouette_contour,
@@ -236,3 +237,50 @@ def test_empty_and_missing_input_give_failed_rows(estimator):
     tiny = np.zeros(SCENE.camera.shape, bool)
     tiny[470:480, 300:304] = True
     assert estimator.safe_estimate(FlexFrame("t", mask=tiny)).status == "too-short"
+
+
+def test_compiled_fit_matches_numpy_loop():
+    """The compiled Levenberg-Marquardt loop takes the same steps as the numpy one."""
+    q = np.array([0.7, -0.5, 0.15, 1.0])
+    field, origin, cover = _fit_inputs(q)
+    starts = q + np.array([[0.2, -0.3, 0.05, 0.4], [-0.1, 0.4, -0.05, -0.3]])
+    kw = dict(curve_px=cover, origin_px=origin, max_iter=6, coarse_iter=3, n_multi=2)
+    args = (SCENE.arm, SCENE.T_cam_robot, SCENE.camera, field, starts)
+    fast = fit_pcc_to_mask(*args, compiled=True, **kw)
+    slow = fit_pcc_to_mask(*args, compiled=False, **kw)
+    assert fast.nfev == slow.nfev
+    np.testing.assert_allclose(fast.q, slow.q, atol=1e-6)
+    np.testing.assert_allclose(fast.cost, slow.cost, rtol=1e-6)
+    res = _mask_residuals(SCENE.arm, SCENE.T_cam_robot, SCENE.camera, field, curve_px=cover, origin_px=origin)
+    start_cost = 4.5 * np.log1p((res(starts) / 3.0) ** 2).sum(-1)
+    assert fast.cost < 0.5 * start_cost.min()  # it got somewhere
+
+
+def test_bounded_grid_costs_keep_the_cheapest():
+    """The compiled grid drops hopeless poses early but ranks the cheapest exactly."""
+    from poseflex_classic._skeleton_kernel import grid_costs
+
+    q = np.array([0.7, -0.5, 0.15, 1.0])
+    field, origin, cover = _fit_inputs(q)
+    res = _mask_residuals(
+        SCENE.arm, SCENE.T_cam_robot, SCENE.camera, field, curve_px=cover, origin_px=origin, n_model=11
+    )
+    Q = q + np.random.default_rng(2).normal(0.0, 0.4, (300, 4))
+    full = np.log1p((res(Q) / 3.0) ** 2).sum(-1)
+    bounded = grid_costs(Q, 3.0, 5, *res.kernel_args)
+    best = np.argsort(full)[:5]
+    np.testing.assert_allclose(bounded[best], full[best], rtol=1e-12)
+    assert np.array_equal(np.argsort(bounded, kind="stable")[:5], best)
+    assert np.isinf(bounded).sum() > 100  # most poses were abandoned
+    assert np.all(bounded[np.isfinite(bounded)] >= full[np.isfinite(bounded)] - 1e-9)
+
+
+def test_early_exit_skips_grid_only_at_noise_level(estimator):
+    """A clean view's closed-form fit is at the noise level: no grid, the same pose as with it."""
+    q = [0.6, 0.45, 0.1, -0.8]
+    res = _estimate(estimator, q)
+    assert res.extras["grid_skipped"] and res.extras["fit_cost"] <= estimator.early_cost
+    full = _estimate(SkeletonEstimator(SCENE, early_cost=0.0), q)
+    assert not full.extras["grid_skipped"]
+    np.testing.assert_allclose(np.degrees(res.pose.as_array()), np.degrees(full.pose.as_array()), atol=0.5)
+    assert np.all(_errors(q, res) < 3.0)
