@@ -21,9 +21,14 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--step-study", action="store_true", help="the paper's Table 2 instead")
     p.add_argument("--steps", default="20,15,10,5", help="class widths, degrees (step study)")
-    p.add_argument("--n-train", type=int, default=600, help="training frames (step study)")
+    p.add_argument(
+        "--n-train", type=int, default=None, help="training frames (default: the section's size; 600 for the study)"
+    )
     p.add_argument("--n-test", type=int, default=60, help="test frames")
-    p.add_argument("--epochs", type=int, default=8, help="CNN epochs per joint (step study)")
+    p.add_argument(
+        "--epochs", type=int, default=None, help="CNN epochs per joint (default: the section's; 8 for the study)"
+    )
+    p.add_argument("--optimizer", default="sgd", choices=("sgd", "adam"), help="CNN optimiser (sgd: the paper's)")
     p.add_argument("--mlp-epochs", type=int, default=150, help="MLP epochs per joint (step study)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quick", action="store_true", help="a tiny run (section only)")
@@ -34,16 +39,27 @@ def main() -> None:
         print(
             step_study(
                 steps=steps,
-                n_train=args.n_train,
+                n_train=args.n_train or 600,
                 n_test=args.n_test,
-                epochs=args.epochs,
+                epochs=args.epochs or 8,
                 mlp_epochs=args.mlp_epochs,
                 seed=args.seed,
                 progress=True,
+                optimizer=args.optimizer,
             )
         )
     else:
-        print(cnn_section(n=args.n_test, seed=args.seed, quick=args.quick, progress=True))
+        print(
+            cnn_section(
+                n=args.n_test,
+                seed=args.seed,
+                quick=args.quick,
+                progress=True,
+                optimizer=args.optimizer,
+                n_train=args.n_train,
+                epochs=args.epochs,
+            )
+        )
     print(f"[{time.perf_counter() - t0:.0f} s]")
 
 

@@ -24,7 +24,7 @@ __all__ = ["cnn_section", "compare_methods", "step_study"]
 
 #: (training frames, CNN epochs, MLP epochs, test frames) of the quick and the default runs.
 QUICK = (60, 2, 40, 6)
-DEFAULT = (600, 8, 150, 40)
+DEFAULT = (1000, 8, 150, 40)
 
 
 def _metrics(robot, q, results):
@@ -55,7 +55,7 @@ def compare_methods(model, truth_robot, images, q, *, methods=("chain fit", "per
     return rows, results
 
 
-def cnn_section(*, n=None, seed=0, quick=False, progress=True) -> str:
+def cnn_section(*, n=None, seed=0, quick=False, progress=True, optimizer="sgd", n_train=None, epochs=None) -> str:
     """Train a small CNN+MLP and compare it with the marker methods; returns the text."""
     from ._torch import TorchMissingError, require_torch
 
@@ -67,21 +67,24 @@ def cnn_section(*, n=None, seed=0, quick=False, progress=True) -> str:
     from .metrics import classification_report, format_classification
     from .train import TrainConfig, train_cnn
 
-    n_train, epochs, mlp_epochs, n_test = QUICK if quick else DEFAULT
-    n_test = n or n_test
+    n_train_d, epochs_d, mlp_epochs, n_test = QUICK if quick else DEFAULT
+    n_test, n_train, epochs = n or n_test, n_train or n_train_d, epochs or epochs_d
     rng_train, rng_test = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2))
     robot = default_robot(10.0, 700.0, known_base=True)
     t0 = time.perf_counter()
     images, q = render_training_set(robot, n_train, rng=rng_train, progress=progress)
     t_render = time.perf_counter() - t0
-    config = TrainConfig(epochs=epochs, mlp_epochs=mlp_epochs, seed=seed)
+    config = TrainConfig(epochs=epochs, mlp_epochs=mlp_epochs, seed=seed, optimizer=optimizer)
     model, hist = train_cnn(images, q, robot, config, progress=progress)
+    del images
     test_images, q_test = render_training_set(robot, n_test, rng=rng_test, markers_fraction=1.0, supersample=3)
     rows, results = compare_methods(model, robot, test_images, q_test)
     out = [
         head,
         f"training: {n_train} rendered frames (half without markers, {t_render:.0f} s to render), "
-        f"crop {model.crop}, {epochs} CNN + {mlp_epochs} MLP epochs per joint, "
+        f"crop {model.crop}, CNN on {model.config['images_cnn']} of them ({epochs} epochs, "
+        f"{optimizer.upper()} lr {config.lr}), MLP on the other {model.config['images_mlp']} "
+        f"({mlp_epochs} epochs), per joint, "
         f"{hist['seconds']:.0f} s wall / {hist['cpu_seconds']:.0f} s CPU "
         f"({config.threads} threads)",
         "",
@@ -105,6 +108,7 @@ def step_study(
     mlp_epochs: int = 150,
     seed: int = 0,
     progress: bool = False,
+    optimizer: str = "sgd",
 ) -> str:
     """The paper's Table 2: class width vs training time, error and images per class."""
     from .metrics import classification_report
@@ -115,15 +119,17 @@ def step_study(
     images, q = render_training_set(robot, n_train, rng=rng_train, progress=progress)
     crop = find_crop(images)
     X = np.stack([preprocess(im, crop) for im in images])
+    del images
     test, q_test = render_training_set(robot, n_test, rng=rng_test, markers_fraction=1.0)
     lines = [
-        f"-- step-size study: {n_train} training frames, {n_test} test frames, {epochs} CNN epochs --",
+        f"-- step-size study: {n_train} training frames (a fifth held out for the MLP), {n_test} test frames, "
+        f"{epochs} CNN epochs ({optimizer.upper()}) --",
         f"{'step deg':>8}{'classes':>8}{'img/class':>10}{'train s':>9}{'CPU s':>8}"
         f"{'acc %':>7}{'MAE q_1':>9}{'MAE q_2':>9}{'MAE q_3':>9}{'EE mm':>8}",
     ]
     for step in steps:
-        cfg = TrainConfig(step_deg=step, epochs=epochs, mlp_epochs=mlp_epochs, seed=seed)
-        model, hist = train_cnn(images, q, robot, cfg, X=X, crop=crop, progress=progress)
+        cfg = TrainConfig(step_deg=step, epochs=epochs, mlp_epochs=mlp_epochs, seed=seed, optimizer=optimizer)
+        model, hist = train_cnn(None, q, robot, cfg, X=X, crop=crop, progress=progress)
         pred = model.predict(test)
         acc = np.mean(
             [

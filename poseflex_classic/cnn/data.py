@@ -108,17 +108,26 @@ def class_windows(q_min, q_max, step_deg: float = 15.0, min_width_deg: float = 1
     return out
 
 
-def find_crop(images: Sequence[np.ndarray], *, threshold: float = 40.0, min_share: float = 0.02, pad: float = 0.1):
+def find_crop(
+    images: Sequence[np.ndarray],
+    *,
+    threshold: float = 40.0,
+    min_share: float = 0.02,
+    pad: float = 0.1,
+    max_frames: int = 200,
+):
     """A square ``(u0, v0, side)`` px covering where the images differ from their median.
 
     The camera is fixed, so the median of many frames is the background plus the base; a pixel
     more than ``threshold`` grey levels from it (after a small blur) in at least ``min_share`` of
     the frames (so background texture and noise do not count) is the arm somewhere. The box of
-    those pixels is padded by ``pad`` of its size, made square and kept inside the image.
+    those pixels is padded by ``pad`` of its size, made square and kept inside the image. At most
+    ``max_frames`` evenly spaced frames are used (each costs 5 MB as float here).
     """
     if len(images) < 3:
         raise ValueError(f"images: need at least 3 frames to find the crop, got {len(images)}")
-    g = np.stack([_grey(im) for im in images]).astype(np.float32)
+    pick = np.unique(np.linspace(0, len(images) - 1, min(len(images), max(3, int(max_frames)))).round().astype(int))
+    g = np.stack([_grey(images[k]) for k in pick]).astype(np.float32)
     h, w = g.shape[1:]
     small = [cv2.GaussianBlur(x, (0, 0), 2.0) for x in g]
     med = np.median(small, axis=0)

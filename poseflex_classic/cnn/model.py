@@ -27,6 +27,7 @@ from functools import cache
 from ._torch import require_torch
 
 __all__ = [
+    "INITS",
     "INPUT_SIZE",
     "PAPER_PARAM_COUNTS",
     "layer_param_counts",
@@ -86,32 +87,49 @@ def _classes():
     return JointClassifier, AngleRegressor
 
 
-def make_classifier(n_classes: int = 12, *, dropout: float = 0.25, seed: int | None = None):
-    """A fresh :class:`JointClassifier` (a ``torch.nn.Module``); ``seed`` fixes its initial weights."""
+#: Initial weights: ``"glorot"`` (Glorot-uniform weights, zero biases: the Keras defaults, which
+#: the paper's layer names suggest it used) or ``"torch"`` (PyTorch's own defaults).
+INITS = ("glorot", "torch")
+
+
+def _build(torch, cls, args, seed, init):
+    if init not in INITS:
+        raise ValueError(f"init must be one of {', '.join(INITS)}, got {init!r}")
+    if seed is None:
+        return _init(torch, cls(*args), init)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(seed))
+        return _init(torch, cls(*args), init)
+
+
+def _init(torch, net, init):
+    if init == "glorot":
+        for m in net.modules():
+            if isinstance(m, (torch.nn.Conv2d, torch.nn.Linear)):
+                torch.nn.init.xavier_uniform_(m.weight)
+                torch.nn.init.zeros_(m.bias)
+    return net
+
+
+def make_classifier(n_classes: int = 12, *, dropout: float = 0.25, seed: int | None = None, init: str = "glorot"):
+    """A fresh :class:`JointClassifier` (a ``torch.nn.Module``); ``seed`` fixes its initial weights,
+    ``init`` their scheme (:data:`INITS`)."""
     if int(n_classes) < 2:
         raise ValueError(f"n_classes must be >= 2, got {n_classes}")
     if not 0.0 <= dropout < 1.0:
         raise ValueError(f"dropout must be in [0, 1), got {dropout}")
     torch = require_torch()
     cls, _ = _classes()
-    if seed is None:
-        return cls(int(n_classes), float(dropout))
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(int(seed))
-        return cls(int(n_classes), float(dropout))
+    return _build(torch, cls, (int(n_classes), float(dropout)), seed, init)
 
 
-def make_regressor(n_classes: int = 12, *, seed: int | None = None):
+def make_regressor(n_classes: int = 12, *, seed: int | None = None, init: str = "glorot"):
     """A fresh :class:`AngleRegressor` (a ``torch.nn.Module``)."""
     if int(n_classes) < 2:
         raise ValueError(f"n_classes must be >= 2, got {n_classes}")
     torch = require_torch()
     _, cls = _classes()
-    if seed is None:
-        return cls(int(n_classes))
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(int(seed))
-        return cls(int(n_classes))
+    return _build(torch, cls, (int(n_classes),), seed, init)
 
 
 def layer_param_counts(module) -> tuple[int, ...]:

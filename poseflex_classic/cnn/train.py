@@ -25,9 +25,9 @@ import numpy as np
 
 from ._torch import require_torch
 from .data import ClassWindow, class_windows, find_crop, preprocess
-from .model import make_classifier, make_regressor
+from .model import INITS, make_classifier, make_regressor
 
-__all__ = ["CHECKPOINT_FORMAT", "CNNModel", "TrainConfig", "train_cnn"]
+__all__ = ["CHECKPOINT_FORMAT", "INPUT_NORMS", "OPTIMIZERS", "CNNModel", "TrainConfig", "train_cnn"]
 
 CHECKPOINT_FORMAT = "poseflex-cnn-mlp/1"
 
@@ -51,6 +51,10 @@ class TrainConfig:
     dropout: float = 0.25
     seed: int = 0
     threads: int = 2
+    optimizer: str = "sgd"
+    init: str = "glorot"
+    input_norm: str = "image"
+    mlp_holdout: float = 0.2
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch", "mlp_epochs", "mlp_batch", "threads"):
@@ -61,16 +65,30 @@ class TrainConfig:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if not 0.0 <= self.momentum < 1.0:
             raise ValueError(f"momentum must be in [0, 1), got {self.momentum}")
+        for name, allowed in (("optimizer", OPTIMIZERS), ("init", INITS), ("input_norm", INPUT_NORMS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
+        if not 0.0 <= self.mlp_holdout < 1.0:
+            raise ValueError(f"mlp_holdout must be in [0, 1), got {self.mlp_holdout}")
 
 
-#: Fixed input scaling, grey levels: ``(x - 127.5) / 64`` (about zero mean, unit spread on our
-#: renders; a fixed constant, so a checkpoint needs no dataset statistics).
+#: CNN optimisers: ``"sgd"`` (the paper's; with ``momentum``) or ``"adam"`` (a deviation, offered
+#: as an option: it learns in far fewer epochs at the same ``lr``).
+OPTIMIZERS = ("sgd", "adam")
+#: Input scaling: ``"image"`` standardises each image to zero mean and unit standard deviation
+#: (the arm is a low-contrast grey on grey, so this raises its contrast about threefold);
+#: ``"fixed"`` is ``(x - 127.5) / 64`` (the first version's, kept for its checkpoints).
+INPUT_NORMS = ("image", "fixed")
 INPUT_SHIFT, INPUT_SCALE = 127.5, 64.0
 
 
-def _to_tensor(torch, X: np.ndarray):
-    """``(N, 128, 128, 3)`` uint8 to ``(N, 3, 128, 128)`` float32, scaled by the fixed constants."""
+def _to_tensor(torch, X: np.ndarray, norm: str = "fixed"):
+    """``(N, 128, 128, 3)`` uint8 to ``(N, 3, 128, 128)`` float32, scaled as ``norm`` says."""
     x = torch.from_numpy(np.ascontiguousarray(X)).permute(0, 3, 1, 2).float()
+    if norm == "image":
+        mean = x.mean(dim=(1, 2, 3), keepdim=True)
+        std = x.std(dim=(1, 2, 3), keepdim=True).clamp_(min=1.0)
+        return x.sub_(mean).div_(std)
     return x.sub_(INPUT_SHIFT).div_(INPUT_SCALE)
 
 
@@ -84,6 +102,7 @@ class CNNModel:
         self.config = config
         self.windows = [ClassWindow(**w) for w in config["windows"]]
         self.crop = tuple(int(c) for c in config["crop"])
+        self.input_norm = config["train"].get("input_norm", "fixed")
         self.classifiers = classifiers
         self.regressors = regressors
         for net in (*classifiers, *regressors):
@@ -109,7 +128,7 @@ class CNNModel:
         y = [[] for _ in range(self.n_joints)]
         with torch.no_grad():
             for b in range(0, len(X), batch):
-                xb = _to_tensor(torch, X[b : b + batch])
+                xb = _to_tensor(torch, X[b : b + batch], self.input_norm)
                 for j in range(self.n_joints):
                     p = torch.softmax(self.classifiers[j](xb), dim=1)
                     probs[j].append(p.numpy())
@@ -149,17 +168,20 @@ class CNNModel:
         dropout = config["train"]["dropout"]
         clf, reg = [], []
         for w, sc, sr in zip(config["windows"], ck["classifiers"], ck["regressors"], strict=True):
-            c = make_classifier(w["n_classes"], dropout=dropout)
+            c = make_classifier(w["n_classes"], dropout=dropout, init="torch")
             c.load_state_dict(sc)
-            r = make_regressor(w["n_classes"])
+            r = make_regressor(w["n_classes"], init="torch")
             r.load_state_dict(sr)
             clf.append(c)
             reg.append(r)
         return cls(config, clf, reg)
 
 
-def _fit(torch, net, X, target, loss_fn, *, lr, momentum, batch, epochs, gen, progress, desc):
-    opt = torch.optim.SGD(net.parameters(), lr=lr, momentum=momentum)
+def _fit(torch, net, X, target, loss_fn, *, lr, momentum, batch, epochs, gen, progress, desc, optimizer="sgd"):
+    if optimizer == "adam":
+        opt = torch.optim.Adam(net.parameters(), lr=lr)
+    else:
+        opt = torch.optim.SGD(net.parameters(), lr=lr, momentum=momentum)
     n = X.shape[0]
     losses = []
     it = range(epochs)
@@ -234,20 +256,26 @@ def train_cnn(
     t0, c0 = time.perf_counter(), time.process_time()
     try:
         gen = torch.Generator().manual_seed(config.seed)
-        Xt = _to_tensor(torch, X)
+        Xt = _to_tensor(torch, X, config.input_norm)
+        # the MLP learns from the CNN's probabilities on frames the CNN did not see: on its own
+        # training frames the CNN is over-confident, and the MLP would learn nothing of its errors
+        n_hold = round(config.mlp_holdout * len(Xt))
+        order = np.random.default_rng(config.seed).permutation(len(Xt))
+        i_cnn, i_mlp = (order[n_hold:], order[:n_hold]) if n_hold >= 1 else (order, order)
+        X_cnn, X_mlp = Xt[torch.from_numpy(i_cnn)], Xt[torch.from_numpy(i_mlp)]
         clfs, regs, hist_c, hist_m = [], [], [], []
         ce = torch.nn.functional.cross_entropy
         mse = torch.nn.functional.mse_loss
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(config.seed)  # dropout masks
             for j, w in enumerate(windows):
-                y = torch.from_numpy(w.classify(q[:, j]))
-                clf = make_classifier(w.n_classes, dropout=config.dropout, seed=config.seed + j)
+                y = torch.from_numpy(w.classify(q[i_cnn, j]))
+                clf = make_classifier(w.n_classes, dropout=config.dropout, seed=config.seed + j, init=config.init)
                 hist_c.append(
                     _fit(
                         torch,
                         clf,
-                        Xt,
+                        X_cnn,
                         y,
                         ce,
                         lr=config.lr,
@@ -257,12 +285,13 @@ def train_cnn(
                         gen=gen,
                         progress=progress,
                         desc=f"CNN q_{j + 1}",
+                        optimizer=config.optimizer,
                     )
                 )
                 with torch.no_grad():
-                    P = torch.cat([torch.softmax(clf(Xt[b : b + 64]), 1) for b in range(0, len(Xt), 64)])
-                target = torch.from_numpy(w.normalise(q[:, j]).astype(np.float32))
-                reg = make_regressor(w.n_classes, seed=config.seed + 100 + j)
+                    P = torch.cat([torch.softmax(clf(X_mlp[b : b + 64]), 1) for b in range(0, len(X_mlp), 64)])
+                target = torch.from_numpy(w.normalise(q[i_mlp, j]).astype(np.float32))
+                reg = make_regressor(w.n_classes, seed=config.seed + 100 + j, init=config.init)
                 hist_m.append(
                     _fit(
                         torch,
@@ -296,6 +325,8 @@ def train_cnn(
         "windows": [w.as_dict() for w in windows],
         "train": asdict(config),
         "images": len(X),
+        "images_cnn": len(i_cnn),
+        "images_mlp": len(i_mlp),
         "source": source or {},
         "seconds": round(seconds, 2),
         "cpu_seconds": round(cpu, 2),
