@@ -154,6 +154,32 @@ def test_mlp_learns_angles_from_class_probabilities():
     assert np.max(np.abs(q_hat - q)) < np.deg2rad(15.0)
 
 
+def test_input_standardisation_ignores_brightness_and_contrast():
+    from poseflex_classic.cnn.train import _to_tensor
+
+    rng = np.random.default_rng(0)
+    X = rng.integers(60, 140, (2, 128, 128, 3)).astype(np.uint8)
+    a = _to_tensor(torch, X, "image")
+    b = _to_tensor(torch, (X.astype(np.int64) * 3 // 2 + 20).astype(np.uint8), "image")
+    assert torch.allclose(a.mean(dim=(1, 2, 3)), torch.zeros(2), atol=1e-5)
+    assert torch.allclose(a.std(dim=(1, 2, 3)), torch.ones(2), atol=1e-4)
+    assert torch.allclose(a, b, atol=0.02)  # up to the rounding of the scaled grey levels
+    assert torch.isfinite(_to_tensor(torch, np.zeros((1, 128, 128, 3), np.uint8), "image")).all()
+
+
+def test_mlp_trains_on_frames_the_cnn_did_not_see(frames):
+    from poseflex_classic.cnn.train import TrainConfig, train_cnn
+
+    robot, images, q = frames
+    model, _ = train_cnn(images, q, robot, TrainConfig(epochs=1, mlp_epochs=2, mlp_holdout=0.25, seed=0))
+    assert (model.config["images_cnn"], model.config["images_mlp"]) == (12, 4)
+    assert model.input_norm == "image"
+    with pytest.raises(ValueError, match="mlp_holdout"):
+        TrainConfig(mlp_holdout=1.0)
+    with pytest.raises(ValueError, match="optimizer"):
+        TrainConfig(optimizer="rmsprop")
+
+
 def test_classification_report_per_class():
     r = classification_report([0, 1, 1, 2, 2, 2], [0, 1, 2, 2, 2, 1], 4)
     assert r["accuracy"] == pytest.approx(4 / 6)

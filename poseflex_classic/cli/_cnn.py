@@ -21,6 +21,15 @@ def register(top, groups) -> None:
     p.add_argument("--step-deg", type=float, default=15.0, help="class width, degrees (default 15: 12 classes)")
     p.add_argument("--seed", type=int, default=0, help="seed of the initial weights and shuffling")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    p.add_argument(
+        "--optimizer", choices=("sgd", "adam"), default="sgd", help="CNN optimiser (default sgd, the paper's)"
+    )
+    p.add_argument(
+        "--mlp-holdout",
+        type=float,
+        default=0.2,
+        help="share of the frames kept from the CNN to train the MLP on (default 0.2)",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     p.set_defaults(func=run_train)
 
@@ -34,6 +43,8 @@ def run_train(args) -> int:
         raise UsageError(f"--step-deg must be > 0, got {args.step_deg}")
     if args.threads < 1:
         raise UsageError(f"--threads must be >= 1, got {args.threads}")
+    if not 0.0 <= args.mlp_holdout < 1.0:
+        raise UsageError(f"--mlp-holdout must be in [0, 1), got {args.mlp_holdout}")
     from ..cnn._torch import TorchMissingError, require_torch
 
     try:
@@ -51,6 +62,8 @@ def run_train(args) -> int:
         mlp_epochs=args.mlp_epochs,
         seed=args.seed,
         threads=args.threads,
+        optimizer=args.optimizer,
+        mlp_holdout=args.mlp_holdout,
     )
     source = {"data": [str(d) for d in args.data], **_provenance(args)}
     model, hist = train_cnn(images, q, robot, config, source=source, progress=not args.no_progress)

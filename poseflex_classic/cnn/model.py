@@ -123,8 +123,9 @@ def make_classifier(n_classes: int = 12, *, dropout: float = 0.25, seed: int | N
     return _build(torch, cls, (int(n_classes), float(dropout)), seed, init)
 
 
-def make_regressor(n_classes: int = 12, *, seed: int | None = None, init: str = "glorot"):
-    """A fresh :class:`AngleRegressor` (a ``torch.nn.Module``)."""
+def make_regressor(n_classes: int = 12, *, seed: int | None = None, init: str = "torch"):
+    """A fresh :class:`AngleRegressor` (a ``torch.nn.Module``). PyTorch's initial weights by
+    default: with Glorot's, the tiny MLP often starts with dead ReLUs and fits worse."""
     if int(n_classes) < 2:
         raise ValueError(f"n_classes must be >= 2, got {n_classes}")
     torch = require_torch()

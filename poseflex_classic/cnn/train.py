@@ -3,10 +3,18 @@
 Per joint, a :func:`~poseflex_classic.cnn.model.make_classifier` CNN is trained with
 cross-entropy on the joint's class (SGD, lr 0.0008, batch 30, as the paper), then a
 :func:`~poseflex_classic.cnn.model.make_regressor` MLP is trained with squared error from the
-CNN's softmax probabilities on the same training images (eval mode) to the normalised angle (SGD,
-lr 0.001, batch 16). The paper gives the optimiser and its rates, not the momentum or the number of
-epochs: we use momentum 0.9 (plain SGD at lr 0.0008 barely moves in the few epochs a CPU allows)
-and say so in the configuration saved with the weights.
+CNN's softmax probabilities to the normalised angle (SGD, lr 0.001, batch 16). The paper gives the
+optimiser and its rates, not the momentum, the initial weights or the number of epochs: we use
+momentum 0.9 (plain SGD at lr 0.0008 barely moves in the few epochs a CPU allows) and, for the CNN,
+Glorot-uniform weights with zero biases (the Keras defaults), and say so in the configuration saved with the
+weights. Choices of ours, each measured against the first version (``docs/cnn_bench.txt``):
+
+- every image is standardised to zero mean and unit spread (``input_norm="image"``): the arm is a
+  low-contrast grey on grey, and with a fixed scaling SGD learned about three times slower;
+- the MLP learns from the probabilities on a held-out ``mlp_holdout`` share of the frames (the CNN
+  never trains on them): on its own training frames the CNN is over-confident, so an MLP fitted
+  there learns nothing of the CNN's real mistakes;
+- ``optimizer="adam"`` (same lr) is offered as a deviation from the paper, reported separately.
 
 A checkpoint (``torch.save``) holds ``format``, ``config`` (JSON: the class windows, the crop, the
 camera size, every training setting, the data it saw, times and final losses) and the state dicts
@@ -291,7 +299,7 @@ def train_cnn(
                 with torch.no_grad():
                     P = torch.cat([torch.softmax(clf(X_mlp[b : b + 64]), 1) for b in range(0, len(X_mlp), 64)])
                 target = torch.from_numpy(w.normalise(q[i_mlp, j]).astype(np.float32))
-                reg = make_regressor(w.n_classes, seed=config.seed + 100 + j, init=config.init)
+                reg = make_regressor(w.n_classes, seed=config.seed + 100 + j)
                 hist_m.append(
                     _fit(
                         torch,
