@@ -29,7 +29,7 @@ def main() -> None:
         "--epochs", type=int, default=None, help="CNN epochs per joint (default: the section's; 8 for the study)"
     )
     p.add_argument("--optimizer", default="sgd", choices=("sgd", "adam"), help="CNN optimiser (sgd: the paper's)")
-    p.add_argument("--mlp-epochs", type=int, default=150, help="MLP epochs per joint (step study)")
+    p.add_argument("--mlp-epochs", type=int, default=800, help="MLP epochs per joint (step study)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quick", action="store_true", help="a tiny run (section only)")
     args = p.parse_args()

@@ -24,7 +24,7 @@ __all__ = ["cnn_section", "compare_methods", "step_study"]
 
 #: (training frames, CNN epochs, MLP epochs, test frames) of the quick and the default runs.
 QUICK = (60, 2, 40, 6)
-DEFAULT = (1000, 8, 150, 40)
+DEFAULT = (1200, 15, 800, 40)
 
 
 def _metrics(robot, q, results):
@@ -105,7 +105,7 @@ def step_study(
     n_train: int = 600,
     n_test: int = 60,
     epochs: int = 8,
-    mlp_epochs: int = 150,
+    mlp_epochs: int = 800,
     seed: int = 0,
     progress: bool = False,
     optimizer: str = "sgd",

@@ -49,10 +49,10 @@ class TrainConfig:
     """
 
     step_deg: float = 15.0
-    epochs: int = 8
+    epochs: int = 15
     lr: float = 0.0008
     batch: int = 30
-    mlp_epochs: int = 150
+    mlp_epochs: int = 800
     mlp_lr: float = 0.001
     mlp_batch: int = 16
     momentum: float = 0.9
