@@ -6,7 +6,7 @@ and F-score). ``--step-study``: the serial-arm paper's Table 2, class widths of 
 degrees trained on the same images (training time, accuracy, joint MAE, end-effector error).
 
     PYTHONPATH=. python benchmarks/bench_cnn.py
-    PYTHONPATH=. python benchmarks/bench_cnn.py --step-study --n-train 600 --epochs 8
+    PYTHONPATH=. python benchmarks/bench_cnn.py --step-study --n-train 400 --epochs 6 --optimizer adam
 """
 
 from __future__ import annotations
