@@ -7,14 +7,17 @@ CNN's softmax probabilities to the normalised angle (SGD, lr 0.001, batch 16). T
 optimiser and its rates, not the momentum, the initial weights or the number of epochs: we use
 momentum 0.9 (plain SGD at lr 0.0008 barely moves in the few epochs a CPU allows) and, for the CNN,
 Glorot-uniform weights with zero biases (the Keras defaults), and say so in the configuration saved with the
-weights. Choices of ours, each measured against the first version (``docs/cnn_bench.txt``):
+weights. Further choices of ours (figures in ``docs/cnn_bench.txt``):
 
 - every image is standardised to zero mean and unit spread (``input_norm="image"``): the arm is a
-  low-contrast grey on grey, and with a fixed scaling SGD learned about three times slower;
+  low-contrast grey on grey. In a 3-epoch test on q_3 (700 frames, 200 validation frames) the
+  validation accuracy was 13.5 % with the fixed scaling, 33 % standardised and 38.5 % standardised
+  with Glorot weights;
 - the MLP learns from the probabilities on a held-out ``mlp_holdout`` share of the frames (the CNN
   never trains on them): on its own training frames the CNN is over-confident, so an MLP fitted
-  there learns nothing of the CNN's real mistakes;
-- ``optimizer="adam"`` (same lr) is offered as a deviation from the paper, reported separately.
+  there learns little of the CNN's real mistakes (argued, not measured in isolation);
+- ``optimizer="adam"`` (same lr) is offered as a deviation from the paper, reported separately
+  (46.5 % in the same 3-epoch test).
 
 A checkpoint (``torch.save``) holds ``format``, ``config`` (JSON: the class windows, the crop, the
 camera size, every training setting, the data it saw, times and final losses) and the state dicts
@@ -81,11 +84,10 @@ class TrainConfig:
 
 
 #: CNN optimisers: ``"sgd"`` (the paper's; with ``momentum``) or ``"adam"`` (a deviation, offered
-#: as an option: it learns in far fewer epochs at the same ``lr``).
+#: as an option).
 OPTIMIZERS = ("sgd", "adam")
 #: Input scaling: ``"image"`` standardises each image to zero mean and unit standard deviation
-#: (the arm is a low-contrast grey on grey, so this raises its contrast about threefold);
-#: ``"fixed"`` is ``(x - 127.5) / 64`` (the first version's, kept for its checkpoints).
+#: (the arm is a low-contrast grey on grey); ``"fixed"`` is ``(x - 127.5) / 64`` (the first version's, kept for its checkpoints).
 INPUT_NORMS = ("image", "fixed")
 INPUT_SHIFT, INPUT_SCALE = 127.5, 64.0
 
