@@ -246,21 +246,22 @@ def project_points_fast(camera: Camera, points_cam) -> np.ndarray:
     Same result as :func:`project_points` (to rounding) for cameras with up to eight
     coefficients ``k1, k2, p1, p2, k3, k4, k5, k6``, about ten times faster on many points
     because it computes no Jacobians; other models fall back to OpenCV. Points need z > 0.
+    Takes points of shape ``(..., 3)`` and returns pixels of shape ``(..., 2)``.
     """
     p = np.asarray(points_cam, dtype=float)
     if camera.dist.size > 8:
-        return project_points(camera, p)
+        return project_points(camera, p.reshape(-1, 3)).reshape(*p.shape[:-1], 2)
     k = np.zeros(8)
     k[: camera.dist.size] = camera.dist
     k1, k2, p1, p2, k3, k4, k5, k6 = k
-    x = p[:, 0] / p[:, 2]
-    y = p[:, 1] / p[:, 2]
+    x = p[..., 0] / p[..., 2]
+    y = p[..., 1] / p[..., 2]
     r2 = x * x + y * y
     radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
     xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
     yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
     K = camera.K
-    return np.column_stack([K[0, 0] * xd + K[0, 2], K[1, 1] * yd + K[1, 2]])  # OpenCV ignores skew
+    return np.stack([K[0, 0] * xd + K[0, 2], K[1, 1] * yd + K[1, 2]], axis=-1)  # OpenCV ignores skew
 
 
 def undistort_points(camera: Camera, uv_px) -> np.ndarray:

@@ -49,7 +49,7 @@ from skimage.morphology import skeletonize
 
 from .arm import ArmConfig, PCCPose, canonical_array, rotation_yaw_roll, wrap_angle
 from .bezier import BezierFit, fit_bezier
-from .camera import invert_transform, transform_points, undistort_points
+from .camera import invert_transform, project_points_fast, transform_points, undistort_points
 from .estimators import FlexEstimator, FlexFrame, FlexResult
 
 __all__ = [
@@ -657,25 +657,20 @@ def _bilinear(field, u, v):
 
 
 class _Projector:
-    """Batched pinhole + OpenCV distortion (up to k1, k2, p1, p2, k3, k4, k5, k6) to pixels."""
+    """Batched pinhole + OpenCV distortion to pixels, points ``(..., 3)`` clamped to z >= 1e-3 mm."""
 
     def __init__(self, camera) -> None:
-        k = np.zeros(8)
+        self.camera = camera
+        k = np.zeros(8)  # the distortion and camera matrix as the compiled kernel takes them
         d = np.asarray(camera.dist, dtype=float).ravel()[:8]
         k[: d.size] = d
         self.k = k
         self.K = np.asarray(camera.K, dtype=float)
 
     def __call__(self, P) -> np.ndarray:
-        k1, k2, p1, p2, k3, k4, k5, k6 = self.k
-        z = np.maximum(P[..., 2], 1e-3)
-        x, y = P[..., 0] / z, P[..., 1] / z
-        r2 = x * x + y * y
-        rad = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
-        xd = x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-        yd = y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-        K = self.K
-        return np.stack([K[0, 0] * xd + K[0, 2], K[1, 1] * yd + K[1, 2]], axis=-1)
+        P = np.asarray(P, dtype=float)
+        P = np.concatenate([P[..., :2], np.maximum(P[..., 2:3], 1e-3)], axis=-1)
+        return project_points_fast(self.camera, P)
 
 
 def _mask_residuals(
