@@ -669,7 +669,9 @@ class _Projector:
 
     def __call__(self, P) -> np.ndarray:
         P = np.asarray(P, dtype=float)
-        P = np.concatenate([P[..., :2], np.maximum(P[..., 2:3], 1e-3)], axis=-1)
+        if np.any(P[..., 2] < 1e-3):  # copy only when a point needs clamping
+            P = P.copy()
+            P[..., 2] = np.maximum(P[..., 2], 1e-3)
         return project_points_fast(self.camera, P)
 
 
