@@ -49,11 +49,16 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=40)
     ap.add_argument("--seed", type=int, default=100)
+    ap.add_argument("--only", choices=["clean", "mask-noise", "occlusion", "warm"], default=None,
+                    help="run one condition only")
+    ap.add_argument("--no-skeleton", action="store_true", help="do not run the skeleton beside the fit")
     args = ap.parse_args()
     scene = default_scene()
     fit = SilhouetteFitEstimator(scene)
-    others = {m: get_flex(m)(scene) for m in available("flex") if m == "skeleton"}
+    others = {} if args.no_skeleton else {m: get_flex(m)(scene) for m in available("flex") if m == "skeleton"}
     for k, (label, corrupt) in enumerate(CONDITIONS):
+        if args.only is not None and not label.endswith(args.only):
+            continue
         frames = list(
             simulate_frames(scene, group="G3", n=args.n, seed=args.seed + k, corrupt=corrupt)
         )
@@ -74,6 +79,8 @@ def main():
             print(format_flex_table(summarize_flex(truth, q2), title=f"-- {m}, {label} --"))
             print(f"{m}: {ms2:.1f} ms/frame")
         print()
+    if args.only not in (None, "warm"):
+        return
     # warm start: a smooth sequence, each frame started from the previous frame's estimate
     T = args.n
     tt = np.linspace(0, 1, T)

@@ -50,6 +50,7 @@ import numpy as np
 from .arm import PCCPose, wrap_angle
 from .casadi_model import build_silhouette_model
 from .estimators import FlexEstimator, FlexFrame, FlexResult, available, get_flex
+from .render import render_coverage
 
 __all__ = ["SilhouetteFitEstimator", "fit_result_arrays", "mask_signed_distance"]
 
@@ -206,6 +207,8 @@ class SilhouetteFitEstimator(FlexEstimator):
         rescan_bends: tuple = (-0.9, -0.45, 0.45, 0.9),
         skip_grid_px: float = 0.0,
         rescan_margin: float = 0.05,
+        exact_cover: bool = True,
+        select_ratio: float = 1.6,
     ) -> None:
         super().__init__(scene)
         if n_samples < 4:
@@ -227,6 +230,8 @@ class SilhouetteFitEstimator(FlexEstimator):
         self.rescan_bends = tuple(float(b) for b in rescan_bends)
         self.skip_grid_px = float(skip_grid_px)
         self.rescan_margin = float(rescan_margin)
+        self.exact_cover = bool(exact_cover)
+        self.select_ratio = float(select_ratio)
         arm = scene.arm
         self.n = arm.n_segments
         self._grid = self._start_grid()
@@ -244,6 +249,8 @@ class SilhouetteFitEstimator(FlexEstimator):
         own = np.concatenate([np.arange(M)] * 3 + [[M - 1]])  # sample index of each point
         seg = np.arange(M - 1)
         self._near = (seg[None, :] >= own[:, None] - 2) & (seg[None, :] <= own[:, None] + 1)
+        a = np.linspace(0.0, 2.0 * np.pi, 8, endpoint=False)
+        self._ring = np.column_stack([np.cos(a), np.sin(a)])
         self._r2max = 0.95 * scene.camera.max_valid_radius() ** 2
         self._evaluate = self._make_evaluator()
         H, W = scene.camera.shape
@@ -291,26 +298,28 @@ class SilhouetteFitEstimator(FlexEstimator):
 
     # ------------------------------------------------------------------ residuals
 
+    def _in_image(self, uv, margin=0.0):
+        u, v = uv[0], uv[1]
+        m = float(margin)
+        return (u >= -m) & (u <= self._W - 1 + m) & (v >= -m) & (v <= self._H - 1 + m)
+
     def _active(self, uv, r2, z):
-        """Which points count: inside the image, in front of the camera, in the valid radius."""
-        u, v = uv
-        ok = (
-            (u >= 0)
-            & (u <= self._W - 1)
-            & (v >= 0)
-            & (v <= self._H - 1)
-            & (z > 0.5)
-            & (r2 < self._r2max)
-        )
+        """Which points count: in front of the camera and in the distortion's valid radius.
+
+        Points beyond the image's edge by less than ``_PAD / 2`` count one-sided (see
+        :meth:`_residuals`), farther ones not at all.
+        """
+        ok = (z > 0.5) & (r2 < self._r2max) & self._in_image(uv, 0.5 * _PAD)
         M = self.model.n_samples
         act = ok.copy()
         act[:M] = ok[:M] & ok[M : 2 * M] & ok[2 * M : 3 * M]
         return act.astype(float)
 
-    def _covered(self, uv, half):
+    def _covered(self, uv, half, rows=None):
         """Points the model's own tube hides (inside another part's projected silhouette).
 
-        ``uv`` (..., 2, P) and ``half`` (..., M) give flags of shape (..., P).
+        ``uv`` (..., 2, P) and ``half`` (..., M) give flags of shape (..., P); ``rows`` selects
+        which of the model's points ``uv`` holds (all by default).
         """
         M = self.model.n_samples
         c = np.swapaxes(uv[..., :, :M], -1, -2)  # (..., M, 2)
@@ -323,8 +332,36 @@ class SilhouetteFitEstimator(FlexEstimator):
         d = rel - t[..., None] * ab[..., None, :, :]
         dist2 = np.sum(d * d, -1)
         rad = (1 - t) * half[..., None, :-1] + t * half[..., None, 1:] - self.cover_margin_px
-        inside = (dist2 < np.maximum(rad, 0) ** 2) & ~self._near
+        near = self._near if rows is None else self._near[rows]
+        inside = (dist2 < np.maximum(rad, 0) ** 2) & ~near
         return np.any(inside, axis=-1)
+
+    def _covered_exact(self, q, uv, half):
+        """Points inside the model's own silhouette, from a coarse render of the model's mask.
+
+        The capsule test of :meth:`_covered` is kept for the backbone centres (whose residual
+        needs the half-width along the axis). For the edge points and the tip cap it misses
+        where the tube is foreshortened (the arm bending away from or toward the camera): the
+        distal edge points then lie well inside the silhouette of nearer parts and must only be
+        inside the mask. Here an edge point is hidden when it lies deeper than
+        ``cover_margin_px`` inside the mask rendered at the pose (1x sampling, 16-point rims,
+        1 mm discs: about a millisecond), which is exact up to the render's pixel.
+        """
+        M = self.model.n_samples
+        covered = np.zeros(uv.shape[1], dtype=bool)
+        covered[:M] = self._covered(uv[:, :M], half, rows=slice(0, M))
+        m = render_coverage(self.scene, q, supersample=1, n_rim=16, step_mm=1.0) >= 0.5
+        if not m.any():
+            return covered
+        # hidden: the model's mask holds every pixel on a ring of radius margin + 1 around it
+        H, W = m.shape
+        ring = self._ring * (self.cover_margin_px + 1.0)
+        u = np.rint(uv[0, M:, None] + ring[:, 0]).astype(np.intp)
+        v = np.rint(uv[1, M:, None] + ring[:, 1]).astype(np.intp)
+        ok = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        hit = np.where(ok, m[np.clip(v, 0, H - 1), np.clip(u, 0, W - 1)], True)
+        covered[M:] = hit.all(axis=1)
+        return covered
 
     def _residuals(self, q, sdf, covered=None):
         """Residuals, Jacobian, active flags and the covered flags used."""
@@ -332,14 +369,19 @@ class SilhouetteFitEstimator(FlexEstimator):
         val, du, dv = _bilinear(sdf, uv[0] + _PAD, uv[1] + _PAD)
         M = self.model.n_samples
         if covered is None:
-            covered = self._covered(uv, half)
+            covered = self._covered_exact(q, uv, half) if self.exact_cover else self._covered(uv, half)
         res = val.astype(float)
         J = du[:, None] * Juv[0::2] + dv[:, None] * Juv[1::2]
-        free_c = ~covered[:M]
+        # a point beyond the image's edge is not seen: like a hidden one, it need only lie
+        # inside the mask's extension (the signed distance image replicates the border)
+        one_sided = covered | ~self._in_image(uv)
+        # a centre's half-width term needs both its edge points seen
+        one_sided[:M] |= one_sided[M : 2 * M] | one_sided[2 * M : 3 * M]
+        free_c = ~one_sided[:M]
         res[:M][free_c] += half[free_c]
         J[:M][free_c] += J_half[free_c]
         # a hidden point need only lie inside the mask: one-sided
-        hinge = covered & (res < 0)
+        hinge = one_sided & (res < 0)
         res[hinge] = 0.0
         J[hinge] = 0.0
         return res, J, self._active(uv, r2, z), covered
@@ -365,13 +407,17 @@ class SilhouetteFitEstimator(FlexEstimator):
             val, _, _ = _bilinear(sdf, u + _PAD, v + _PAD)
             M = self.model.n_samples
             cov = self._covered(np.stack([u.T, v.T], axis=1), half.T).T  # (P, B)
-            val[:M] += np.where(cov[:M], 0.0, half)
-            val[cov & (val < 0)] = 0.0
             inside = (u >= 0) & (u <= self._W - 1) & (v >= 0) & (v <= self._H - 1)
-            inside[:M] &= inside[M : 2 * M] & inside[2 * M : 3 * M]
+            one_sided = cov | ~inside
+            one_sided[:M] |= ~inside[M : 2 * M] | ~inside[2 * M : 3 * M]
+            val[:M] += np.where(one_sided[:M], 0.0, half)
+            val[one_sided & (val < 0)] = 0.0
+            e = 0.5 * _PAD
+            near = (u >= -e) & (u <= self._W - 1 + e) & (v >= -e) & (v <= self._H - 1 + e)
+            near[:M] &= near[M : 2 * M] & near[2 * M : 3 * M]
             c = self.huber_px
             w = self._w[:, None]
-            cost = np.sum(w * inside * _huber(val, c), 0) + np.sum(w * ~inside, 0) * 0.5 * c * c
+            cost = np.sum(w * near * _huber(val, c), 0) + np.sum(w * ~near, 0) * 0.5 * c * c
             costs[k : k + m] = cost[:m]
         return costs
 
@@ -462,7 +508,8 @@ class SilhouetteFitEstimator(FlexEstimator):
             return FlexResult.failed(f"solver-failed: {reason}"[:80])
 
     def _estimate(self, frame, mask, init):
-        sdf = mask_signed_distance(clean_mask(mask))
+        obs = clean_mask(mask)
+        sdf = mask_signed_distance(obs)
         best = None
         tried = 0
         if init is not None:
@@ -470,12 +517,12 @@ class SilhouetteFitEstimator(FlexEstimator):
             best = self._solve(q0, sdf)
             tried += 1
             if self._rms(best) > self.warm_accept_px:
-                best_cold = self._cold(frame, sdf)
+                best_cold = self._cold(frame, sdf, obs)
                 tried += self.n_starts
                 if best_cold[1] < best[1]:
                     best = best_cold
         else:
-            best = self._cold(frame, sdf)
+            best = self._cold(frame, sdf, obs)
             tried += self.n_starts
         q, cost, res, J, act, iters = best
         if not np.all(np.isfinite(q)) or not np.isfinite(cost):
@@ -491,51 +538,61 @@ class SilhouetteFitEstimator(FlexEstimator):
         }
         return FlexResult(canon, "ok", cost, std, extras)
 
-    def _cold(self, frame, sdf):
+    def _cold(self, frame, sdf, obs=None):
+        """Best solution from the skeleton's starts, the coarse grid and the bend rescan.
+
+        ``obs`` is the cleaned observed mask (``frame.mask`` cleaned when not given): the
+        distinct basins whose outline costs are close are told apart by their rendered masks.
+        """
         # the skeleton's starts first: when their best fits well, the grid is not needed
         sk_runs = [self._solve(s, sdf, max_iter=6) for s in self._skeleton_starts(frame)]
+        finished = []
         if sk_runs:
             r = min(sk_runs, key=lambda r: r[1])
             fin = self._solve(r[0], sdf)
             fin = fin if fin[1] <= r[1] else r
             if self._rms(fin) < self.skip_grid_px:
-                return self._rescan_bends(fin, sdf)
-        costs = self._score_batch(self._grid, sdf)
-        order = np.argsort(costs)
-        picked = []
-        for k in order:
-            g = self._grid[k]
-            if any(_close(g, p) for p in picked):
-                continue
-            picked.append(g)
-            if len(picked) >= self.n_starts:
-                break
-        # short runs from every start, then finish the best
-        runs = sk_runs + [self._solve(s, sdf, max_iter=6) for s in picked]
-        runs.sort(key=lambda r: r[1])
-        # finish the best few distinct basins fully and compare them all by the same cost: a
-        # start that is best after a short run can stall in a flat valley short of the minimum
-        finished = []
-        for r in runs:
-            if any(_close(r[0], f[0], 0.05) for f in finished):
-                continue
-            fin = self._solve(r[0], sdf)
-            finished.append(fin if fin[1] <= r[1] else r)
-            if len(finished) >= self.n_finish:
-                break
+                finished = [fin]
+        if not finished:
+            costs = self._score_batch(self._grid, sdf)
+            order = np.argsort(costs)
+            picked = []
+            for k in order:
+                g = self._grid[k]
+                if any(_close(g, p) for p in picked):
+                    continue
+                picked.append(g)
+                if len(picked) >= self.n_starts:
+                    break
+            # short runs from every start, then finish the best
+            runs = sk_runs + [self._solve(s, sdf, max_iter=6) for s in picked]
+            runs.sort(key=lambda r: r[1])
+            # finish the best few distinct basins fully and compare them all by the same cost: a
+            # start that is best after a short run can stall in a flat valley short of the minimum
+            for r in runs:
+                if any(_close(r[0], f[0], 0.05) for f in finished):
+                    continue
+                fin = self._solve(r[0], sdf)
+                finished.append(fin if fin[1] <= r[1] else r)
+                if len(finished) >= self.n_finish:
+                    break
         best = min(finished, key=lambda r: r[1])
-        return self._rescan_bends(best, sdf)
+        cands = finished + self._rescan_bends(best, sdf)
+        if obs is None:
+            obs = clean_mask(np.asarray(frame.mask, dtype=bool))
+        return self._select(cands, obs)
 
     def _rescan_bends(self, best, sdf):
-        """Restart the distal bends from a few values across their range, the rest kept.
+        """Solutions with the distal bends restarted from a few values across their range.
 
         Along a distal bend the cost has separate basins (the bend toward or away from the
         camera, and folds where part of the arm hides behind the root): from the best
-        solution, short runs start at ``rescan_bends`` (and at the bend's negative); the best
-        of them is finished and kept if its cost is lower by ``rescan_margin``.
+        solution, short runs start at ``rescan_bends`` (and at the bend's negative), the rest
+        kept; the ``n_finish`` best distinct ones whose cost is within ``select_ratio`` of the
+        best are finished and returned (see :meth:`_select`).
         """
         if self.n < 2 or not self.rescan_bends:
-            return best
+            return []
         runs = []
         for j in range(1, self.n):
             for b0 in (*self.rescan_bends, -best[0][j]):
@@ -544,14 +601,45 @@ class SilhouetteFitEstimator(FlexEstimator):
                 q = best[0].copy()
                 q[j] = b0
                 runs.append(self._solve(q, sdf, max_iter=6))
-        if not runs:
-            return best
-        cand = min(runs, key=lambda r: r[1])
-        if _close(cand[0], best[0], 0.05):
-            return best
-        fin = self._solve(cand[0], sdf)
-        fin = fin if fin[1] <= cand[1] else cand
-        return fin if fin[1] < (1.0 - self.rescan_margin) * best[1] else best
+        runs.sort(key=lambda r: r[1])
+        out = []
+        for r in runs:
+            if r[1] > self.select_ratio * best[1] or len(out) >= self.n_finish:
+                break
+            if _close(r[0], best[0], 0.05) or any(_close(r[0], f[0], 0.05) for f in out):
+                continue
+            fin = self._solve(r[0], sdf)
+            out.append(fin if fin[1] <= r[1] else r)
+        return out
+
+    def pixel_misfit(self, q, obs) -> float:
+        """Pixels where the mask rendered at ``q`` and the observed mask ``obs`` disagree.
+
+        The coverage is rendered at 2x sampling with 24-point rims on 0.5 mm discs (about 2 ms;
+        a coarser discretisation than :mod:`poseflex_classic.simulate` uses, so simulated data
+        does not compare against its own renderer), and ``sum |coverage - obs|`` is returned.
+        """
+        cov = render_coverage(self.scene, q, supersample=2, n_rim=24, step_mm=0.5)
+        return float(np.abs(cov - obs).sum())
+
+    def _select(self, cands, obs):
+        """The candidate whose rendered mask matches ``obs`` best, among those whose outline cost
+        is within ``select_ratio`` of the lowest.
+
+        The outline residuals leave distinct basins with near-equal costs (a distal bend toward
+        or away from the camera changes the outline by a pixel or two); the rendered mask tells
+        them apart, since it also counts the area the outline points do not sample.
+        """
+        c0 = min(c[1] for c in cands)
+        near = [c for c in cands if c[1] <= self.select_ratio * c0]
+        distinct = []
+        for c in sorted(near, key=lambda r: r[1]):
+            if not any(_close(c[0], d[0], 0.02) for d in distinct):
+                distinct.append(c)
+        if len(distinct) == 1 or obs is None:
+            return distinct[0]
+        scores = [self.pixel_misfit(c[0], obs) for c in distinct]
+        return distinct[int(np.argmin(scores))]
 
     def _rms(self, sol):
         _, _, res, _, act, _ = sol
