@@ -722,6 +722,7 @@ class TrackingEstimator(FlexEstimator):
             raise ValueError(f"fps must be > 0, got {fps}")
         n = scene.arm.n_segments
         self.d = n + 2
+        self._prior_std = np.array([scene.arm.bend_limit] * n + [scene.arm.yaw_limit, np.pi / np.sqrt(3)])
         self.smooth = bool(smooth)
         self.sigma_scale = float(sigma_scale)
         self.sigma_floor = np.radians(_per_param(sigma_floor_deg, self.d, "sigma_floor_deg"))
@@ -929,7 +930,12 @@ class TrackingEstimator(FlexEstimator):
         extras = {"measurement": fr.status, "track": step.reason, "d2": step.d2}
         if fr.pose is not None:
             extras["fit_pose"] = fr.pose
-        if x is None or not np.all(np.isfinite(x)):
+        if x is None:
+            # no measurement yet (the sequence starts with lost frames): the filter's prior,
+            # the straight arm with a one-sigma of the joint range, reported as predicted
+            extras["track"] = "prior"
+            return FlexResult(PCCPose.from_array(np.zeros(d)), "predicted", float("nan"), self._prior_std, extras)
+        if not np.all(np.isfinite(x)):
             return FlexResult.failed(fr.status if fr.status != "ok" else "no-track", **extras)
         pose = PCCPose.from_array(canonical_array(x[:d]))
         std = np.sqrt(np.maximum(np.diag(P)[:d], 0.0))

@@ -234,6 +234,21 @@ def test_rendered_gap_is_filled(short_sequence, tracker):
     assert np.all(sig[8] > sig[5])
 
 
+
+def test_lost_first_frames_get_the_prior_then_the_track(short_sequence, tracker):
+    plan, frames = short_sequence
+    empty = np.zeros_like(frames[0].mask)
+    seq = [FlexFrame("lost0", mask=empty), FlexFrame("lost1", mask=empty)]
+    seq += [FlexFrame(f.name, mask=f.mask) for f in frames[:4]]
+    res = list(tracker.estimate_sequence(seq))
+    assert [r.status for r in res[:2]] == ["predicted"] * 2
+    assert all(r.extras["track"] == "prior" for r in res[:2])
+    assert all(np.all(np.isfinite(r.pose.as_array())) and np.all(np.isfinite(r.std)) for r in res)
+    # the prior's sigma is the joint range, far wider than a measured frame's
+    assert np.all(res[0].std > 5 * res[3].std)
+    err = flex_errors_deg(plan.poses[:4], np.array([r.pose.as_array() for r in res[2:]]))
+    assert err.max() < 5.0
+
 def test_video_with_a_corrupt_frame(tmp_path, scene, short_sequence, tracker):
     from poseflex_classic.video import VideoSource
 
