@@ -35,6 +35,20 @@ Initialisation, in order of preference:
    along beta the cost has separate basins (S-shapes, parts hidden behind the root), and the
    grid's three beta values often start in the wrong one.
 
+Which model points lie on the outline is decided per solve (and again when the active set
+changes): a backbone centre is hidden when it falls inside a capsule of another part of the
+projected tube; an edge point or the tip cap when it lies more than ``cover_margin_px`` inside
+the model's own mask, rendered coarsely at the current pose (about a millisecond). The capsule
+test alone misses where the tube is foreshortened (a distal segment bending away from or toward
+the camera runs inside the silhouette of nearer parts), and there the true pose costs more than
+a wrong one. Points beyond the image's edge (up to ``_PAD / 2``) count one-sided too, so that a
+tip leaving the image is not charged.
+
+The outline cost leaves distinct basins of near-equal cost (the distal bend toward or away from
+the camera moves the outline by a pixel or two); of the finished solutions within
+``select_ratio`` of the best cost, the one whose rendered mask differs from the observed one in
+the fewest pixels is kept (:meth:`SilhouetteFitEstimator.pixel_misfit`).
+
 The data side is cleaned first (:func:`clean_mask`): small blobs dropped, holes filled, and the
 outermost pixels replicated from inside, since a mask that loses them (as the ``mask-noise``
 warp does) would otherwise draw an outline along the image edge right through the arm's root.
@@ -182,7 +196,18 @@ class SilhouetteFitEstimator(FlexEstimator):
         noisy masks the basins' costs differ by noise alone).
     skip_grid_px : float
         When the fit from the skeleton's starts has an RMS residual below this, the coarse grid
-        of starts is skipped.
+        of starts is skipped (0: never).
+    exact_cover : bool
+        Decide which edge points the model's own tube hides from a coarse render of the model's
+        mask (:meth:`_covered_exact`) rather than from capsules around the backbone.
+    select_ratio : float
+        Distinct basins whose cost is within this factor of the lowest are told apart by their
+        rendered masks (:meth:`pixel_misfit`).
+    step_tol, cost_rtol : float
+        The solver stops when the largest parameter step (rad) falls below ``step_tol`` or a
+        step lowers the cost by less than ``cost_rtol`` times the cost. Loose values (1e-3)
+        save about 15 % of the residual evaluations on clean masks but lose accuracy on
+        occluded ones, where steps are small and many.
     """
 
     name = "fit"
@@ -205,10 +230,12 @@ class SilhouetteFitEstimator(FlexEstimator):
         centre_weight: float = 0.5,
         cap_weight: float = 3.0,
         rescan_bends: tuple = (-0.9, -0.45, 0.45, 0.9),
-        skip_grid_px: float = 0.0,
+        skip_grid_px: float = 0.6,
         rescan_margin: float = 0.05,
         exact_cover: bool = True,
         select_ratio: float = 1.6,
+        step_tol: float = 1e-4,
+        cost_rtol: float = 0.0,
     ) -> None:
         super().__init__(scene)
         if n_samples < 4:
@@ -232,6 +259,8 @@ class SilhouetteFitEstimator(FlexEstimator):
         self.rescan_margin = float(rescan_margin)
         self.exact_cover = bool(exact_cover)
         self.select_ratio = float(select_ratio)
+        self.step_tol = float(step_tol)
+        self.cost_rtol = float(cost_rtol)
         arm = scene.arm
         self.n = arm.n_segments
         self._grid = self._start_grid()
@@ -453,12 +482,13 @@ class SilhouetteFitEstimator(FlexEstimator):
                     cost_n = self._cost(res_n, act)
                     if cost_n < cost:
                         step = np.max(np.abs(q_new - q))
+                        gain = cost - cost_n
                         q, res, J, cost = q_new, res_n, J_n, cost_n
                         lam = max(lam / 3, 1e-6)
                         improved = True
                         break
                     lam *= 4
-                if not improved or step < 1e-4:
+                if not improved or step < self.step_tol or gain < self.cost_rtol * cost:
                     break
             # re-gate: the set of points in the image may change with the pose
             res_g, J_g, act_new, cov_new = self._residuals(q, sdf)
