@@ -137,27 +137,42 @@ def clean_mask(mask, *, min_blob_px: int = 60, border: int = 3, max_hole_px: int
     :func:`mask_signed_distance`): a strip of lost pixels along the image's edge would otherwise
     connect the holes near the arm's root to the background, and they would stay open; holes of
     fewer than ``max_hole_px`` pixels that still touch the image's edge are filled as well.
+    The work is done on the mask's bounding box (grown by a pixel), which gives the same result.
     """
     m = np.ascontiguousarray(mask, dtype=np.uint8)
     b = min(int(border), (min(m.shape) - 1) // 2)
     if b > 0:
         m = cv2.copyMakeBorder(np.ascontiguousarray(m[b:-b, b:-b]), b, b, b, b, cv2.BORDER_REPLICATE)
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+    H, W = m.shape
+    x, y, w, h = cv2.boundingRect(m)
+    out = np.zeros((H, W), dtype=bool)
+    if w == 0 or h == 0:
+        return out
+    R0, R1, C0, C1 = max(y - 1, 0), min(y + h + 1, H), max(x - 1, 0), min(x + w + 1, W)
+    sub = np.ascontiguousarray(m[R0:R1, C0:C1])
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(sub, connectivity=8)
     if n > 2:
         sizes = stats[:, cv2.CC_STAT_AREA]
         keep = sizes >= min(min_blob_px, sizes[1:].max())
         keep[0] = False
-        m = keep[lab].astype(np.uint8)
-    # holes: background not connected to the (padded) border
-    ff = cv2.copyMakeBorder(m, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
-    cv2.floodFill(ff, None, (0, 0), 2)
-    filled = ff[1:-1, 1:-1] != 2
-    if max_hole_px > 0:  # small holes that touch the image's edge are filled too
-        n, lab, stats, _ = cv2.connectedComponentsWithStats((~filled).astype(np.uint8), connectivity=4)
-        small = stats[:, cv2.CC_STAT_AREA] < max_hole_px
-        small[0] = False  # label 0: the mask itself
-        filled |= small[lab]
-    return filled
+        sub = keep[lab].astype(np.uint8)
+    # background pieces (4-connected): those reaching the grown margin inside the image are the
+    # outside; those reaching only the image's edge are the outside unless smaller than
+    # max_hole_px; the rest are holes
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(1 - sub, connectivity=4)
+    fill = np.ones(n, dtype=bool)
+    fill[0] = False  # label 0: the mask itself
+    inner, edge = [], []
+    for side, at_edge in ((lab[0], R0 == 0), (lab[-1], R1 == H), (lab[:, 0], C0 == 0), (lab[:, -1], C1 == W)):
+        (edge if at_edge else inner).append(side)
+    if edge:
+        on_edge = np.unique(np.concatenate(edge))
+        fill[on_edge[stats[on_edge, cv2.CC_STAT_AREA] >= max_hole_px]] = False
+    if inner:
+        fill[np.unique(np.concatenate(inner))] = False
+    fill[0] = False
+    out[R0:R1, C0:C1] = (sub > 0) | fill[lab]
+    return out
 
 
 class SilhouetteFitEstimator(FlexEstimator):
