@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from poseflex_classic.arm import PCCPose, arm_frames
 from poseflex_classic.camera import project_points
@@ -162,3 +164,68 @@ def test_sigma_scale_is_per_parameter():
     a = plain.estimate(FlexFrame("x", mask=mask))
     b = default.estimate(FlexFrame("x", mask=mask))
     np.testing.assert_allclose(b.std / a.std, default.sigma_scale, rtol=1e-6)
+
+
+def _clean_mask_reference(mask, min_blob_px=60, border=3, max_hole_px=80):
+    """clean_mask's rule on the whole image with scipy's labelling (an independent version)."""
+    from scipy import ndimage
+
+    m = mask.copy()
+    b = min(border, (min(m.shape) - 1) // 2)
+    if b > 0:
+        m = np.pad(m[b:-b, b:-b], b, mode="edge")
+    lab, n = ndimage.label(m, structure=np.ones((3, 3)))
+    if n > 1:
+        sizes = ndimage.sum(m, lab, range(1, n + 1))
+        keep = np.concatenate([[False], sizes >= min(min_blob_px, sizes.max())])
+        m = keep[lab]
+    bg, nb = ndimage.label(~m)  # 4-connected
+    out = m.copy()
+    edge = set(np.unique(np.concatenate([bg[0], bg[-1], bg[:, 0], bg[:, -1]]))) - {0}
+    for k in range(1, nb + 1):
+        piece = bg == k
+        if k not in edge or piece.sum() < max_hole_px:
+            out |= piece
+    return out
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(12, 40), st.integers(12, 40))
+def test_clean_mask_matches_whole_image_rule(seed, H, W):
+    from poseflex_classic.silhouette_fit import clean_mask
+
+    rng = np.random.default_rng(seed)
+    m = np.zeros((H, W), bool)
+    for _ in range(rng.integers(1, 5)):  # a few rectangles with holes, some touching the edges
+        y, x = rng.integers(0, H), rng.integers(0, W)
+        m[y : y + rng.integers(2, H), x : x + rng.integers(2, W)] = True
+    m &= rng.random((H, W)) > 0.1
+    np.testing.assert_array_equal(
+        clean_mask(m, min_blob_px=6, max_hole_px=8), _clean_mask_reference(m, min_blob_px=6, max_hole_px=8)
+    )
+
+
+def test_foreshortened_distal_edge_points_are_hidden(est):
+    # the distal segment bends away and runs inside the silhouette of the nearer parts: its edge
+    # points must count as hidden, or the true pose's outline residuals are several pixels
+    q = np.array([0.32204357, -0.17990771, -0.20431051, 1.613976])
+    from poseflex_classic.silhouette_fit import clean_mask
+
+    sdf = mask_signed_distance(clean_mask(render_mask(SCENE, q)))
+    M = est.model.n_samples
+    edge = slice(M, 3 * M)
+    assert est.exact_cover
+    res, _, act, _ = est._residuals(q, sdf)
+    seen = res[edge][act[edge] > 0]
+    assert np.sqrt(np.mean(seen**2)) < 0.6 and np.abs(seen).max() < 2.0
+    uv, _, half, _, _, _ = est.model.unpack(est._evaluate(q))
+    res_c, _, act_c, _ = est._residuals(q, sdf, covered=est._covered(uv, half))
+    assert np.abs(res_c[edge][act_c[edge] > 0]).max() > 4.0  # the capsule test alone misses them
+
+
+def test_pixel_misfit_tells_apart_basins_the_outline_does_not():
+    truth = np.array([0.59, -0.79, 0.0, 1.58])
+    other = np.array([0.61, 0.90, 0.0, 1.58])  # distal bend mirrored: outline costs nearly equal
+    est = SilhouetteFitEstimator(SCENE, use_skeleton=False)
+    obs = render_mask(SCENE, truth)
+    assert est.pixel_misfit(truth, obs) + 50 < est.pixel_misfit(other, obs)
