@@ -64,8 +64,12 @@ __all__ = [
     "smooth_states",
 ]
 
-# Defaults (rad/s^2, rad), tuned on simulated 30 fps sequences (benchmarks/bench_track.py).
-ACCEL_STD = (3.0, 4.0, 1.5, 5.0)  # bends..., yaw, roll; a shorter tuple is padded with the bend value
+# Defaults (rad/s^2, rad), tuned on simulated 30 fps sequences (benchmarks/bench_track.py, seeds
+# 500-503) and checked on held-out ones (600-603). The accelerations are high because the
+# per-frame fit's errors are correlated from frame to frame (they follow the pose), so a stiff
+# filter lags without averaging them away; (3, 4, 1.5, 5) gave a worst-parameter median 0.92x the
+# per-frame fit's on seeds 500-503, these 0.65x.
+ACCEL_STD = (12.0, 16.0, 6.0, 20.0)  # bends..., yaw, roll; a shorter tuple is padded with the bend value
 SIGMA_FLOOR_DEG = (0.7, 1.2, 0.3, 0.8)
 
 
@@ -676,6 +680,12 @@ class TrackingEstimator(FlexEstimator):
         A cold-check basin is spawned when its cost is below this times the best track's.
     cold_starts, cold_finish : int
         Grid starts refined briefly, and distinct basins refined fully, by the cold search.
+    misfit_weight : float
+        Each measurement's cost, by which hypotheses compete, adds this times the pixels where
+        the mask rendered at the fitted pose and the observed one disagree
+        (:meth:`SilhouetteFitEstimator.pixel_misfit`, about 2 ms per hypothesis and frame); the
+        outline cost alone hardly tells a distal bend toward the camera from one away from it.
+        0 turns it off.
     fit : FlexEstimator, optional
         The per-frame measurement (default: a new ``SilhouetteFitEstimator(scene, **fit_options)``).
         With the silhouette fit, the tracker computes each frame's distance image once (cropped to
@@ -714,6 +724,7 @@ class TrackingEstimator(FlexEstimator):
         check_ratio: float = 0.8,
         cold_starts: int = 6,
         cold_finish: int = 3,
+        misfit_weight: float = 0.3,
         fit=None,
         fit_options: dict | None = None,
     ) -> None:
@@ -733,6 +744,8 @@ class TrackingEstimator(FlexEstimator):
         self.check_ratio = float(check_ratio)
         self.cold_starts = int(cold_starts)
         self.cold_finish = int(cold_finish)
+        self.misfit_weight = float(misfit_weight)
+        self._obs = None
         if fit is None:
             from .silhouette_fit import SilhouetteFitEstimator
 
@@ -804,6 +817,7 @@ class TrackingEstimator(FlexEstimator):
         from . import silhouette_fit as sf
 
         mask = sf.clean_mask(mask) if hasattr(sf, "clean_mask") else mask
+        self._obs = mask
         return signed_distance_crop(mask, pad=getattr(sf, "_PAD", 48)), "ok"
 
     def _solution(self, sol) -> Measurement:
@@ -817,6 +831,12 @@ class TrackingEstimator(FlexEstimator):
             rms = self.fit._rms(sol)
             std = self.fit._sigma(res, J, act)
         extras = {"rms_px": rms, "iterations": iters, "active_points": int(act.sum())}
+        if self.misfit_weight > 0 and self._obs is not None and hasattr(self.fit, "pixel_misfit"):
+            # rank hypotheses by their rendered masks too: the outline cost alone hardly tells
+            # a distal bend toward the camera from one away from it
+            mis = self.fit.pixel_misfit(q, self._obs)
+            extras["misfit_px"] = mis
+            cost = cost + self.misfit_weight * mis
         return self._measurement(FlexResult(PCCPose.from_array(q).canonical(), "ok", float(cost), std, extras))
 
     def _warm(self, q0, sdf) -> Measurement:
