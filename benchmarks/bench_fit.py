@@ -18,7 +18,7 @@ import numpy as np
 
 from poseflex_classic.arm import PCCPose, canonical_array, wrap_angle
 from poseflex_classic.estimators import FlexFrame, available, get_flex
-from poseflex_classic.metrics import format_flex_table, summarize_flex
+from poseflex_classic.metrics import flex_errors_deg, format_flex_table, summarize_flex
 from poseflex_classic.scene import default_scene
 from poseflex_classic.silhouette_fit import SilhouetteFitEstimator, fit_result_arrays
 from poseflex_classic.simulate import simulate_frames
@@ -78,6 +78,17 @@ def main():
             q2, _ = fit_result_arrays(r2, 4)
             print(format_flex_table(summarize_flex(truth, q2), title=f"-- {m}, {label} --"))
             print(f"{m}: {ms2:.1f} ms/frame")
+            both = np.all(np.isfinite(q2), axis=1) & np.all(np.isfinite(q), axis=1)
+            e_fit = flex_errors_deg(truth[both], q[both])
+            e_oth = flex_errors_deg(truth[both], q2[both])
+            fail = 180.0  # a failed frame counts as the worst roll error
+            r_fit = np.where(np.all(np.isfinite(q), axis=1), flex_errors_deg(truth, np.nan_to_num(q))[:, -1], fail)
+            r_oth = np.where(np.all(np.isfinite(q2), axis=1), flex_errors_deg(truth, np.nan_to_num(q2))[:, -1], fail)
+            print(
+                f"roll median on the {int(both.sum())} frames both estimate: fit {np.nanmedian(e_fit[:, -1]):.2f}, "
+                f"{m} {np.nanmedian(e_oth[:, -1]):.2f} deg; over all frames, a failure counting 180 deg: "
+                f"fit {np.median(r_fit):.2f}, {m} {np.median(r_oth):.2f} deg"
+            )
         print()
     if args.only not in (None, "warm"):
         return

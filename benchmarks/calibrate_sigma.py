@@ -21,18 +21,19 @@ from poseflex_classic.scene import default_scene
 from poseflex_classic.silhouette_fit import SilhouetteFitEstimator, fit_result_arrays
 from poseflex_classic.simulate import simulate_frames
 
-HELD_OUT_SEEDS = (900, 901)  # bench_fit.py uses 100-102 and 7
+HELD_OUT_SEEDS = (900, 901, 902, 903)  # bench_fit.py uses 100-102 and 7
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=40, help="frames per seed")
     ap.add_argument("--corrupt", default="mask-noise:0.5")
+    ap.add_argument("--seeds", type=int, nargs="+", default=list(HELD_OUT_SEEDS))
     args = ap.parse_args()
     scene = default_scene()
     fit = SilhouetteFitEstimator(scene, sigma_scale=1.0)
     ratios = []
-    for seed in HELD_OUT_SEEDS:
+    for seed in args.seeds:
         frames = list(simulate_frames(scene, group="G3", n=args.n, seed=seed, corrupt=args.corrupt))
         res = [fit.estimate(FlexFrame(f.name, mask=f.mask)) for f in frames]
         q, s = fit_result_arrays(res, 4)

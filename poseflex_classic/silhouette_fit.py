@@ -66,7 +66,7 @@ from .casadi_model import build_silhouette_model
 from .estimators import FlexEstimator, FlexFrame, FlexResult, available, get_flex
 from .render import render_coverage
 
-__all__ = ["SilhouetteFitEstimator", "fit_result_arrays", "mask_signed_distance"]
+__all__ = ["SilhouetteFitEstimator", "fit_result_arrays", "mask_signed_distance", "signed_distance_crop"]
 
 _PAD = 48
 
@@ -105,6 +105,54 @@ def mask_signed_distance(mask, *, pad: int = _PAD, border: int = 3) -> np.ndarra
     inside = cv2.distanceTransform(m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     outside = cv2.distanceTransform(1 - m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     return np.where(m > 0, 0.5 - inside, outside - 0.5).astype(np.float32)
+
+
+def signed_distance_crop(mask, *, pad: int = 48, margin: int = 24, border: int = 3) -> np.ndarray:
+    """Signed distance to the mask's outline, computed only around the mask (px, outside > 0).
+
+    The same image as :func:`mask_signed_distance` (mask extended
+    by replication into the ``pad`` border) inside the mask's bounding box grown by ``margin``,
+    where it is exact; outside that box, the distance to the box of the mask (a lower bound of the
+    true distance, with the right gradient direction). The distance transforms, most of the fit's
+    per-frame set-up, then run on a few per cent of the pixels.
+
+    Parameters
+    ----------
+    mask : (H, W) bool ndarray
+
+    Returns
+    -------
+    sdf : (H + 2 pad, W + 2 pad) float32 ndarray
+
+    Examples
+    --------
+    >>> m = np.zeros((40, 40), bool); m[10:20, 12:18] = True
+    >>> d = signed_distance_crop(m, pad=0, margin=4, border=0)
+    >>> float(d[15, 15]), float(d[15, 25]), round(float(d[39, 15]), 1)
+    (-2.5, 7.5, 19.5)
+    """
+    m = np.ascontiguousarray(mask, dtype=np.uint8)
+    b = min(int(border), (min(m.shape) - 1) // 2)
+    if b > 0:  # as mask_signed_distance: the outermost pixels are replicated from inside
+        m = np.ascontiguousarray(m[b:-b, b:-b])
+    if pad + b:
+        m = cv2.copyMakeBorder(m, pad + b, pad + b, pad + b, pad + b, cv2.BORDER_REPLICATE)
+    Hp, Wp = m.shape
+    rows = np.flatnonzero(m.any(axis=1))
+    cols = np.flatnonzero(m.any(axis=0))
+    if rows.size == 0:
+        raise ValueError("mask is empty")
+    r0, r1, c0, c1 = rows[0], rows[-1], cols[0], cols[-1]
+    R0, R1 = max(r0 - margin, 0), min(r1 + margin + 1, Hp)
+    C0, C1 = max(c0 - margin, 0), min(c1 + margin + 1, Wp)
+    sub = np.ascontiguousarray(m[R0:R1, C0:C1])
+    inside = cv2.distanceTransform(sub, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    outside = cv2.distanceTransform(1 - sub, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    dy = np.maximum(np.maximum(r0 - np.arange(Hp), np.arange(Hp) - r1), 0).astype(np.float32)
+    dx = np.maximum(np.maximum(c0 - np.arange(Wp), np.arange(Wp) - c1), 0).astype(np.float32)
+    sdf = np.sqrt(dy[:, None] ** 2 + dx[None, :] ** 2) - np.float32(0.5)
+    sdf[R0:R1, C0:C1] = np.where(sub > 0, 0.5 - inside, outside - 0.5)
+    return sdf
 
 
 def _bilinear(img, u, v):
@@ -237,7 +285,7 @@ class SilhouetteFitEstimator(FlexEstimator):
         n_starts: int = 4,
         n_finish: int = 2,
         min_area_px: int = 150,
-        sigma_scale=(6.6, 13.2, 4.9, 6.3),
+        sigma_scale=(5.35, 5.55, 3.18, 3.92),
         use_skeleton: bool = True,
         init: PCCPose | None = None,
         warm_accept_px: float = 2.5,

@@ -50,6 +50,7 @@ from scipy.stats import chi2
 
 from .arm import PCCPose, canonical_array, wrap_angle
 from .estimators import FlexEstimator, FlexFrame, FlexResult
+from .silhouette_fit import signed_distance_crop  # re-exported: the tracker's distance image
 
 __all__ = [
     "BranchTracker",
@@ -71,6 +72,7 @@ __all__ = [
 # per-frame fit's on seeds 500-503, these 0.65x.
 ACCEL_STD = (12.0, 16.0, 6.0, 20.0)  # bends..., yaw, roll; a shorter tuple is padded with the bend value
 SIGMA_FLOOR_DEG = (0.7, 1.2, 0.3, 0.8)
+GN_SIGMA_SCALE = (6.6, 13.2, 4.9, 6.3)  # factors on the fit's Gauss-Newton sigma (see gn_sigma_scale)
 
 
 def _per_param(values, d: int, name: str) -> np.ndarray:
@@ -586,56 +588,6 @@ class BranchTracker:
         return b.steps[-1]
 
 
-def signed_distance_crop(mask, *, pad: int = 48, margin: int = 24, border: int = 3) -> np.ndarray:
-    """Signed distance to the mask's outline, computed only around the mask (px, outside > 0).
-
-    The same image as :func:`poseflex_classic.silhouette_fit.mask_signed_distance` (mask extended
-    by replication into the ``pad`` border) inside the mask's bounding box grown by ``margin``,
-    where it is exact; outside that box, the distance to the box of the mask (a lower bound of the
-    true distance, with the right gradient direction). The distance transforms, most of the fit's
-    per-frame set-up, then run on a few per cent of the pixels.
-
-    Parameters
-    ----------
-    mask : (H, W) bool ndarray
-
-    Returns
-    -------
-    sdf : (H + 2 pad, W + 2 pad) float32 ndarray
-
-    Examples
-    --------
-    >>> m = np.zeros((40, 40), bool); m[10:20, 12:18] = True
-    >>> d = signed_distance_crop(m, pad=0, margin=4, border=0)
-    >>> float(d[15, 15]), float(d[15, 25]), round(float(d[39, 15]), 1)
-    (-2.5, 7.5, 19.5)
-    """
-    import cv2
-
-    m = np.ascontiguousarray(mask, dtype=np.uint8)
-    b = min(int(border), (min(m.shape) - 1) // 2)
-    if b > 0:  # as mask_signed_distance: the outermost pixels are replicated from inside
-        m = np.ascontiguousarray(m[b:-b, b:-b])
-    if pad + b:
-        m = cv2.copyMakeBorder(m, pad + b, pad + b, pad + b, pad + b, cv2.BORDER_REPLICATE)
-    Hp, Wp = m.shape
-    rows = np.flatnonzero(m.any(axis=1))
-    cols = np.flatnonzero(m.any(axis=0))
-    if rows.size == 0:
-        raise ValueError("mask is empty")
-    r0, r1, c0, c1 = rows[0], rows[-1], cols[0], cols[-1]
-    R0, R1 = max(r0 - margin, 0), min(r1 + margin + 1, Hp)
-    C0, C1 = max(c0 - margin, 0), min(c1 + margin + 1, Wp)
-    sub = np.ascontiguousarray(m[R0:R1, C0:C1])
-    inside = cv2.distanceTransform(sub, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    outside = cv2.distanceTransform(1 - sub, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    dy = np.maximum(np.maximum(r0 - np.arange(Hp), np.arange(Hp) - r1), 0).astype(np.float32)
-    dx = np.maximum(np.maximum(c0 - np.arange(Wp), np.arange(Wp) - c1), 0).astype(np.float32)
-    sdf = np.sqrt(dy[:, None] ** 2 + dx[None, :] ** 2) - np.float32(0.5)
-    sdf[R0:R1, C0:C1] = np.where(sub > 0, 0.5 - inside, outside - 0.5)
-    return sdf
-
-
 class TrackingEstimator(FlexEstimator):
     """Kalman tracking of the pose over a sequence, measured by the silhouette fit (method ``track``).
 
@@ -680,6 +632,10 @@ class TrackingEstimator(FlexEstimator):
         A cold-check basin is spawned when its cost is below this times the best track's.
     cold_starts, cold_finish : int
         Grid starts refined briefly, and distinct basins refined fully, by the cold search.
+    gn_sigma_scale : float or array_like
+        With the silhouette fit, the measurement sigma is its Gauss-Newton sigma times these
+        factors per parameter (not the fit's own ``sigma_scale``, which is calibrated for single
+        frames), then ``sigma_scale`` and the floor; tuned with the defaults above.
     misfit_weight : float
         Each measurement's cost, by which hypotheses compete, adds this times the pixels where
         the mask rendered at the fitted pose and the observed one disagree
@@ -725,6 +681,7 @@ class TrackingEstimator(FlexEstimator):
         cold_starts: int = 6,
         cold_finish: int = 3,
         misfit_weight: float = 0.3,
+        gn_sigma_scale=GN_SIGMA_SCALE,
         fit=None,
         fit_options: dict | None = None,
     ) -> None:
@@ -745,6 +702,7 @@ class TrackingEstimator(FlexEstimator):
         self.cold_starts = int(cold_starts)
         self.cold_finish = int(cold_finish)
         self.misfit_weight = float(misfit_weight)
+        self.gn_sigma_scale = _per_param(gn_sigma_scale, self.d, "gn_sigma_scale")
         self._obs = None
         if fit is None:
             from .silhouette_fit import SilhouetteFitEstimator
@@ -830,6 +788,10 @@ class TrackingEstimator(FlexEstimator):
         with np.errstate(invalid="ignore", divide="ignore"):
             rms = self.fit._rms(sol)
             std = self.fit._sigma(res, J, act)
+            # the tracker's own factors on the Gauss-Newton sigma (the fit's are calibrated for
+            # single frames; a track needs its errors' correlation from frame to frame)
+            fs = np.asarray(getattr(self.fit, "sigma_scale", 1.0), dtype=float)
+            std = std / fs * self.gn_sigma_scale
         extras = {"rms_px": rms, "iterations": iters, "active_points": int(act.sum())}
         if self.misfit_weight > 0 and self._obs is not None and hasattr(self.fit, "pixel_misfit"):
             # rank hypotheses by their rendered masks too: the outline cost alone hardly tells
