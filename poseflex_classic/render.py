@@ -30,6 +30,7 @@ __all__ = [
     "render_coverage",
     "render_frame",
     "render_mask",
+    "render_mask_coarse",
     "tube_discs",
 ]
 
@@ -132,6 +133,37 @@ def render_coverage(scene: Scene, pose, *, supersample: int = 4, n_rim: int | No
     small = cv2.resize(canvas, (u1 - u0, v1 - v0), interpolation=cv2.INTER_AREA)
     cov[v0:v1, u0:u1] = small.astype(np.float32) / 255.0
     return cov
+
+
+def render_mask_coarse(scene: Scene, pose, *, n_rim: int = 16, step_mm: float = 1.0) -> np.ndarray:
+    """Binary mask of the arm at one sample per pixel, for fitting (about 0.4 ms).
+
+    The same pieces as :func:`render_coverage` (convex hulls of consecutive disc rims through the
+    full camera model) filled straight into a ``uint8`` canvas, without supersampling: equal to
+    ``render_coverage(scene, pose, supersample=1, n_rim=n_rim, step_mm=step_mm) >= 0.5`` at a
+    fraction of its cost. Pixels are set when their centre is inside a piece.
+    """
+    cam = scene.camera
+    H, W = cam.shape
+    centres, frames, _ = tube_discs(scene, pose, step_mm=step_mm)
+    n = int(n_rim)
+    pts = _rims(centres, frames, scene.arm.radius, n)  # (K, n, 3)
+    z = pts[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rn = np.hypot(pts[..., 0], pts[..., 1]) / z
+    ok = np.all((z > _NEAR_MM) & (rn < 0.98 * cam.max_valid_radius()), axis=1)
+    out = np.zeros((H, W), np.uint8)
+    if not ok.any():
+        return out.view(bool)
+    uv = np.zeros((*pts.shape[:2], 2))
+    uv[ok] = project_points_fast(cam, pts[ok].reshape(-1, 3)).reshape(-1, n, 2)
+    lim = float(1 << (30 - _SHIFT))
+    ok &= np.all(np.abs(uv) < lim, axis=(1, 2))
+    fixed = np.round(uv * (1 << _SHIFT)).astype(np.int32)
+    for k in np.nonzero(ok[:-1] & ok[1:])[0]:
+        hull = cv2.convexHull(fixed[k : k + 2].reshape(-1, 2))
+        cv2.fillConvexPoly(out, hull, 1, lineType=cv2.LINE_8, shift=_SHIFT)
+    return out.view(bool)
 
 
 def render_mask(scene: Scene, pose, **kwargs) -> np.ndarray:

@@ -64,7 +64,7 @@ import numpy as np
 from .arm import PCCPose, wrap_angle
 from .casadi_model import build_silhouette_model
 from .estimators import FlexEstimator, FlexFrame, FlexResult, available, get_flex
-from .render import render_coverage
+from .render import render_coverage, render_mask_coarse
 
 __all__ = ["SilhouetteFitEstimator", "fit_result_arrays", "mask_signed_distance", "signed_distance_crop"]
 
@@ -299,6 +299,7 @@ class SilhouetteFitEstimator(FlexEstimator):
         select_ratio: float = 1.6,
         step_tol: float = 1e-4,
         cost_rtol: float = 0.0,
+
     ) -> None:
         super().__init__(scene)
         if n_samples < 4:
@@ -442,7 +443,7 @@ class SilhouetteFitEstimator(FlexEstimator):
         M = self.model.n_samples
         covered = np.zeros(uv.shape[1], dtype=bool)
         covered[:M] = self._covered(uv[:, :M], half, rows=slice(0, M))
-        m = render_coverage(self.scene, q, supersample=1, n_rim=16, step_mm=1.0) >= 0.5
+        m = render_mask_coarse(self.scene, q, n_rim=16, step_mm=1.0)
         if not m.any():
             return covered
         # hidden: the model's mask holds every pixel on a ring of radius margin + 1 around it
@@ -602,20 +603,22 @@ class SilhouetteFitEstimator(FlexEstimator):
 
     def _estimate(self, frame, mask, init):
         obs = clean_mask(mask)
-        sdf = mask_signed_distance(obs)
         best = None
         tried = 0
         if init is not None:
+            # a warm start stays near the mask, where the cropped distance image is exact
             q0 = init.as_array() if isinstance(init, PCCPose) else np.asarray(init, dtype=float)
-            best = self._solve(q0, sdf)
+            best = self._solve(q0, signed_distance_crop(obs, pad=_PAD))
             tried += 1
             if self._rms(best) > self.warm_accept_px:
+                # the cold search scores poses far from the mask too: the whole distance image
+                sdf = mask_signed_distance(obs)
                 best_cold = self._cold(frame, sdf, obs)
                 tried += self.n_starts
                 if best_cold[1] < best[1]:
                     best = best_cold
         else:
-            best = self._cold(frame, sdf, obs)
+            best = self._cold(frame, mask_signed_distance(obs), obs)
             tried += self.n_starts
         q, cost, res, J, act, iters = best
         if not np.all(np.isfinite(q)) or not np.isfinite(cost):

@@ -4,6 +4,8 @@ import cv2
 import numpy as np
 import pytest
 import yaml
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from poseflex_classic.render import cast_rays, render_coverage, render_frame, render_mask
 from poseflex_classic.scene import default_scene
@@ -102,3 +104,14 @@ def test_simulated_dataset_re_renders_under_independent_spec_implementation(tmp_
         iou = (ref & mask).sum() / (ref | mask).sum()
         assert iou >= 0.97
         assert ref.sum() == pytest.approx(mask.sum(), rel=0.02)
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.floats(-1.2, 1.2), st.floats(-1.2, 1.2), st.floats(-0.3, 0.3), st.floats(-3.1, 3.1))
+def test_coarse_mask_equals_single_sample_coverage(a, b, g, d):
+    from poseflex_classic.render import render_coverage, render_mask_coarse
+
+    scene = default_scene()
+    q = np.array([a, b, g, d])
+    full = render_coverage(scene, q, supersample=1, n_rim=16, step_mm=1.0) >= 0.5
+    np.testing.assert_array_equal(render_mask_coarse(scene, q, n_rim=16, step_mm=1.0), full)
