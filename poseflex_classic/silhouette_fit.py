@@ -266,6 +266,9 @@ class SilhouetteFitEstimator(FlexEstimator):
     select_ratio : float
         Distinct basins whose cost is within this factor of the lowest are told apart by their
         rendered masks (:meth:`pixel_misfit`).
+    n_escalate, escalate_misfit : float
+        When the cold pick's rendered mask differs from the observed one in more than
+        ``escalate_misfit`` times the mask's area, ``n_escalate`` further grid starts are tried.
     step_tol, cost_rtol : float
         The solver stops when the largest parameter step (rad) falls below ``step_tol`` or a
         step lowers the cost by less than ``cost_rtol`` times the cost. Loose values (1e-3)
@@ -297,6 +300,8 @@ class SilhouetteFitEstimator(FlexEstimator):
         rescan_margin: float = 0.05,
         exact_cover: bool = True,
         select_ratio: float = 1.6,
+        n_escalate: int = 8,
+        escalate_misfit: float = 0.08,
         step_tol: float = 1e-4,
         cost_rtol: float = 0.0,
 
@@ -323,6 +328,8 @@ class SilhouetteFitEstimator(FlexEstimator):
         self.rescan_margin = float(rescan_margin)
         self.exact_cover = bool(exact_cover)
         self.select_ratio = float(select_ratio)
+        self.n_escalate = int(n_escalate)
+        self.escalate_misfit = float(escalate_misfit)
         self.step_tol = float(step_tol)
         self.cost_rtol = float(cost_rtol)
         arm = scene.arm
@@ -639,7 +646,12 @@ class SilhouetteFitEstimator(FlexEstimator):
 
         ``obs`` is the cleaned observed mask (``frame.mask`` cleaned when not given): the
         distinct basins whose outline costs are close are told apart by their rendered masks.
+        When the pick's rendered mask still misses more than ``escalate_misfit`` of the mask's
+        area (every start fell into a wrong basin, usually a roll a quarter turn off), the next
+        ``n_escalate`` grid starts are tried as well.
         """
+        if obs is None:
+            obs = clean_mask(np.asarray(frame.mask, dtype=bool))
         # the skeleton's starts first: when their best fits well, the grid is not needed
         sk_runs = [self._solve(s, sdf, max_iter=6) for s in self._skeleton_starts(frame)]
         finished = []
@@ -649,34 +661,54 @@ class SilhouetteFitEstimator(FlexEstimator):
             fin = fin if fin[1] <= r[1] else r
             if self._rms(fin) < self.skip_grid_px:
                 finished = [fin]
+        starts = None
         if not finished:
-            costs = self._score_batch(self._grid, sdf)
-            order = np.argsort(costs)
-            picked = []
-            for k in order:
-                g = self._grid[k]
-                if any(_close(g, p) for p in picked):
-                    continue
-                picked.append(g)
-                if len(picked) >= self.n_starts:
-                    break
-            # short runs from every start, then finish the best
-            runs = sk_runs + [self._solve(s, sdf, max_iter=6) for s in picked]
-            runs.sort(key=lambda r: r[1])
-            # finish the best few distinct basins fully and compare them all by the same cost: a
-            # start that is best after a short run can stall in a flat valley short of the minimum
-            for r in runs:
-                if any(_close(r[0], f[0], 0.05) for f in finished):
-                    continue
-                fin = self._solve(r[0], sdf)
-                finished.append(fin if fin[1] <= r[1] else r)
-                if len(finished) >= self.n_finish:
-                    break
+            starts = self._grid_picks(sdf, self.n_starts + self.n_escalate)
+            finished = self._finish(sk_runs + [self._solve(s, sdf, max_iter=6) for s in starts[: self.n_starts]], sdf)
         best = min(finished, key=lambda r: r[1])
-        cands = finished + self._rescan_bends(best, sdf)
-        if obs is None:
-            obs = clean_mask(np.asarray(frame.mask, dtype=bool))
-        return self._select(cands, obs)
+        pick = self._select(finished + self._rescan_bends(best, sdf), obs)
+        if self.n_escalate <= 0 or self.pixel_misfit(pick[0], obs) <= self.escalate_misfit * obs.sum():
+            return pick
+        if starts is None:
+            starts = self._grid_picks(sdf, self.n_starts + self.n_escalate)
+            more = starts
+        else:
+            more = starts[self.n_starts :]
+        runs = [self._solve(s, sdf, max_iter=6) for s in more]
+        extra = self._finish([r for r in runs if not _close(r[0], pick[0], 0.05)], sdf)
+        if not extra:
+            return pick
+        best = min(extra, key=lambda r: r[1])
+        return self._select([pick, *extra, *self._rescan_bends(best, sdf)], obs)
+
+    def _grid_picks(self, sdf, k):
+        """The ``k`` best distinct poses of the coarse grid, best first."""
+        costs = self._score_batch(self._grid, sdf)
+        picked = []
+        for j in np.argsort(costs):
+            g = self._grid[j]
+            if any(_close(g, p) for p in picked):
+                continue
+            picked.append(g)
+            if len(picked) >= k:
+                break
+        return picked
+
+    def _finish(self, runs, sdf):
+        """The ``n_finish`` best distinct short runs, each refined fully.
+
+        All are compared by the same cost afterwards: a start that is best after a short run
+        can stall in a flat valley short of the minimum.
+        """
+        finished = []
+        for r in sorted(runs, key=lambda r: r[1]):
+            if any(_close(r[0], f[0], 0.05) for f in finished):
+                continue
+            fin = self._solve(r[0], sdf)
+            finished.append(fin if fin[1] <= r[1] else r)
+            if len(finished) >= self.n_finish:
+                break
+        return finished
 
     def _rescan_bends(self, best, sdf):
         """Solutions with the distal bends restarted from a few values across their range.
