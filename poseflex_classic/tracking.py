@@ -636,12 +636,6 @@ class TrackingEstimator(FlexEstimator):
         With the silhouette fit, the measurement sigma is its Gauss-Newton sigma times these
         factors per parameter (not the fit's own ``sigma_scale``, which is calibrated for single
         frames), then ``sigma_scale`` and the floor; tuned with the defaults above.
-    misfit_weight : float
-        Each measurement's cost, by which hypotheses compete, adds this times the pixels where
-        the mask rendered at the fitted pose and the observed one disagree
-        (:meth:`SilhouetteFitEstimator.pixel_misfit`, about 2 ms per hypothesis and frame); the
-        outline cost alone hardly tells a distal bend toward the camera from one away from it.
-        0 turns it off.
     fit : FlexEstimator, optional
         The per-frame measurement (default: a new ``SilhouetteFitEstimator(scene, **fit_options)``).
         With the silhouette fit, the tracker computes each frame's distance image once (cropped to
@@ -680,7 +674,6 @@ class TrackingEstimator(FlexEstimator):
         check_ratio: float = 0.8,
         cold_starts: int = 6,
         cold_finish: int = 3,
-        misfit_weight: float = 0.3,
         gn_sigma_scale=GN_SIGMA_SCALE,
         fit=None,
         fit_options: dict | None = None,
@@ -701,9 +694,7 @@ class TrackingEstimator(FlexEstimator):
         self.check_ratio = float(check_ratio)
         self.cold_starts = int(cold_starts)
         self.cold_finish = int(cold_finish)
-        self.misfit_weight = float(misfit_weight)
         self.gn_sigma_scale = _per_param(gn_sigma_scale, self.d, "gn_sigma_scale")
-        self._obs = None
         if fit is None:
             from .silhouette_fit import SilhouetteFitEstimator
 
@@ -775,7 +766,6 @@ class TrackingEstimator(FlexEstimator):
         from . import silhouette_fit as sf
 
         mask = sf.clean_mask(mask) if hasattr(sf, "clean_mask") else mask
-        self._obs = mask
         return signed_distance_crop(mask, pad=getattr(sf, "_PAD", 48)), "ok"
 
     def _solution(self, sol) -> Measurement:
@@ -793,12 +783,6 @@ class TrackingEstimator(FlexEstimator):
             fs = np.asarray(getattr(self.fit, "sigma_scale", 1.0), dtype=float)
             std = std / fs * self.gn_sigma_scale
         extras = {"rms_px": rms, "iterations": iters, "active_points": int(act.sum())}
-        if self.misfit_weight > 0 and self._obs is not None and hasattr(self.fit, "pixel_misfit"):
-            # rank hypotheses by their rendered masks too: the outline cost alone hardly tells
-            # a distal bend toward the camera from one away from it
-            mis = self.fit.pixel_misfit(q, self._obs)
-            extras["misfit_px"] = mis
-            cost = cost + self.misfit_weight * mis
         return self._measurement(FlexResult(PCCPose.from_array(q).canonical(), "ok", float(cost), std, extras))
 
     def _warm(self, q0, sdf) -> Measurement:
