@@ -694,6 +694,7 @@ class TrackingEstimator(FlexEstimator):
         self.check_ratio = float(check_ratio)
         self.cold_starts = int(cold_starts)
         self.cold_finish = int(cold_finish)
+        self._obs = None  # the current frame's cleaned mask
         self.gn_sigma_scale = _per_param(gn_sigma_scale, self.d, "gn_sigma_scale")
         if fit is None:
             from .silhouette_fit import SilhouetteFitEstimator
@@ -766,6 +767,7 @@ class TrackingEstimator(FlexEstimator):
         from . import silhouette_fit as sf
 
         mask = sf.clean_mask(mask) if hasattr(sf, "clean_mask") else mask
+        self._obs = mask
         return signed_distance_crop(mask, pad=getattr(sf, "_PAD", 48)), "ok"
 
     def _solution(self, sol) -> Measurement:
@@ -829,7 +831,23 @@ class TrackingEstimator(FlexEstimator):
                 if len(finished) >= self.cold_finish:
                     break
         out = sorted((self._solution(f) for f in finished), key=lambda m: m.cost)
+        lead = self._fit_pick(frame)
+        if lead is not None:  # the fit's own pick first, the other basins after it
+            out = [lead] + [m for m in out if m.z is None or not _near(m.z, lead.z, 0.05)]
         return out or [Measurement(None, None, reason="solver-failed")]
+
+    def _fit_pick(self, frame) -> Measurement | None:
+        """The silhouette fit's own cold pick (its basins told apart by their rendered masks).
+
+        Run on the whole distance image, as the fit does; None when the fit has no such search.
+        """
+        if self._obs is None or not hasattr(self.fit, "_cold"):
+            return None
+        from .silhouette_fit import mask_signed_distance
+
+        with np.errstate(invalid="ignore", divide="ignore"):
+            m = self._solution(self.fit._cold(frame, mask_signed_distance(self._obs), self._obs))
+        return m if m.z is not None else None
 
     def _check(self, sdf) -> Measurement | None:
         """A basin away from every track, cheaper than the best track by ``check_ratio``; or None."""
