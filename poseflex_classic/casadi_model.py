@@ -164,21 +164,18 @@ class SilhouetteModel:
     n_batch: int
 
     def unpack(self, packed):
-        """Split the output of :attr:`silhouette` into its six arrays."""
+        """Split the output of :attr:`silhouette` into its six arrays (views, no copies)."""
         x = np.asarray(packed).ravel()
         P, M = self.n_points, self.n_samples
-        k = x.size // P  # unused guard against a wrong layout below
         nq = (x.size - 2 * P - M - 2 * P) // (2 * P + M)
-        sizes = [2 * P, 2 * P * nq, M, M * nq, P, P]
-        parts = np.split(x, np.cumsum(sizes)[:-1])
-        del k
+        o = np.cumsum([0, 2 * P, 2 * P * nq, M, M * nq, P, P])
         return (
-            parts[0].reshape(P, 2).T,
-            parts[1].reshape(nq, 2 * P).T,
-            parts[2],
-            parts[3].reshape(nq, M).T,
-            parts[4],
-            parts[5],
+            x[o[0] : o[1]].reshape(P, 2).T,
+            x[o[1] : o[2]].reshape(nq, 2 * P).T,
+            x[o[2] : o[3]],
+            x[o[3] : o[4]].reshape(nq, M).T,
+            x[o[4] : o[5]],
+            x[o[5] : o[6]],
         )
 
 

@@ -229,3 +229,20 @@ def test_pixel_misfit_tells_apart_basins_the_outline_does_not():
     est = SilhouetteFitEstimator(SCENE, use_skeleton=False)
     obs = render_mask(SCENE, truth)
     assert est.pixel_misfit(truth, obs) + 50 < est.pixel_misfit(other, obs)
+
+
+@pytest.mark.parametrize(
+    "q",
+    [
+        (0.35966736, -0.57507069, 0.1908696, 0.01263382),  # G3 seed 100, frames 16 and 18
+        (0.48013818, -0.91860454, 0.20570094, 2.77044677),
+    ],
+)
+def test_escalation_recovers_a_roll_every_start_missed(est, q):
+    # every first-round start ends a quarter turn off in roll (the mask then misses thousands of
+    # pixels); the further grid starts find the true basin
+    q = np.asarray(q)
+    r = est.estimate(FlexFrame("x", mask=render_mask(SCENE, q)))
+    assert r.ok
+    err = flex_errors_deg(q[None], r.pose.as_array()[None])[0]
+    assert np.all(err < 2.0), err
