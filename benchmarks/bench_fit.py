@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import time
 
+import cv2
 import numpy as np
 
 from poseflex_classic.arm import PCCPose, canonical_array, wrap_angle
@@ -52,7 +53,12 @@ def main():
     ap.add_argument("--only", choices=["clean", "mask-noise", "occlusion", "warm"], default=None,
                     help="run one condition only")
     ap.add_argument("--no-skeleton", action="store_true", help="do not run the skeleton beside the fit")
+    ap.add_argument(
+        "--cv-threads", type=int, default=1,
+        help="OpenCV worker threads (default 1: CPU time then counts no idle spinning of its pool)",
+    )
     args = ap.parse_args()
+    cv2.setNumThreads(args.cv_threads)
     scene = default_scene()
     fit = SilhouetteFitEstimator(scene)
     others = {} if args.no_skeleton else {m: get_flex(m)(scene) for m in available("flex") if m == "skeleton"}

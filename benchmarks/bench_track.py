@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import time
 
+import cv2
 import numpy as np
 
 from poseflex_classic.estimators import FlexFrame
@@ -103,7 +104,12 @@ def main():
     ap.add_argument("--T", type=int, default=150)
     ap.add_argument("--seed", type=int, default=500)
     ap.add_argument("--plot", default="docs/track.png")
+    ap.add_argument(
+        "--cv-threads", type=int, default=1,
+        help="OpenCV worker threads (default 1: CPU time then counts no idle spinning of its pool)",
+    )
     args = ap.parse_args()
+    cv2.setNumThreads(args.cv_threads)
     scene = default_scene()
     fit = SilhouetteFitEstimator(scene)
     online = TrackingEstimator(scene)

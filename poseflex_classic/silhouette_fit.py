@@ -295,7 +295,7 @@ class SilhouetteFitEstimator(FlexEstimator):
         cover_margin_px: float = 1.0,
         centre_weight: float = 0.5,
         cap_weight: float = 3.0,
-        rescan_bends: tuple = (-0.9, -0.45, 0.45, 0.9),
+        rescan_bends: tuple = (-0.7, 0.7),
         skip_grid_px: float = 0.6,
         rescan_margin: float = 0.05,
         exact_cover: bool = True,
