@@ -29,11 +29,14 @@ Initialisation, in order of preference:
    fit is poor (RMS residual above ``warm_accept_px``) the cold path runs as well;
 2. the skeleton estimator when it is registered (``"skeleton" in available("flex")``): its pose
    and perturbations of the roll;
-3. always, on the cold path: a coarse grid over roll and bends scored in one batched call; the
-   best few distinct candidates are refined;
+3. on the cold path, unless the skeleton's start already fits to ``skip_grid_px``: a coarse
+   grid over roll and bends scored in one batched call; the best few distinct candidates are
+   refined;
 4. from the best cold solution, the distal bends restart across their range (``rescan_bends``):
    along beta the cost has separate basins (S-shapes, parts hidden behind the root), and the
-   grid's three beta values often start in the wrong one.
+   grid's three beta values often start in the wrong one;
+5. when the pick's rendered mask still misses more than ``escalate_misfit`` of the mask's area,
+   ``n_escalate`` further grid starts (usually a roll a quarter turn from every first start).
 
 Which model points lie on the outline is decided per solve (and again when the active set
 changes): a backbone centre is hidden when it falls inside a capsule of another part of the
@@ -254,9 +257,6 @@ class SilhouetteFitEstimator(FlexEstimator):
         A warm fit with an RMS residual above this also runs the cold path.
     rescan_bends : tuple of float
         Values the distal bends restart from, around the best cold solution (empty: none).
-    rescan_margin : float
-        A restarted bend replaces the solution only if it lowers the cost by this fraction (on
-        noisy masks the basins' costs differ by noise alone).
     skip_grid_px : float
         When the fit from the skeleton's starts has an RMS residual below this, the coarse grid
         of starts is skipped (0: never).
@@ -297,7 +297,6 @@ class SilhouetteFitEstimator(FlexEstimator):
         cap_weight: float = 3.0,
         rescan_bends: tuple = (-0.7, 0.7),
         skip_grid_px: float = 0.6,
-        rescan_margin: float = 0.05,
         exact_cover: bool = True,
         select_ratio: float = 1.6,
         n_escalate: int = 8,
@@ -325,7 +324,6 @@ class SilhouetteFitEstimator(FlexEstimator):
         self.cover_margin_px = float(cover_margin_px)
         self.rescan_bends = tuple(float(b) for b in rescan_bends)
         self.skip_grid_px = float(skip_grid_px)
-        self.rescan_margin = float(rescan_margin)
         self.exact_cover = bool(exact_cover)
         self.select_ratio = float(select_ratio)
         self.n_escalate = int(n_escalate)
