@@ -664,8 +664,12 @@ class SilhouetteFitEstimator(FlexEstimator):
             starts = self._grid_picks(sdf, self.n_starts + self.n_escalate)
             finished = self._finish(sk_runs + [self._solve(s, sdf, max_iter=6) for s in starts[: self.n_starts]], sdf)
         best = min(finished, key=lambda r: r[1])
-        pick = self._select(finished + self._rescan_bends(best, sdf), obs)
-        if self.n_escalate <= 0 or self.pixel_misfit(pick[0], obs) <= self.escalate_misfit * obs.sum():
+        pick, misfit = self._select(finished + self._rescan_bends(best, sdf), obs)
+        if self.n_escalate <= 0:
+            return pick
+        if misfit is None:
+            misfit = self.pixel_misfit(pick[0], obs)
+        if misfit <= self.escalate_misfit * obs.sum():
             return pick
         if starts is None:
             starts = self._grid_picks(sdf, self.n_starts + self.n_escalate)
@@ -677,7 +681,7 @@ class SilhouetteFitEstimator(FlexEstimator):
         if not extra:
             return pick
         best = min(extra, key=lambda r: r[1])
-        return self._select([pick, *extra, *self._rescan_bends(best, sdf)], obs)
+        return self._select([pick, *extra, *self._rescan_bends(best, sdf)], obs)[0]
 
     def _grid_picks(self, sdf, k):
         """The ``k`` best distinct poses of the coarse grid, best first."""
@@ -750,7 +754,7 @@ class SilhouetteFitEstimator(FlexEstimator):
 
     def _select(self, cands, obs):
         """The candidate whose rendered mask matches ``obs`` best, among those whose outline cost
-        is within ``select_ratio`` of the lowest.
+        is within ``select_ratio`` of the lowest, and its misfit (None when there was no choice).
 
         The outline residuals leave distinct basins with near-equal costs (a distal bend toward
         or away from the camera changes the outline by a pixel or two); the rendered mask tells
@@ -763,9 +767,10 @@ class SilhouetteFitEstimator(FlexEstimator):
             if not any(_close(c[0], d[0], 0.02) for d in distinct):
                 distinct.append(c)
         if len(distinct) == 1 or obs is None:
-            return distinct[0]
+            return distinct[0], None
         scores = [self.pixel_misfit(c[0], obs) for c in distinct]
-        return distinct[int(np.argmin(scores))]
+        k = int(np.argmin(scores))
+        return distinct[k], scores[k]
 
     def _rms(self, sol):
         _, _, res, _, act, _ = sol
