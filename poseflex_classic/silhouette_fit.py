@@ -640,12 +640,7 @@ class SilhouetteFitEstimator(FlexEstimator):
         return FlexResult(canon, "ok", cost, std, extras)
 
     def _cold(self, frame, sdf, obs=None):
-        """Best solution of :meth:`_cold_search`."""
-        return self._cold_search(frame, sdf, obs)[0]
-
-    def _cold_search(self, frame, sdf, obs=None):
-        """Best solution from the skeleton's starts, the coarse grid and the bend rescan, and
-        every finished solution (the pick among them), for callers that want alternatives.
+        """Best solution from the skeleton's starts, the coarse grid and the bend rescan.
 
         ``obs`` is the cleaned observed mask (``frame.mask`` cleaned when not given): the
         distinct basins whose outline costs are close are told apart by their rendered masks.
@@ -669,14 +664,13 @@ class SilhouetteFitEstimator(FlexEstimator):
             starts = self._grid_picks(sdf, self.n_starts + self.n_escalate)
             finished = self._finish(sk_runs + [self._solve(s, sdf, max_iter=6) for s in starts[: self.n_starts]], sdf)
         best = min(finished, key=lambda r: r[1])
-        pool = finished + self._rescan_bends(best, sdf)
-        pick, misfit = self._select(pool, obs)
+        pick, misfit = self._select(finished + self._rescan_bends(best, sdf), obs)
         if self.n_escalate <= 0:
-            return pick, pool
+            return pick
         if misfit is None:
             misfit = self.pixel_misfit(pick[0], obs)
         if misfit <= self.escalate_misfit * obs.sum():
-            return pick, pool
+            return pick
         if starts is None:
             starts = self._grid_picks(sdf, self.n_starts + self.n_escalate)
             more = starts
@@ -685,10 +679,9 @@ class SilhouetteFitEstimator(FlexEstimator):
         runs = [self._solve(s, sdf, max_iter=6) for s in more]
         extra = self._finish([r for r in runs if not _close(r[0], pick[0], 0.05)], sdf)
         if not extra:
-            return pick, pool
+            return pick
         best = min(extra, key=lambda r: r[1])
-        more = [*extra, *self._rescan_bends(best, sdf)]
-        return self._select([pick, *more], obs)[0], pool + more
+        return self._select([pick, *extra, *self._rescan_bends(best, sdf)], obs)[0]
 
     def _grid_picks(self, sdf, k):
         """The ``k`` best distinct poses of the coarse grid, best first."""

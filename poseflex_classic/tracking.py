@@ -632,12 +632,6 @@ class TrackingEstimator(FlexEstimator):
         A cold-check basin is spawned when its cost is below this times the best track's.
     cold_starts, cold_finish : int
         Grid starts refined briefly, and distinct basins refined fully, by the cold search.
-    share_cold : bool
-        With the silhouette fit, a cold search (first frame, re-acquisition) is the fit's own
-        (:meth:`SilhouetteFitEstimator._cold_search`): its pick, told apart from the other
-        basins by rendered masks, leads, and its other finished basins start competing
-        hypotheses. False runs the tracker's own grid search beside it (about a fifth slower on
-        the benchmark's sequences).
     gn_sigma_scale : float or array_like
         With the silhouette fit, the measurement sigma is its Gauss-Newton sigma times these
         factors per parameter (not the fit's own ``sigma_scale``, which is calibrated for single
@@ -681,7 +675,6 @@ class TrackingEstimator(FlexEstimator):
         cold_starts: int = 6,
         cold_finish: int = 3,
         gn_sigma_scale=GN_SIGMA_SCALE,
-        share_cold: bool = True,
         fit=None,
         fit_options: dict | None = None,
     ) -> None:
@@ -702,7 +695,6 @@ class TrackingEstimator(FlexEstimator):
         self.cold_starts = int(cold_starts)
         self.cold_finish = int(cold_finish)
         self._obs = None  # the current frame's cleaned mask
-        self.share_cold = bool(share_cold)
         self.gn_sigma_scale = _per_param(gn_sigma_scale, self.d, "gn_sigma_scale")
         if fit is None:
             from .silhouette_fit import SilhouetteFitEstimator
@@ -822,19 +814,6 @@ class TrackingEstimator(FlexEstimator):
         """Distinct basins of the cold search, cheapest first (the fit's own search, kept whole)."""
         if not self._direct:
             return [self._measurement(self._call_fit(frame, None))]
-        if self.share_cold and self._obs is not None and hasattr(self.fit, "_cold_search"):
-            # one search: the fit's pick (told apart by rendered masks) leads, its other
-            # finished basins follow as competing hypotheses
-            from .silhouette_fit import mask_signed_distance
-
-            with np.errstate(invalid="ignore", divide="ignore"):
-                pick, pool = self.fit._cold_search(frame, mask_signed_distance(self._obs), self._obs)
-                out = [self._solution(pick)]
-                rest = sorted((self._solution(r) for r in pool), key=lambda m: m.cost)
-            lead = out[0]
-            if lead.z is not None:
-                out += [m for m in rest if m.z is not None and not _near(m.z, lead.z, 0.05)]
-                return out
         starts = self._grid_starts(sdf, k=self.cold_starts)
         if hasattr(self.fit, "_skeleton_starts"):
             try:
