@@ -14,10 +14,10 @@ from __future__ import annotations
 import argparse
 import time
 
-import cv2
 import numpy as np
 
 from poseflex_classic.arm import PCCPose, canonical_array, wrap_angle
+from poseflex_classic.bench import parse_timing_args
 from poseflex_classic.estimators import FlexFrame, available, get_flex
 from poseflex_classic.metrics import flex_errors_deg, format_flex_table, summarize_flex
 from poseflex_classic.scene import default_scene
@@ -53,12 +53,7 @@ def main():
     ap.add_argument("--only", choices=["clean", "mask-noise", "occlusion", "warm"], default=None,
                     help="run one condition only")
     ap.add_argument("--no-skeleton", action="store_true", help="do not run the skeleton beside the fit")
-    ap.add_argument(
-        "--cv-threads", type=int, default=1,
-        help="OpenCV worker threads (default 1: CPU time then counts no idle spinning of its pool)",
-    )
-    args = ap.parse_args()
-    cv2.setNumThreads(args.cv_threads)
+    args = parse_timing_args(ap)
     scene = default_scene()
     fit = SilhouetteFitEstimator(scene)
     others = {} if args.no_skeleton else {m: get_flex(m)(scene) for m in available("flex") if m == "skeleton"}

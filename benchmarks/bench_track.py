@@ -16,9 +16,9 @@ from __future__ import annotations
 import argparse
 import time
 
-import cv2
 import numpy as np
 
+from poseflex_classic.bench import parse_timing_args
 from poseflex_classic.estimators import FlexFrame
 from poseflex_classic.metrics import flex_errors_deg
 from poseflex_classic.scene import default_scene
@@ -104,12 +104,7 @@ def main():
     ap.add_argument("--T", type=int, default=150)
     ap.add_argument("--seed", type=int, default=500)
     ap.add_argument("--plot", default="docs/track.png")
-    ap.add_argument(
-        "--cv-threads", type=int, default=1,
-        help="OpenCV worker threads (default 1: CPU time then counts no idle spinning of its pool)",
-    )
-    args = ap.parse_args()
-    cv2.setNumThreads(args.cv_threads)
+    args = parse_timing_args(ap)
     scene = default_scene()
     fit = SilhouetteFitEstimator(scene)
     online = TrackingEstimator(scene)

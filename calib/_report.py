@@ -152,6 +152,20 @@ def format_report(cal: Calibration, *, grid: tuple[int, int] = (8, 6)) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _image_axes(ax, w, h):
+    """Axes in image pixels: x right, y down, square pixels."""
+    ax.set_xlim(0, w)
+    ax.set_ylim(h, 0)
+    ax.set_aspect("equal")
+
+
+def _save(plt, fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
 def plot_report(cal: Calibration, out_dir, *, prefix: str = "calib") -> list[Path]:
     """Write per-view errors, residual vectors and coverage plots as PNG; return their paths."""
     import matplotlib
@@ -176,10 +190,7 @@ def plot_report(cal: Calibration, out_dir, *, prefix: str = "calib") -> list[Pat
     ax.set_ylabel("view RMS (px)")
     ax.set_title("per-view reprojection error (red: outlier)")
     ax.legend()
-    fig.tight_layout()
-    paths.append(out_dir / f"{prefix}_view_errors.png")
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
+    paths.append(_save(plt, fig, out_dir / f"{prefix}_view_errors.png"))
 
     fig, ax = plt.subplots(figsize=(7, 7 * h / w))
     uv = np.concatenate([v.uv_px for v in cal.views])
@@ -195,26 +206,16 @@ def plot_report(cal: Calibration, out_dir, *, prefix: str = "calib") -> list[Pat
         scale=1 / scale,
         width=0.002,
     )
-    ax.set_xlim(0, w)
-    ax.set_ylim(h, 0)
-    ax.set_aspect("equal")
+    _image_axes(ax, w, h)
     ax.set_title(f"residuals (projected - detected), x{scale:.0f}")
-    fig.tight_layout()
-    paths.append(out_dir / f"{prefix}_residuals.png")
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
+    paths.append(_save(plt, fig, out_dir / f"{prefix}_residuals.png"))
 
     fig, ax = plt.subplots(figsize=(7, 7 * h / w))
     counts = grid_coverage(uv, (w, h))
     ax.imshow(counts > 0, extent=(0, w, h, 0), cmap="Greens", alpha=0.35, vmin=0, vmax=1.5)
     for v in cal.views:
         ax.plot(v.uv_px[:, 0], v.uv_px[:, 1], ".", ms=2)
-    ax.set_xlim(0, w)
-    ax.set_ylim(h, 0)
-    ax.set_aspect("equal")
+    _image_axes(ax, w, h)
     ax.set_title(f"coverage: {np.count_nonzero(counts)} of {counts.size} cells")
-    fig.tight_layout()
-    paths.append(out_dir / f"{prefix}_coverage.png")
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
+    paths.append(_save(plt, fig, out_dir / f"{prefix}_coverage.png"))
     return paths

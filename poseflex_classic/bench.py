@@ -17,7 +17,26 @@ from .scene import default_scene
 from .sequence import simulate_sequence
 from .simulate import simulate_frames
 
-__all__ = ["CONDITIONS", "PAPER_SKL_MEAN_DEG", "flex_section", "run_flex_bench"]
+__all__ = ["CONDITIONS", "PAPER_SKL_MEAN_DEG", "flex_section", "parse_timing_args", "run_flex_bench"]
+
+
+def parse_timing_args(parser, argv=None):
+    """Parse a benchmark script's arguments, with ``--cv-threads``, and pin OpenCV's pool to it.
+
+    With one thread (the default) CPU time (``time.process_time``) counts no idle spinning of
+    OpenCV's worker pool.
+    """
+    import cv2
+
+    parser.add_argument(
+        "--cv-threads",
+        type=int,
+        default=1,
+        help="OpenCV worker threads (default 1: CPU time then counts no idle spinning of its pool)",
+    )
+    args = parser.parse_args(argv)
+    cv2.setNumThreads(args.cv_threads)
+    return args
 
 CONDITIONS = (
     ("G1", "G1", None),

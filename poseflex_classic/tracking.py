@@ -752,6 +752,7 @@ class TrackingEstimator(FlexEstimator):
 
     def _prepare(self, frame: FlexFrame):
         """The frame's distance image for the fit's solver, or ``(None, reason)``."""
+        self._obs = None  # the cleaned mask of this frame only
         if frame.error:
             return None, frame.error
         if frame.mask is None:

@@ -125,21 +125,8 @@ def test_undistort_command(tmp_path, mild_image_dir):
 
     cam = Camera.from_focal(260.0, 320, 240, dist=(-0.12, 0.05, 0, 0, 0))
     write_calibration(tmp_path / "cam.json", cam, format="json")
-    rc = main(
-        [
-            "undistort",
-            str(mild_image_dir),
-            "--camera",
-            str(tmp_path / "cam.json"),
-            "--out",
-            str(tmp_path / "u"),
-            "--alpha",
-            "1",
-            "--write-camera",
-            str(tmp_path / "new.yaml"),
-            "--no-progress",
-        ]
-    )
+    base = ["undistort", str(mild_image_dir), "--camera", str(tmp_path / "cam.json"), "--out", str(tmp_path / "u")]
+    rc = main([*base, "--alpha", "1", "--write-camera", str(tmp_path / "new.yaml"), "--no-progress"])
     assert rc == 0
     outs = sorted((tmp_path / "u").glob("*.png"))
     assert len(outs) == 10 and cv2.imread(str(outs[0])).shape[:2] == (240, 320)
@@ -147,18 +134,4 @@ def test_undistort_command(tmp_path, mild_image_dir):
 
     new = read_camera_file(tmp_path / "new.yaml")
     assert np.all(new.dist == 0) and new.fx < cam.fx  # alpha 1 keeps every source pixel
-    assert (
-        main(
-            [
-                "undistort",
-                str(mild_image_dir),
-                "--camera",
-                str(tmp_path / "cam.json"),
-                "--out",
-                str(tmp_path / "u"),
-                "--alpha",
-                "2",
-            ]
-        )
-        == 2
-    )
+    assert main([*base, "--alpha", "2"]) == 2

@@ -11,27 +11,16 @@ from poseflex_classic.cli import main
 from poseflex_classic.markers.dataset import read_estimate_csv, read_joints_csv, trajectory
 
 
+def _simulate_argv(out):
+    """A tiny j3 dataset: 3 frames, 22 mm markers at 60 cm, seed 4."""
+    opts = "--experiment j3 --n 3 --marker-size 22 --distance 600 --seed 4 --no-progress"
+    return ["simulate", "markers", "--out", str(out), *opts.split()]
+
+
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("markers") / "ds"
-    argv = [
-        "simulate",
-        "markers",
-        "--out",
-        str(out),
-        "--experiment",
-        "j3",
-        "--n",
-        "3",
-        "--marker-size",
-        "22",
-        "--distance",
-        "600",
-        "--seed",
-        "4",
-        "--no-progress",
-    ]
-    assert main(argv) == 0
+    assert main(_simulate_argv(out)) == 0
     return out
 
 
@@ -46,24 +35,7 @@ def test_simulate_writes_a_spec_dataset(dataset, tmp_path):
     assert frames == ["00000", "00001", "00002"] and q.shape == (3, 3)
     assert (dataset / "joints.csv").read_text().splitlines()[0] == "frame,q_1,q_2,q_3"
     again = tmp_path / "again"
-    argv = [
-        "simulate",
-        "markers",
-        "--out",
-        str(again),
-        "--experiment",
-        "j3",
-        "--n",
-        "3",
-        "--marker-size",
-        "22",
-        "--distance",
-        "600",
-        "--seed",
-        "4",
-        "--no-progress",
-    ]
-    assert main(argv) == 0
+    assert main(_simulate_argv(again)) == 0
     for name in ("00000.png", "00002.png"):
         assert (again / "images" / name).read_bytes() == (dataset / "images" / name).read_bytes()
     assert (again / "joints.csv").read_bytes() == (dataset / "joints.csv").read_bytes()
