@@ -36,7 +36,7 @@ import numpy as np
 
 from .scene import Scene
 
-__all__ = ["SilhouetteModel", "build_silhouette_model", "ca_sinc"]
+__all__ = ["SilhouetteModel", "build_rim_model", "build_silhouette_model", "ca_sinc"]
 
 _SINC_SWITCH = 1e-3
 
@@ -308,3 +308,45 @@ def build_silhouette_model(
     if compile:
         with_jac = compiled(with_jac)
     return SilhouetteModel(s, n_samples, len(points3), with_jac, batch, n_batch)
+
+
+def build_rim_model(scene: Scene, *, n_rim: int = 16, step_mm: float = 1.0, compile: bool = True):
+    """Projected disc rims of the tube as a compiled CasADi function of the pose.
+
+    The discs and rims of :func:`poseflex_classic.render.render_mask_coarse` (discs every
+    ``step_mm`` along the backbone, ``n_rim`` points per rim, circumscribed so that the
+    polygon's mean radius is the tube's), through the same camera model: the fit tests which of
+    its outline points the model's own silhouette hides without drawing that mask.
+
+    Returns
+    -------
+    fn : casadi.Function
+        ``q -> packed``: ``u (K n)``, ``v (K n)``, the normalised squared radius before
+        distortion ``r2 (K n)`` and the depth ``z (K n)``, disc-major.
+    K : int
+        Number of discs.
+    """
+    arm, cam = scene.arm, scene.camera
+    n = arm.n_segments
+    K = max(int(np.ceil(arm.length / step_mm)) + 1, 2)
+    s = np.linspace(0.0, arm.length, K)
+    q = ca.SX.sym("q", n + 2)
+    pts, tans = arm_points_symbolic(arm, q, s)
+    Rc = ca.DM(scene.T_cam_robot[:3, :3])
+    tc = ca.DM(scene.T_cam_robot[:3, 3])
+    binormal = Rc @ (_rotation_yaw_roll(q[n], q[n + 1]) @ ca.DM([0.0, 0.0, 1.0]))
+    a = np.linspace(0.0, 2.0 * np.pi, int(n_rim), endpoint=False)
+    rr = arm.radius / np.sqrt(np.cos(np.pi / int(n_rim)))
+    us, vs, r2s, zs = [], [], [], []
+    for p, t in zip(pts, tans, strict=True):
+        c = Rc @ p + tc
+        normal = ca.cross(binormal, Rc @ t)
+        for ak in a:
+            uv, r2, z = _distort(cam, c + rr * (float(np.cos(ak)) * normal + float(np.sin(ak)) * binormal))
+            us.append(uv[0])
+            vs.append(uv[1])
+            r2s.append(r2)
+            zs.append(z)
+    flat = ca.cse(ca.vertcat(*us, *vs, *r2s, *zs))
+    fn = ca.Function("rims", [q], [flat], ["q"], ["packed"])
+    return (compiled(fn) if compile else fn), K

@@ -41,7 +41,8 @@ Initialisation, in order of preference:
 Which model points lie on the outline is decided per solve (and again when the active set
 changes): a backbone centre is hidden when it falls inside a capsule of another part of the
 projected tube; an edge point or the tip cap when it lies more than ``cover_margin_px`` inside
-the model's own mask, rendered coarsely at the current pose (about a millisecond). The capsule
+the model's own silhouette at the current pose (the union of the convex hulls of consecutive
+projected disc rims, tested without drawing it: about 0.1 ms). The capsule
 test alone misses where the tube is foreshortened (a distal segment bending away from or toward
 the camera runs inside the silhouette of nearer parts), and there the true pose costs more than
 a wrong one. Points beyond the image's edge (up to ``_PAD / 2``) count one-sided too, so that a
@@ -51,6 +52,9 @@ The outline cost leaves distinct basins of near-equal cost (the distal bend towa
 the camera moves the outline by a pixel or two); of the finished solutions within
 ``select_ratio`` of the best cost, the one whose rendered mask differs from the observed one in
 the fewest pixels is kept (:meth:`SilhouetteFitEstimator.pixel_misfit`).
+
+The residuals, the cover tests and the Levenberg-Marquardt algebra run in compiled kernels
+(:mod:`poseflex_classic._fit_kernel`, numba) around CasADi's compiled model.
 
 The data side is cleaned first (:func:`clean_mask`): small blobs dropped, holes filled, and the
 outermost pixels replicated from inside, since a mask that loses them (as the ``mask-noise``
@@ -64,10 +68,11 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from . import _fit_kernel as _k
 from .arm import PCCPose, wrap_angle
-from .casadi_model import build_silhouette_model
+from .casadi_model import build_rim_model, build_silhouette_model
 from .estimators import FlexEstimator, FlexFrame, FlexResult, available, get_flex
-from .render import render_coverage, render_mask_coarse
+from .render import _NEAR_MM, render_coverage
 
 __all__ = ["SilhouetteFitEstimator", "fit_result_arrays", "mask_signed_distance", "signed_distance_crop"]
 
@@ -158,29 +163,6 @@ def signed_distance_crop(mask, *, pad: int = 48, margin: int = 24, border: int =
     return sdf
 
 
-def _bilinear(img, u, v):
-    """Values and gradients of the bilinear interpolant of ``img`` at (u, v) (array coordinates)."""
-    H, W = img.shape
-    u = np.clip(u, 0.0, W - 1.001)
-    v = np.clip(v, 0.0, H - 1.001)
-    u0 = np.floor(u).astype(np.intp)
-    v0 = np.floor(v).astype(np.intp)
-    a, b = u - u0, v - v0
-    f00 = img[v0, u0]
-    f01 = img[v0, u0 + 1]
-    f10 = img[v0 + 1, u0]
-    f11 = img[v0 + 1, u0 + 1]
-    val = (1 - b) * ((1 - a) * f00 + a * f01) + b * ((1 - a) * f10 + a * f11)
-    du = (1 - b) * (f01 - f00) + b * (f11 - f10)
-    dv = (1 - a) * (f10 - f00) + a * (f11 - f01)
-    return val, du, dv
-
-
-def _huber(r, c):
-    a = np.abs(r)
-    return np.where(a <= c, 0.5 * r * r, c * (a - 0.5 * c))
-
-
 def clean_mask(mask, *, min_blob_px: int = 60, border: int = 3, max_hole_px: int = 80) -> np.ndarray:
     """Mask without blobs smaller than ``min_blob_px`` and with enclosed holes filled.
 
@@ -261,8 +243,8 @@ class SilhouetteFitEstimator(FlexEstimator):
         When the fit from the skeleton's starts has an RMS residual below this, the coarse grid
         of starts is skipped (0: never).
     exact_cover : bool
-        Decide which edge points the model's own tube hides from a coarse render of the model's
-        mask (:meth:`_covered_exact`) rather than from capsules around the backbone.
+        Decide which edge points the model's own tube hides from the model's silhouette
+        (:meth:`_covered_exact`) rather than from capsules around the backbone.
     select_ratio : float
         Distinct basins whose cost is within this factor of the lowest are told apart by their
         rendered masks (:meth:`pixel_misfit`).
@@ -348,37 +330,41 @@ class SilhouetteFitEstimator(FlexEstimator):
         seg = np.arange(M - 1)
         self._near = (seg[None, :] >= own[:, None] - 2) & (seg[None, :] <= own[:, None] + 1)
         a = np.linspace(0.0, 2.0 * np.pi, 8, endpoint=False)
-        self._ring = np.column_stack([np.cos(a), np.sin(a)])
+        self._ring_u = np.cos(a) * (self.cover_margin_px + 1.0)
+        self._ring_v = np.sin(a) * (self.cover_margin_px + 1.0)
         self._r2max = 0.95 * scene.camera.max_valid_radius() ** 2
-        self._evaluate = self._make_evaluator()
+        self._buffers = []
+        self._evaluate = self._make_evaluator(self.model.silhouette)
+        rims, self._n_disc = build_rim_model(scene, n_rim=16, step_mm=1.0)
+        self._evaluate_rims = self._make_evaluator(rims)
+        self._own = own.astype(np.int64)
+        self._r2_rims = (0.98 * scene.camera.max_valid_radius()) ** 2
+        self._nq = self.n + 2
         H, W = scene.camera.shape
         self._W, self._H = W, H
 
     # ------------------------------------------------------------------ set-up
 
-    def _make_evaluator(self):
-        """Evaluate the model through CasADi's zero-copy buffer (no DM conversion per call)."""
-        fn = self.model.silhouette
+    def _make_evaluator(self, fn):
+        """Evaluate ``fn`` (one input, one output) through CasADi's zero-copy buffer, dense."""
         try:
             buf, ev = fn.buffer()
         except (AttributeError, RuntimeError, NotImplementedError):
-            return lambda q: np.asarray(fn(q)).ravel()
+            return lambda q: np.asarray(fn(q), dtype=float).ravel()
         q_in = np.zeros(fn.nnz_in(0))
         out = np.zeros(fn.nnz_out(0))
         buf.set_arg(0, memoryview(q_in))
         buf.set_res(0, memoryview(out))
         sp = fn.sparsity_out(0)
-        rows = np.asarray(sp.row(), dtype=np.intp)
+        rows = np.asarray(sp.row(), dtype=np.int64)
         size = sp.size1()
+        self._buffers.append((buf, q_in, out))  # keep the memory the buffer points into alive
 
         def evaluate(q):
             q_in[:] = q
             ev()
-            dense = np.zeros(size)
-            dense[rows] = out
-            return dense
+            return _k.scatter(out, rows, size)
 
-        self._buffer = (buf, q_in, out)  # keep the memory the buffer points into alive
         return evaluate
 
     def _start_grid(self) -> np.ndarray:
@@ -413,82 +399,66 @@ class SilhouetteFitEstimator(FlexEstimator):
         act[:M] = ok[:M] & ok[M : 2 * M] & ok[2 * M : 3 * M]
         return act.astype(float)
 
-    def _covered(self, uv, half, rows=None):
-        """Points the model's own tube hides (inside another part's projected silhouette).
+    def _covered(self, x):
+        """Points the model's own tube hides by the capsule test, from the packed output ``x``.
 
-        ``uv`` (..., 2, P) and ``half`` (..., M) give flags of shape (..., P); ``rows`` selects
-        which of the model's points ``uv`` holds (all by default).
+        A point is hidden when it falls inside a capsule of another part of the projected tube
+        (radius: the half-width less ``cover_margin_px``; the capsules next to its own sample do
+        not count).
         """
-        M = self.model.n_samples
-        c = np.swapaxes(uv[..., :, :M], -1, -2)  # (..., M, 2)
-        a, b = c[..., :-1, :], c[..., 1:, :]
-        ab = b - a
-        L2 = np.maximum(np.sum(ab * ab, -1), 1e-9)  # (..., M-1)
-        pts = np.swapaxes(uv, -1, -2)[..., :, None, :]  # (..., P, 1, 2)
-        rel = pts - a[..., None, :, :]  # (..., P, M-1, 2)
-        t = np.clip(np.sum(rel * ab[..., None, :, :], -1) / L2[..., None, :], 0, 1)
-        d = rel - t[..., None] * ab[..., None, :, :]
-        dist2 = np.sum(d * d, -1)
-        rad = (1 - t) * half[..., None, :-1] + t * half[..., None, 1:] - self.cover_margin_px
-        near = self._near if rows is None else self._near[rows]
-        inside = (dist2 < np.maximum(rad, 0) ** 2) & ~near
-        return np.any(inside, axis=-1)
+        M, P = self.model.n_samples, self.model.n_points
+        u, v = x[0 : 2 * P : 2], x[1 : 2 * P : 2]
+        cu, cv = u[:M].copy(), v[:M].copy()
+        return _k.capsule_cover(u.copy(), v.copy(), self._own, cu, cv, self._half(x), self.cover_margin_px)
 
-    def _covered_exact(self, q, uv, half):
-        """Points inside the model's own silhouette, from a coarse render of the model's mask.
+    def _half(self, x):
+        P, M = self.model.n_points, self.model.n_samples
+        o = 2 * P + 2 * P * self._nq
+        return x[o : o + M].copy()
+
+    def _covered_exact(self, q, x):
+        """Points hidden by the model's own silhouette, without drawing it.
 
         The capsule test of :meth:`_covered` is kept for the backbone centres (whose residual
         needs the half-width along the axis). For the edge points and the tip cap it misses
         where the tube is foreshortened (the arm bending away from or toward the camera): the
         distal edge points then lie well inside the silhouette of nearer parts and must only be
-        inside the mask. Here an edge point is hidden when it lies deeper than
-        ``cover_margin_px`` inside the mask rendered at the pose (1x sampling, 16-point rims,
-        1 mm discs: about a millisecond), which is exact up to the render's pixel.
+        inside the mask. Here an edge point is hidden when every pixel centre on a ring of
+        radius ``cover_margin_px + 1`` around it lies in the model's silhouette at the pose: the
+        union of the convex hulls of consecutive disc rims (1 mm apart, 16 points each, the
+        pieces :func:`poseflex_classic.render.render_mask_coarse` fills), tested in
+        :func:`poseflex_classic._fit_kernel.hull_cover` (about 0.1 ms). It agrees with the
+        ring test on that rendered mask for 99.9 % of the points of random poses.
         """
-        M = self.model.n_samples
-        covered = np.zeros(uv.shape[1], dtype=bool)
-        covered[:M] = self._covered(uv[:, :M], half, rows=slice(0, M))
-        m = render_mask_coarse(self.scene, q, n_rim=16, step_mm=1.0)
-        if not m.any():
-            return covered
-        # hidden: the model's mask holds every pixel on a ring of radius margin + 1 around it
-        H, W = m.shape
-        ring = self._ring * (self.cover_margin_px + 1.0)
-        u = np.rint(uv[0, M:, None] + ring[:, 0]).astype(np.intp)
-        v = np.rint(uv[1, M:, None] + ring[:, 1]).astype(np.intp)
-        ok = (u >= 0) & (u < W) & (v >= 0) & (v < H)
-        hit = np.where(ok, m[np.clip(v, 0, H - 1), np.clip(u, 0, W - 1)], True)
-        covered[M:] = hit.all(axis=1)
+        M, P = self.model.n_samples, self.model.n_points
+        u, v = x[0 : 2 * P : 2], x[1 : 2 * P : 2]
+        cu, cv = u[:M].copy(), v[:M].copy()
+        covered = np.zeros(P, dtype=bool)
+        covered[:M] = _k.capsule_cover(cu, cv, self._own[:M], cu, cv, self._half(x), self.cover_margin_px)
+        r = self._evaluate_rims(q)
+        K = self._n_disc
+        Kn = r.size // 4
+        ru, rv = r[:Kn].reshape(K, -1), r[Kn : 2 * Kn].reshape(K, -1)
+        seen = (r[3 * Kn :] > _NEAR_MM) & (r[2 * Kn : 3 * Kn] < self._r2_rims)
+        ok = np.all(seen.reshape(K, -1), axis=1)
+        covered[M:] = _k.hull_cover(
+            ru, rv, ok, u[M:].copy(), v[M:].copy(), self._ring_u, self._ring_v, self._W, self._H, 0.5
+        )
         return covered
 
     def _residuals(self, q, sdf, covered=None):
         """Residuals, Jacobian, active flags and the covered flags used."""
-        uv, Juv, half, J_half, r2, z = self.model.unpack(self._evaluate(q))
-        val, du, dv = _bilinear(sdf, uv[0] + _PAD, uv[1] + _PAD)
-        M = self.model.n_samples
+        x = self._evaluate(q)
         if covered is None:
-            covered = self._covered_exact(q, uv, half) if self.exact_cover else self._covered(uv, half)
-        res = val.astype(float)
-        J = du[:, None] * Juv[0::2] + dv[:, None] * Juv[1::2]
-        # a point beyond the image's edge is not seen: like a hidden one, it need only lie
-        # inside the mask's extension (the signed distance image replicates the border)
-        one_sided = covered | ~self._in_image(uv)
-        # a centre's half-width term needs both its edge points seen
-        one_sided[:M] |= one_sided[M : 2 * M] | one_sided[2 * M : 3 * M]
-        free_c = ~one_sided[:M]
-        res[:M][free_c] += half[free_c]
-        J[:M][free_c] += J_half[free_c]
-        # a hidden point need only lie inside the mask: one-sided
-        hinge = one_sided & (res < 0)
-        res[hinge] = 0.0
-        J[hinge] = 0.0
-        return res, J, self._active(uv, r2, z), covered
+            covered = self._covered_exact(q, x) if self.exact_cover else self._covered(x)
+        res, J, act = _k.residuals(
+            x, self._nq, self.model.n_samples, sdf, covered, self._W, self._H, float(_PAD), self._r2max
+        )
+        return res, J, act, covered
 
     def _cost(self, res, act):
         """Huber cost over the active points, plus a fixed charge per inactive point."""
-        w = self._w
-        c = self.huber_px
-        return float(np.sum(w * act * _huber(res, c)) + np.sum(w * (1 - act)) * 0.5 * c * c)
+        return _k.huber_cost(res, act, self._w, self.huber_px)
 
     def _score_batch(self, Q, sdf):
         B = self.model.n_batch
@@ -499,23 +469,10 @@ class SilhouetteFitEstimator(FlexEstimator):
             if m < B:
                 chunk = np.vstack([chunk, np.repeat(chunk[-1:], B - m, axis=0)])
             uvf, half = self.model.silhouette_batch(chunk.T)
-            uvf = np.asarray(uvf)
-            half = np.asarray(half)
-            u, v = uvf[0::2], uvf[1::2]  # (P, B)
-            val, _, _ = _bilinear(sdf, u + _PAD, v + _PAD)
-            M = self.model.n_samples
-            cov = self._covered(np.stack([u.T, v.T], axis=1), half.T).T  # (P, B)
-            inside = (u >= 0) & (u <= self._W - 1) & (v >= 0) & (v <= self._H - 1)
-            one_sided = cov | ~inside
-            one_sided[:M] |= ~inside[M : 2 * M] | ~inside[2 * M : 3 * M]
-            val[:M] += np.where(one_sided[:M], 0.0, half)
-            val[one_sided & (val < 0)] = 0.0
-            e = 0.5 * _PAD
-            near = (u >= -e) & (u <= self._W - 1 + e) & (v >= -e) & (v <= self._H - 1 + e)
-            near[:M] &= near[M : 2 * M] & near[2 * M : 3 * M]
-            c = self.huber_px
-            w = self._w[:, None]
-            cost = np.sum(w * near * _huber(val, c), 0) + np.sum(w * ~near, 0) * 0.5 * c * c
+            cost = _k.batch_costs(
+                np.asarray(uvf), np.asarray(half), sdf, self._w, self.huber_px,
+                self._W, self._H, float(_PAD), self.cover_margin_px,
+            )
             costs[k : k + m] = cost[:m]
         return costs
 
@@ -534,19 +491,14 @@ class SilhouetteFitEstimator(FlexEstimator):
         for _outer in range(3):
             for _ in range(max_iter):
                 it += 1
-                a = np.abs(res)
-                wr = w * act * np.where(a <= c, 1.0, c / np.maximum(a, 1e-12))
-                A = (J * wr[:, None]).T @ J
-                g = J.T @ (wr * res)
+                A, g = _k.normal_equations(J, res, act, w, c)
                 improved = False
                 for _try in range(6):
-                    D = np.diag(np.diag(A)) * lam + 1e-9 * np.eye(len(q))
                     try:
-                        dq = -np.linalg.solve(A + D, g)
+                        q_new = _k.damped_step(A, g, lam, q, self.lower, self.upper)
                     except np.linalg.LinAlgError:
                         lam *= 10
                         continue
-                    q_new = np.clip(q + dq, self.lower, self.upper)
                     res_n, J_n, _, _ = self._residuals(q_new, sdf, cov)
                     cost_n = self._cost(res_n, act)
                     if cost_n < cost:

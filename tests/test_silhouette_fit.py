@@ -218,8 +218,7 @@ def test_foreshortened_distal_edge_points_are_hidden(est):
     res, _, act, _ = est._residuals(q, sdf)
     seen = res[edge][act[edge] > 0]
     assert np.sqrt(np.mean(seen**2)) < 0.6 and np.abs(seen).max() < 2.0
-    uv, _, half, _, _, _ = est.model.unpack(est._evaluate(q))
-    res_c, _, act_c, _ = est._residuals(q, sdf, covered=est._covered(uv, half))
+    res_c, _, act_c, _ = est._residuals(q, sdf, covered=est._covered(est._evaluate(q)))
     assert np.abs(res_c[edge][act_c[edge] > 0]).max() > 4.0  # the capsule test alone misses them
 
 
