@@ -193,11 +193,20 @@ def _cross(ou, ov, au, av, bu, bv):
 
 
 @njit(cache=True)
-def _hull(pu, pv):
-    """Convex hull (Andrew's monotone chain), counter-clockwise in image axes, as index list."""
+def _hull(pu, pv, order, h):
+    """Convex hull (Andrew's monotone chain) of the points, counter-clockwise in image axes.
+
+    ``order`` and ``h`` are scratch arrays (``n`` and ``2 n + 1``); returns the hull's vertex
+    count, its indices in ``h[:count]``.
+    """
     n = pu.size
-    order = np.argsort(pu + 1e-9 * pv)
-    h = np.empty(2 * n + 1, np.int64)
+    for i in range(n):  # insertion sort by (u, v): n is small
+        order[i] = i
+        j = i
+        while j > 0 and (pu[order[j - 1]] > pu[i] or (pu[order[j - 1]] == pu[i] and pv[order[j - 1]] > pv[i])):
+            order[j] = order[j - 1]
+            j -= 1
+        order[j] = i
     k = 0
     for ii in range(n):
         i = order[ii]
@@ -212,7 +221,7 @@ def _hull(pu, pv):
             k -= 1
         h[k] = i
         k += 1
-    return h[: k - 1]
+    return k - 1
 
 
 @njit(cache=True)
@@ -227,14 +236,17 @@ def hull_cover(ru, rv, ok, pu, pv, ring_u, ring_v, W, H, tol):
     K, n = ru.shape
     Q = pu.size
     out = np.zeros(Q, np.bool_)
-    # hulls of the pieces: vertices, bounding boxes
-    hu = np.empty((K, 2 * n))
-    hv = np.empty((K, 2 * n))
+    # the pieces: each hull edge as a unit inward normal and offset, and a bounding box
+    nu = np.empty((K, 2 * n))
+    nv = np.empty((K, 2 * n))
+    off = np.empty((K, 2 * n))
     hn = np.zeros(K, np.int64)
     box = np.empty((K, 4))
     n_piece = 0
     bu = np.empty(2 * n)
     bv = np.empty(2 * n)
+    order = np.empty(2 * n, np.int64)
+    h = np.empty(4 * n + 1, np.int64)
     for k in range(K - 1):
         if not (ok[k] and ok[k + 1]):
             continue
@@ -243,12 +255,20 @@ def hull_cover(ru, rv, ok, pu, pv, ring_u, ring_v, W, H, tol):
             bv[j] = rv[k, j]
             bu[n + j] = ru[k + 1, j]
             bv[n + j] = rv[k + 1, j]
-        idx = _hull(bu, bv)
-        m = idx.size
+        m = _hull(bu, bv, order, h)
+        e = 0
         for j in range(m):
-            hu[n_piece, j] = bu[idx[j]]
-            hv[n_piece, j] = bv[idx[j]]
-        hn[n_piece] = m
+            a, b = h[j], h[j + 1 if j + 1 < m else 0]
+            eu, ev = bu[b] - bu[a], bv[b] - bv[a]
+            L = math.sqrt(eu * eu + ev * ev)
+            if L <= 0.0:
+                continue
+            # signed distance of (u, v) to the edge's line, positive inside: nu u + nv v - off
+            nu[n_piece, e] = -ev / L
+            nv[n_piece, e] = eu / L
+            off[n_piece, e] = (-ev * bu[a] + eu * bv[a]) / L - tol
+            e += 1
+        hn[n_piece] = e
         box[n_piece, 0] = np.min(bu) - tol
         box[n_piece, 1] = np.max(bu) + tol
         box[n_piece, 2] = np.min(bv) - tol
@@ -257,7 +277,32 @@ def hull_cover(ru, rv, ok, pu, pv, ring_u, ring_v, W, H, tol):
     if n_piece == 0:
         return out
     R = ring_u.size
+    reach = 0.0
+    for r in range(R):
+        reach = max(reach, abs(ring_u[r]), abs(ring_v[r]))
+    reach += 0.5
+    cand = np.empty(n_piece, np.int64)
     for i in range(Q):
+        # the pieces whose box meets the point's ring
+        nc = 0
+        for p in range(n_piece):
+            if pu[i] + reach < box[p, 0] or pu[i] - reach > box[p, 1]:
+                continue
+            if pv[i] + reach < box[p, 2] or pv[i] - reach > box[p, 3]:
+                continue
+            cand[nc] = p
+            nc += 1
+        if nc == 0:
+            # no piece near: hidden only when the whole ring is off the image
+            hidden = True
+            for r in range(R):
+                u = np.rint(pu[i] + ring_u[r])
+                v = np.rint(pv[i] + ring_v[r])
+                if not (u < 0 or u > W - 1 or v < 0 or v > H - 1):
+                    hidden = False
+                    break
+            out[i] = hidden
+            continue
         hidden = True
         for r in range(R):
             u = np.rint(pu[i] + ring_u[r])
@@ -265,21 +310,13 @@ def hull_cover(ru, rv, ok, pu, pv, ring_u, ring_v, W, H, tol):
             if u < 0 or u > W - 1 or v < 0 or v > H - 1:
                 continue  # off the image: does not reveal the point
             hit = False
-            for p in range(n_piece):
+            for c in range(nc):
+                p = cand[c]
                 if u < box[p, 0] or u > box[p, 1] or v < box[p, 2] or v > box[p, 3]:
                     continue
-                m = hn[p]
                 inside = True
-                for j in range(m):
-                    j2 = j + 1 if j + 1 < m else 0
-                    eu = hu[p, j2] - hu[p, j]
-                    ev = hv[p, j2] - hv[p, j]
-                    L = math.sqrt(eu * eu + ev * ev)
-                    if L <= 0.0:
-                        continue
-                    # signed distance to the edge's line, positive inside (counter-clockwise)
-                    s = (eu * (v - hv[p, j]) - ev * (u - hu[p, j])) / L
-                    if s < -tol:
+                for j in range(hn[p]):
+                    if nu[p, j] * u + nv[p, j] * v < off[p, j]:
                         inside = False
                         break
                 if inside:

@@ -110,9 +110,20 @@ def mask_signed_distance(mask, *, pad: int = _PAD, border: int = 3) -> np.ndarra
         m = np.ascontiguousarray(m[b:-b, b:-b])
     if pad + b:
         m = cv2.copyMakeBorder(m, pad + b, pad + b, pad + b, pad + b, cv2.BORDER_REPLICATE)
-    inside = cv2.distanceTransform(m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     outside = cv2.distanceTransform(1 - m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    return np.where(m > 0, 0.5 - inside, outside - 0.5).astype(np.float32)
+    sdf = outside - np.float32(0.5)
+    rows = np.flatnonzero(m.any(axis=1))
+    if rows.size:
+        # inside distances only on the mask's box grown by a background ring: the nearest
+        # background pixel of an inside pixel is never beyond that ring, so this is exact
+        cols = np.flatnonzero(m.any(axis=0))
+        R0, R1 = max(rows[0] - 2, 0), min(rows[-1] + 3, m.shape[0])
+        C0, C1 = max(cols[0] - 2, 0), min(cols[-1] + 3, m.shape[1])
+        sub = np.ascontiguousarray(m[R0:R1, C0:C1])
+        inside = cv2.distanceTransform(sub, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        box = sdf[R0:R1, C0:C1]
+        box[sub > 0] = 0.5 - inside[sub > 0]
+    return sdf
 
 
 def signed_distance_crop(mask, *, pad: int = 48, margin: int = 24, border: int = 3) -> np.ndarray:

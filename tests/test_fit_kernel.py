@@ -173,3 +173,28 @@ def test_hull_cover_agrees_with_the_rendered_mask(est):
         hidden += int(ref.sum())
     assert hidden > 0.1 * total  # the poses do hide points
     assert differ <= 0.005 * total, (differ, total)
+
+
+def _sdf_ref(mask, pad=_PAD, border=3):
+    """Both distance transforms on the whole padded image."""
+    import cv2
+
+    m = np.ascontiguousarray(mask, dtype=np.uint8)[border:-border, border:-border]
+    m = cv2.copyMakeBorder(m, pad + border, pad + border, pad + border, pad + border, cv2.BORDER_REPLICATE)
+    inside = cv2.distanceTransform(m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    outside = cv2.distanceTransform(1 - m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return np.where(m > 0, 0.5 - inside, outside - 0.5).astype(np.float32)
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    q=pose_st,
+    holes=st.lists(st.tuples(st.integers(0, W - 1), st.integers(0, H - 1), st.integers(1, 30)), max_size=4),
+)
+def test_signed_distance_equals_whole_image_transforms(q, holes):
+    import cv2
+
+    m = render_mask_coarse(SCENE, q).astype(np.uint8)
+    for u, v, r in holes:  # blobs and holes away from the arm's box too
+        cv2.circle(m, (u, v), r, int(r % 2), -1)
+    np.testing.assert_array_equal(mask_signed_distance(m.astype(bool)), _sdf_ref(m.astype(bool)))
