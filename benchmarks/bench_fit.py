@@ -40,10 +40,23 @@ def within_sigma(truth, q, s):
     return [float(np.mean(np.abs(e[ok[:, j], j]) <= s[ok[:, j], j])) for j in range(e.shape[1])]
 
 
-def run(est, frames):
-    t0 = time.process_time()
-    res = [est.estimate(FlexFrame(f.name, mask=f.mask)) for f in frames]
-    return res, 1000 * (time.process_time() - t0) / len(frames)
+def run(est, frames, repeat=1):
+    """Results of the first pass and CPU ms/frame of every pass (the same frames each time)."""
+    times, res = [], None
+    for k in range(max(1, repeat)):
+        t0 = time.process_time()
+        out = [est.estimate(FlexFrame(f.name, mask=f.mask)) for f in frames]
+        times.append(1000 * (time.process_time() - t0) / len(frames))
+        if k == 0:
+            res = out
+    return res, times
+
+
+def fmt_ms(times):
+    """'min ms/frame (of n passes: ...)': the minimum is the least disturbed by other load."""
+    if len(times) == 1:
+        return f"{times[0]:.1f} ms/frame"
+    return f"{min(times):.1f} ms/frame (least of {len(times)} passes: " + ", ".join(f"{t:.1f}" for t in times) + ")"
 
 
 def main():
@@ -53,6 +66,7 @@ def main():
     ap.add_argument("--only", choices=["clean", "mask-noise", "occlusion", "warm"], default=None,
                     help="run one condition only")
     ap.add_argument("--no-skeleton", action="store_true", help="do not run the skeleton beside the fit")
+    ap.add_argument("--repeat", type=int, default=3, help="timed passes over the same frames (the least is printed)")
     args = parse_timing_args(ap)
     scene = default_scene()
     fit = SilhouetteFitEstimator(scene)
@@ -64,10 +78,10 @@ def main():
             simulate_frames(scene, group="G3", n=args.n, seed=args.seed + k, corrupt=corrupt)
         )
         truth = np.array([f.pose.as_array() for f in frames])
-        res, ms = run(fit, frames)
+        res, ms = run(fit, frames, args.repeat)
         q, s = fit_result_arrays(res, 4)
         print(format_flex_table(summarize_flex(truth, q), title=f"-- fit, {label} --"))
-        print(f"cold: {ms:.1f} ms/frame")
+        print(f"cold: {fmt_ms(ms)}")
         frac = within_sigma(truth, q, s)
         print(
             "within 1 sigma (alpha beta gamma delta): " + " ".join(f"{100 * x:.0f}%" for x in frac)
@@ -75,10 +89,10 @@ def main():
         med = np.nanmedian(s, axis=0)
         print("median sigma (deg): " + " ".join(f"{np.degrees(x):.2f}" for x in med))
         for m, est in others.items():
-            r2, ms2 = run(est, frames)
+            r2, ms2 = run(est, frames, args.repeat)
             q2, _ = fit_result_arrays(r2, 4)
             print(format_flex_table(summarize_flex(truth, q2), title=f"-- {m}, {label} --"))
-            print(f"{m}: {ms2:.1f} ms/frame")
+            print(f"{m}: {fmt_ms(ms2)}")
             both = np.all(np.isfinite(q2), axis=1) & np.all(np.isfinite(q), axis=1)
             e_fit = flex_errors_deg(truth[both], q[both])
             e_oth = flex_errors_deg(truth[both], q2[both])
@@ -100,18 +114,22 @@ def main():
         [0.7 + 0.2 * np.sin(3 * tt), -0.3 + 0.3 * tt, 0.1 * np.cos(2 * tt), -1.0 + 1.5 * tt]
     )
     frames = list(simulate_frames(scene, poses=poses, seed=7))
-    results, prev = [], PCCPose.from_array(poses[0])
-    t0 = time.process_time()
-    for f in frames:
-        r = fit.estimate(FlexFrame(f.name, mask=f.mask), init=prev)
-        results.append(r)
-        if r.ok:
-            prev = r.pose
-    ms = 1000 * (time.process_time() - t0) / T
+    times, results = [], None
+    for k in range(max(1, args.repeat)):
+        out, prev = [], PCCPose.from_array(poses[0])
+        t0 = time.process_time()
+        for f in frames:
+            r = fit.estimate(FlexFrame(f.name, mask=f.mask), init=prev)
+            out.append(r)
+            if r.ok:
+                prev = r.pose
+        times.append(1000 * (time.process_time() - t0) / T)
+        if k == 0:
+            results = out
     q, _ = fit_result_arrays(results, 4)
     print(format_flex_table(summarize_flex(poses, q), title="-- fit, warm-started sequence --"))
     cold_runs = sum(r.extras.get("starts", 0) > 1 for r in results)
-    print(f"warm: {ms:.1f} ms/frame ({cold_runs} of {T} frames fell back to the cold path)")
+    print(f"warm: {fmt_ms(times)} ({cold_runs} of {T} frames fell back to the cold path)")
 
 
 if __name__ == "__main__":
