@@ -22,16 +22,20 @@ the weighted residual variance, times a factor per parameter (``sigma_scale``) f
 correlation of neighbouring boundary residuals and for the remaining model error, fitted on
 boundary-noise masks from held-out seeds (``benchmarks/calibrate_sigma.py``).
 
-Initialisation, in order of preference:
+Initialisation:
 
 1. a warm start, ``estimate(frame, init=pose)`` or the attribute ``estimator.init`` (a tracker
    sets it to its prediction before each frame; it is not cleared by the estimator). If the warm
    fit is poor (RMS residual above ``warm_accept_px``) the cold path runs as well;
-2. the skeleton estimator when it is registered (``"skeleton" in available("flex")``): its pose
-   and perturbations of the roll;
-3. on the cold path, unless the skeleton's start already fits to ``skip_grid_px``: a coarse
-   grid over roll and bends scored in one batched call; the best few distinct candidates are
-   refined;
+2. on the cold path, a coarse grid over roll and bends scored in one batched call; the best few
+   distinct candidates are refined;
+3. when the best of those fits worse than ``skip_skeleton_px`` (RMS), the skeleton estimator's
+   pose and perturbations of its roll, when it is registered (``"skeleton" in
+   available("flex")``). On clean masks the grid's fit is usually good already and the
+   skeleton (about a third of a cold fit's time) is skipped; on occluded or noisy masks it runs
+   and its starts compete. With ``grid_first=False`` the order is reversed (the skeleton's
+   starts first, the grid skipped when they fit to ``skip_grid_px``): slower and, on the
+   benchmark seeds, no more accurate;
 4. from the best cold solution, the distal bends restart across their range (``rescan_bends``):
    along beta the cost has separate basins (S-shapes, parts hidden behind the root), and the
    grid's three beta values often start in the wrong one;
@@ -250,9 +254,14 @@ class SilhouetteFitEstimator(FlexEstimator):
         A warm fit with an RMS residual above this also runs the cold path.
     rescan_bends : tuple of float
         Values the distal bends restart from, around the best cold solution (empty: none).
+    grid_first : bool
+        Start the cold path from the coarse grid and run the skeleton only when that fits worse
+        than ``skip_skeleton_px`` (the default); otherwise the skeleton's starts come first.
+    skip_skeleton_px : float
+        With ``grid_first``: the RMS residual (px) below which the skeleton is not run.
     skip_grid_px : float
-        When the fit from the skeleton's starts has an RMS residual below this, the coarse grid
-        of starts is skipped (0: never).
+        Without ``grid_first``: when the fit from the skeleton's starts has an RMS residual
+        below this, the coarse grid of starts is skipped (0: never).
     exact_cover : bool
         Decide which edge points the model's own tube hides from the model's silhouette
         (:meth:`_covered_exact`) rather than from capsules around the backbone.
@@ -296,6 +305,8 @@ class SilhouetteFitEstimator(FlexEstimator):
         escalate_misfit: float = 0.08,
         step_tol: float = 1e-4,
         cost_rtol: float = 0.0,
+        grid_first: bool = True,
+        skip_skeleton_px: float = 1.2,
 
     ) -> None:
         super().__init__(scene)
@@ -323,6 +334,8 @@ class SilhouetteFitEstimator(FlexEstimator):
         self.escalate_misfit = float(escalate_misfit)
         self.step_tol = float(step_tol)
         self.cost_rtol = float(cost_rtol)
+        self.grid_first = bool(grid_first)
+        self.skip_skeleton_px = float(skip_skeleton_px)
         arm = scene.arm
         self.n = arm.n_segments
         self._grid = self._start_grid()
@@ -603,7 +616,7 @@ class SilhouetteFitEstimator(FlexEstimator):
         return FlexResult(canon, "ok", cost, std, extras)
 
     def _cold(self, frame, sdf, obs=None):
-        """Best solution from the skeleton's starts, the coarse grid and the bend rescan.
+        """Best solution from the coarse grid, the skeleton's starts and the bend rescan.
 
         ``obs`` is the cleaned observed mask (``frame.mask`` cleaned when not given): the
         distinct basins whose outline costs are close are told apart by their rendered masks.
@@ -613,19 +626,29 @@ class SilhouetteFitEstimator(FlexEstimator):
         """
         if obs is None:
             obs = clean_mask(np.asarray(frame.mask, dtype=bool))
-        # the skeleton's starts first: when their best fits well, the grid is not needed
-        sk_runs = [self._solve(s, sdf, max_iter=6) for s in self._skeleton_starts(frame)]
-        finished = []
-        if sk_runs:
-            r = min(sk_runs, key=lambda r: r[1])
-            fin = self._solve(r[0], sdf)
-            fin = fin if fin[1] <= r[1] else r
-            if self._rms(fin) < self.skip_grid_px:
-                finished = [fin]
         starts = None
-        if not finished:
+        if self.grid_first:
+            # the grid's starts first: when their best fits well, the skeleton is not needed
             starts = self._grid_picks(sdf, self.n_starts + self.n_escalate)
-            finished = self._finish(sk_runs + [self._solve(s, sdf, max_iter=6) for s in starts[: self.n_starts]], sdf)
+            finished = self._finish([self._solve(s, sdf, max_iter=6) for s in starts[: self.n_starts]], sdf)
+            if self._rms(min(finished, key=lambda r: r[1])) >= self.skip_skeleton_px:
+                sk_runs = [self._solve(s, sdf, max_iter=6) for s in self._skeleton_starts(frame)]
+                finished += self._finish(sk_runs, sdf)
+        else:
+            # the skeleton's starts first: when their best fits well, the grid is not needed
+            sk_runs = [self._solve(s, sdf, max_iter=6) for s in self._skeleton_starts(frame)]
+            finished = []
+            if sk_runs:
+                r = min(sk_runs, key=lambda r: r[1])
+                fin = self._solve(r[0], sdf)
+                fin = fin if fin[1] <= r[1] else r
+                if self._rms(fin) < self.skip_grid_px:
+                    finished = [fin]
+            if not finished:
+                starts = self._grid_picks(sdf, self.n_starts + self.n_escalate)
+                finished = self._finish(
+                    sk_runs + [self._solve(s, sdf, max_iter=6) for s in starts[: self.n_starts]], sdf
+                )
         best = min(finished, key=lambda r: r[1])
         pick, misfit = self._select(finished + self._rescan_bends(best, sdf), obs)
         if self.n_escalate <= 0:

@@ -245,3 +245,18 @@ def test_escalation_recovers_a_roll_every_start_missed(est, q):
     assert r.ok
     err = flex_errors_deg(q[None], r.pose.as_array()[None])[0]
     assert np.all(err < 2.0), err
+
+
+def test_skeleton_runs_only_when_the_grid_fits_poorly(monkeypatch):
+    calls = []
+    est = SilhouetteFitEstimator(SCENE)
+    orig = est._skeleton_starts
+    monkeypatch.setattr(est, "_skeleton_starts", lambda frame: calls.append(1) or orig(frame))
+    mask = render_mask(SCENE, POSES[0])
+    r = est.estimate(FlexFrame("x", mask=mask))
+    assert r.ok and r.extras["rms_px"] < 1.2 and not calls  # clean: the grid's fit is good
+    est.skip_skeleton_px = 0.0  # every grid fit counts as poor: the skeleton's starts compete
+    r2 = est.estimate(FlexFrame("x", mask=mask))
+    assert r2.ok and calls
+    err = flex_errors_deg(POSES[0].as_array()[None], r2.pose.as_array()[None])[0]
+    assert np.all(err < 2.0), err
