@@ -83,6 +83,22 @@ __all__ = ["SilhouetteFitEstimator", "fit_result_arrays", "mask_signed_distance"
 _PAD = 48
 
 
+def _distance(src) -> np.ndarray:
+    """Euclidean distance to the nearest zero pixel (``cv2.DIST_MASK_PRECISE``), deterministic.
+
+    OpenCV's precise transform rounds differently depending on the alignment of its output
+    buffer (1-ulp differences between calls on the same input, about every other call), which
+    made fits depend on the state of the heap. The output is therefore always 64-byte aligned.
+    """
+    h, w = src.shape
+    n = h * w * 4
+    buf = np.empty(n + 64, np.uint8)
+    o = (-buf.ctypes.data) % 64
+    dst = buf[o : o + n].view(np.float32).reshape(h, w)
+    cv2.distanceTransform(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE, dst=dst)
+    return dst
+
+
 def mask_signed_distance(mask, *, pad: int = _PAD, border: int = 3) -> np.ndarray:
     """Signed distance to the mask's outline (px, outside > 0), on the image padded by ``pad``.
 
@@ -114,7 +130,7 @@ def mask_signed_distance(mask, *, pad: int = _PAD, border: int = 3) -> np.ndarra
         m = np.ascontiguousarray(m[b:-b, b:-b])
     if pad + b:
         m = cv2.copyMakeBorder(m, pad + b, pad + b, pad + b, pad + b, cv2.BORDER_REPLICATE)
-    outside = cv2.distanceTransform(1 - m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    outside = _distance(1 - m)
     sdf = outside - np.float32(0.5)
     rows = np.flatnonzero(m.any(axis=1))
     if rows.size:
@@ -124,7 +140,7 @@ def mask_signed_distance(mask, *, pad: int = _PAD, border: int = 3) -> np.ndarra
         R0, R1 = max(rows[0] - 2, 0), min(rows[-1] + 3, m.shape[0])
         C0, C1 = max(cols[0] - 2, 0), min(cols[-1] + 3, m.shape[1])
         sub = np.ascontiguousarray(m[R0:R1, C0:C1])
-        inside = cv2.distanceTransform(sub, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        inside = _distance(sub)
         box = sdf[R0:R1, C0:C1]
         box[sub > 0] = 0.5 - inside[sub > 0]
     return sdf
@@ -169,8 +185,8 @@ def signed_distance_crop(mask, *, pad: int = 48, margin: int = 24, border: int =
     R0, R1 = max(r0 - margin, 0), min(r1 + margin + 1, Hp)
     C0, C1 = max(c0 - margin, 0), min(c1 + margin + 1, Wp)
     sub = np.ascontiguousarray(m[R0:R1, C0:C1])
-    inside = cv2.distanceTransform(sub, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    outside = cv2.distanceTransform(1 - sub, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    inside = _distance(sub)
+    outside = _distance(1 - sub)
     dy = np.maximum(np.maximum(r0 - np.arange(Hp), np.arange(Hp) - r1), 0).astype(np.float32)
     dx = np.maximum(np.maximum(c0 - np.arange(Wp), np.arange(Wp) - c1), 0).astype(np.float32)
     sdf = np.sqrt(dy[:, None] ** 2 + dx[None, :] ** 2) - np.float32(0.5)

@@ -198,3 +198,25 @@ def test_signed_distance_equals_whole_image_transforms(q, holes):
     for u, v, r in holes:  # blobs and holes away from the arm's box too
         cv2.circle(m, (u, v), r, int(r % 2), -1)
     np.testing.assert_array_equal(mask_signed_distance(m.astype(bool)), _sdf_ref(m.astype(bool)))
+
+
+def test_fit_does_not_depend_on_what_ran_before():
+    # the same frame gives the same pose whatever ran before; outside the tests, OpenCV's precise
+    # distance transform broke this (its rounding follows its output buffer's alignment, and the
+    # choice among basins amplifies 1-ulp differences), hence the aligned buffer in _distance
+    from poseflex_classic.estimators import FlexFrame
+    from poseflex_classic.simulate import simulate_frames
+
+    import cv2
+
+    frames = list(simulate_frames(SCENE, group="G3", n=2, seed=100))
+    est = SilhouetteFitEstimator(SCENE, use_skeleton=False)
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)  # as the benchmarks run
+    try:
+        first = est.estimate(FlexFrame("a", mask=frames[0].mask)).pose.as_array()
+        est.estimate(FlexFrame("b", mask=frames[1].mask))
+        again = est.estimate(FlexFrame("a", mask=frames[0].mask)).pose.as_array()
+    finally:
+        cv2.setNumThreads(threads)
+    np.testing.assert_array_equal(again, first)
