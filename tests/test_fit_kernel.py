@@ -204,10 +204,10 @@ def test_fit_does_not_depend_on_what_ran_before():
     # the same frame gives the same pose whatever ran before; outside the tests, OpenCV's precise
     # distance transform broke this (its rounding follows its output buffer's alignment, and the
     # choice among basins amplifies 1-ulp differences), hence the aligned buffer in _distance
+    import cv2
+
     from poseflex_classic.estimators import FlexFrame
     from poseflex_classic.simulate import simulate_frames
-
-    import cv2
 
     frames = list(simulate_frames(SCENE, group="G3", n=2, seed=100))
     est = SilhouetteFitEstimator(SCENE, use_skeleton=False)
