@@ -366,9 +366,8 @@ class SilhouetteFitEstimator(FlexEstimator):
                 self._skeleton = get_flex("skeleton")(scene)
             except Exception:  # an optional helper must not break the fit
                 self._skeleton = None
-        own = np.concatenate([np.arange(M)] * 3 + [[M - 1]])  # sample index of each point
-        seg = np.arange(M - 1)
-        self._near = (seg[None, :] >= own[:, None] - 2) & (seg[None, :] <= own[:, None] + 1)
+        # the backbone sample of each point (its neighbouring capsules do not hide it)
+        own = np.concatenate([np.arange(M)] * 3 + [[M - 1]])
         a = np.linspace(0.0, 2.0 * np.pi, 8, endpoint=False)
         self._ring_u = np.cos(a) * (self.cover_margin_px + 1.0)
         self._ring_v = np.sin(a) * (self.cover_margin_px + 1.0)
