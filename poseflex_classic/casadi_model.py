@@ -243,7 +243,8 @@ def build_silhouette_model(
     n_batch : int
         Width of the batched residual function used to score coarse starts.
     compile : bool
-        Compile the Jacobian function to C (cached on disk, see :func:`compiled`).
+        Compile the Jacobian function and the batched one to C (cached on disk, see
+        :func:`compiled`).
     """
     if n_samples < 4:
         raise ValueError(f"n_samples must be >= 4, got {n_samples}")
@@ -307,6 +308,7 @@ def build_silhouette_model(
     batch = ca.Function("silhouette_b", [q_b], [ca.vec(uv_b), half_b]).map(n_batch, "serial")
     if compile:
         with_jac = compiled(with_jac)
+        batch = compiled(batch)
     return SilhouetteModel(s, n_samples, len(points3), with_jac, batch, n_batch)
 
 

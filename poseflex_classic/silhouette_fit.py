@@ -374,6 +374,7 @@ class SilhouetteFitEstimator(FlexEstimator):
         self._r2max = 0.95 * scene.camera.max_valid_radius() ** 2
         self._buffers = []
         self._evaluate = self._make_evaluator(self.model.silhouette)
+        self._evaluate_batch = self._make_batch_evaluator()
         rims, self._n_disc = build_rim_model(scene, n_rim=16, step_mm=1.0)
         self._evaluate_rims = self._make_evaluator(rims)
         self._own = own.astype(np.int64)
@@ -403,6 +404,33 @@ class SilhouetteFitEstimator(FlexEstimator):
             q_in[:] = q
             ev()
             return _k.scatter(out, rows, size)
+
+        return evaluate
+
+    def _make_batch_evaluator(self):
+        """``Q (B, n + 2) -> (uv (2 P, B), half (M, B))`` of the batched model, through its buffer.
+
+        The arrays returned are overwritten by the next call.
+        """
+        fn = self.model.silhouette_batch
+        B = self.model.n_batch
+        try:
+            buf, ev = fn.buffer()
+            if not (fn.sparsity_out(0).is_dense() and fn.sparsity_out(1).is_dense()):
+                raise NotImplementedError
+        except (AttributeError, RuntimeError, NotImplementedError):
+            return lambda Q: tuple(np.asarray(x, dtype=float) for x in fn(np.asarray(Q).T))
+        q_in = np.zeros(fn.nnz_in(0))
+        uv, half = np.zeros(fn.nnz_out(0)), np.zeros(fn.nnz_out(1))
+        buf.set_arg(0, memoryview(q_in))
+        buf.set_res(0, memoryview(uv))
+        buf.set_res(1, memoryview(half))
+        self._buffers.append((buf, q_in, uv, half))
+
+        def evaluate(Q):
+            q_in[:] = np.asarray(Q, dtype=float).ravel()  # (B, n + 2) row-major is (n + 2, B) column-major
+            ev()
+            return uv.reshape(B, -1).T, half.reshape(B, -1).T
 
         return evaluate
 
@@ -507,10 +535,9 @@ class SilhouetteFitEstimator(FlexEstimator):
             m = len(chunk)
             if m < B:
                 chunk = np.vstack([chunk, np.repeat(chunk[-1:], B - m, axis=0)])
-            uvf, half = self.model.silhouette_batch(chunk.T)
+            uvf, half = self._evaluate_batch(chunk)
             cost = _k.batch_costs(
-                np.asarray(uvf), np.asarray(half), sdf, self._w, self.huber_px,
-                self._W, self._H, float(_PAD), self.cover_margin_px,
+                uvf, half, sdf, self._w, self.huber_px, self._W, self._H, float(_PAD), self.cover_margin_px
             )
             costs[k : k + m] = cost[:m]
         return costs
