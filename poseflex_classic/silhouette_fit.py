@@ -46,7 +46,7 @@ Which model points lie on the outline is decided per solve (and again when the a
 changes): a backbone centre is hidden when it falls inside a capsule of another part of the
 projected tube; an edge point or the tip cap when it lies more than ``cover_margin_px`` inside
 the model's own silhouette at the current pose (the union of the convex hulls of consecutive
-projected disc rims, tested without drawing it: about 0.1 ms). The capsule
+projected disc rims, tested without drawing it: about 0.15 ms). The capsule
 test alone misses where the tube is foreshortened (a distal segment bending away from or toward
 the camera runs inside the silhouette of nearer parts), and there the true pose costs more than
 a wrong one. Points beyond the image's edge (up to ``_PAD / 2``) count one-sided too, so that a
@@ -135,7 +135,8 @@ def mask_signed_distance(mask, *, pad: int = _PAD, border: int = 3) -> np.ndarra
     rows = np.flatnonzero(m.any(axis=1))
     if rows.size:
         # inside distances only on the mask's box grown by a background ring: the nearest
-        # background pixel of an inside pixel is never beyond that ring, so this is exact
+        # background pixel of an inside pixel is never beyond that ring, so these are the same
+        # distances (up to float32 rounding)
         cols = np.flatnonzero(m.any(axis=0))
         R0, R1 = max(rows[0] - 2, 0), min(rows[-1] + 3, m.shape[0])
         C0, C1 = max(cols[0] - 2, 0), min(cols[-1] + 3, m.shape[1])
@@ -449,23 +450,6 @@ class SilhouetteFitEstimator(FlexEstimator):
 
     # ------------------------------------------------------------------ residuals
 
-    def _in_image(self, uv, margin=0.0):
-        u, v = uv[0], uv[1]
-        m = float(margin)
-        return (u >= -m) & (u <= self._W - 1 + m) & (v >= -m) & (v <= self._H - 1 + m)
-
-    def _active(self, uv, r2, z):
-        """Which points count: in front of the camera and in the distortion's valid radius.
-
-        Points beyond the image's edge by less than ``_PAD / 2`` count one-sided (see
-        :meth:`_residuals`), farther ones not at all.
-        """
-        ok = (z > 0.5) & (r2 < self._r2max) & self._in_image(uv, 0.5 * _PAD)
-        M = self.model.n_samples
-        act = ok.copy()
-        act[:M] = ok[:M] & ok[M : 2 * M] & ok[2 * M : 3 * M]
-        return act.astype(float)
-
     def _covered(self, x):
         """Points the model's own tube hides by the capsule test, from the packed output ``x``.
 
@@ -494,7 +478,7 @@ class SilhouetteFitEstimator(FlexEstimator):
         radius ``cover_margin_px + 1`` around it lies in the model's silhouette at the pose: the
         union of the convex hulls of consecutive disc rims (1 mm apart, 16 points each, the
         pieces :func:`poseflex_classic.render.render_mask_coarse` fills), tested in
-        :func:`poseflex_classic._fit_kernel.hull_cover` (about 0.1 ms). It agrees with the
+        :func:`poseflex_classic._fit_kernel.hull_cover` (about 0.15 ms with the rims). It agrees with the
         ring test on that rendered mask for 99.9 % of the points of random poses.
         """
         M, P = self.model.n_samples, self.model.n_points
