@@ -136,7 +136,11 @@ def render_coverage(scene: Scene, pose, *, supersample: int = 4, n_rim: int | No
 
 
 def render_mask_coarse(scene: Scene, pose, *, n_rim: int = 16, step_mm: float = 1.0) -> np.ndarray:
-    """Binary mask of the arm at one sample per pixel, for fitting (about 0.4 ms).
+    """Binary mask of the arm at one sample per pixel (about 0.4 ms).
+
+    The silhouette fit tests the same pieces without drawing them
+    (:func:`poseflex_classic._fit_kernel.hull_cover`); this mask is the reference its tests
+    compare with.
 
     The same pieces as :func:`render_coverage` (convex hulls of consecutive disc rims through the
     full camera model) filled straight into a ``uint8`` canvas, without supersampling: equal to

@@ -99,6 +99,31 @@ def _distance(src) -> np.ndarray:
     return dst
 
 
+def _padded(mask, pad, border):
+    """The mask as uint8, its outermost ``border`` pixels replaced and ``pad`` pixels added by
+    replication from inside (segmentations often lose or smear the outermost pixels)."""
+    m = np.ascontiguousarray(mask, dtype=np.uint8)
+    b = min(int(border), (min(m.shape) - 1) // 2)
+    if b > 0:
+        m = np.ascontiguousarray(m[b:-b, b:-b])
+    if pad + b:
+        m = cv2.copyMakeBorder(m, pad + b, pad + b, pad + b, pad + b, cv2.BORDER_REPLICATE)
+    return m
+
+
+def _mask_box(m, grow):
+    """``((R0, R1, C0, C1), (r0, r1, c0, c1))``: the mask's box grown by ``grow`` (clipped, end
+    exclusive) and its inclusive bounds; None for an empty mask."""
+    rows = np.flatnonzero(m.any(axis=1))
+    if rows.size == 0:
+        return None
+    cols = np.flatnonzero(m.any(axis=0))
+    r0, r1, c0, c1 = rows[0], rows[-1], cols[0], cols[-1]
+    g = int(grow)
+    grown = (max(r0 - g, 0), min(r1 + g + 1, m.shape[0]), max(c0 - g, 0), min(c1 + g + 1, m.shape[1]))
+    return grown, (r0, r1, c0, c1)
+
+
 def mask_signed_distance(mask, *, pad: int = _PAD, border: int = 3) -> np.ndarray:
     """Signed distance to the mask's outline (px, outside > 0), on the image padded by ``pad``.
 
@@ -124,22 +149,15 @@ def mask_signed_distance(mask, *, pad: int = _PAD, border: int = 3) -> np.ndarra
     >>> float(d[4, 4]), float(d[4, 0])
     (-1.5, 2.5)
     """
-    m = np.ascontiguousarray(mask, dtype=np.uint8)
-    b = min(int(border), (min(m.shape) - 1) // 2)
-    if b > 0:  # segmentations often lose or smear the outermost pixels: replicate from inside
-        m = np.ascontiguousarray(m[b:-b, b:-b])
-    if pad + b:
-        m = cv2.copyMakeBorder(m, pad + b, pad + b, pad + b, pad + b, cv2.BORDER_REPLICATE)
+    m = _padded(mask, pad, border)
     outside = _distance(1 - m)
     sdf = outside - np.float32(0.5)
-    rows = np.flatnonzero(m.any(axis=1))
-    if rows.size:
+    box = _mask_box(m, 2)
+    if box is not None:
         # inside distances only on the mask's box grown by a background ring: the nearest
         # background pixel of an inside pixel is never beyond that ring, so these are the same
         # distances (up to float32 rounding)
-        cols = np.flatnonzero(m.any(axis=0))
-        R0, R1 = max(rows[0] - 2, 0), min(rows[-1] + 3, m.shape[0])
-        C0, C1 = max(cols[0] - 2, 0), min(cols[-1] + 3, m.shape[1])
+        (R0, R1, C0, C1), _ = box
         sub = np.ascontiguousarray(m[R0:R1, C0:C1])
         inside = _distance(sub)
         box = sdf[R0:R1, C0:C1]
@@ -171,20 +189,12 @@ def signed_distance_crop(mask, *, pad: int = 48, margin: int = 24, border: int =
     >>> float(d[15, 15]), float(d[15, 25]), round(float(d[39, 15]), 1)
     (-2.5, 7.5, 19.5)
     """
-    m = np.ascontiguousarray(mask, dtype=np.uint8)
-    b = min(int(border), (min(m.shape) - 1) // 2)
-    if b > 0:  # as mask_signed_distance: the outermost pixels are replicated from inside
-        m = np.ascontiguousarray(m[b:-b, b:-b])
-    if pad + b:
-        m = cv2.copyMakeBorder(m, pad + b, pad + b, pad + b, pad + b, cv2.BORDER_REPLICATE)
+    m = _padded(mask, pad, border)
     Hp, Wp = m.shape
-    rows = np.flatnonzero(m.any(axis=1))
-    cols = np.flatnonzero(m.any(axis=0))
-    if rows.size == 0:
+    box = _mask_box(m, margin)
+    if box is None:
         raise ValueError("mask is empty")
-    r0, r1, c0, c1 = rows[0], rows[-1], cols[0], cols[-1]
-    R0, R1 = max(r0 - margin, 0), min(r1 + margin + 1, Hp)
-    C0, C1 = max(c0 - margin, 0), min(c1 + margin + 1, Wp)
+    (R0, R1, C0, C1), (r0, r1, c0, c1) = box
     sub = np.ascontiguousarray(m[R0:R1, C0:C1])
     inside = _distance(sub)
     outside = _distance(1 - sub)
