@@ -4,9 +4,10 @@ The arm is a solid tube of radius ``r`` around its PCC backbone (SPEC section 3)
 the discs normal to the backbone, closed by flat end discs. Its silhouette is the union of the
 images of the short convex pieces between consecutive discs: each piece is the convex hull of
 two disc rims, projected through the full OpenCV camera model (with distortion) and filled at
-``supersample`` times the resolution with sub-pixel vertices, then box-filtered. The mask is
-that coverage thresholded at one half; along the boundary it is within a quarter pixel of the
-exact silhouette (``tests/test_render.py`` checks it against an independent ray caster).
+``supersample`` times the resolution with sub-pixel vertices (moved in by the half pixel that
+OpenCV's fill adds), then box-filtered. The mask is that coverage thresholded at one half; along
+the boundary it is within a quarter pixel of the exact silhouette, with no bias
+(``tests/test_render.py`` checks both against an independent ray caster).
 
 The colour image and the depth map come from casting each pixel's ray (through the inverse
 distortion) against the same discs: the first disc a ray meets gives the depth and, with the
@@ -64,6 +65,57 @@ def _rims(centres, frames, radius, n_rim):
     rr = radius / np.sqrt(np.cos(np.pi / n_rim))
     ring = np.cos(a)[:, None] * frames[:, None, :, 1] + np.sin(a)[:, None] * frames[:, None, :, 2]
     return centres[:, None, :] + rr * ring  # (K, n_rim, 3)
+
+
+def _fill_pieces(canvas, fixed, pieces, value, grow: float = 0.0):
+    """Fill the convex hull of each piece's points, moved in by OpenCV's half-pixel overfill.
+
+    ``cv2.fillConvexPoly`` sets every pixel whose centre lies within about half a pixel of the
+    polygon (a disc of radius 10 px comes out 10.5 px in radius: 10 % too much area at one
+    sample per pixel, 3 % at four). Each hull's edges are moved inwards by half a canvas pixel
+    (less ``grow``) first, so that the pixels set are those whose centre is inside the piece
+    (grown by ``grow`` canvas pixels); a piece narrower than two pixels is filled as it is.
+
+    Parameters
+    ----------
+    canvas : (h, w) uint8 ndarray
+    fixed : (N, 2) int32 ndarray
+        Points in canvas pixels with ``_SHIFT`` fractional bits.
+    pieces : list of index arrays into ``fixed``
+    value : int
+    grow : float
+        Canvas pixels by which the pieces are grown (0.5: OpenCV's own fill).
+    """
+    if not pieces:
+        return
+    hulls = [cv2.convexHull(fixed[idx]).reshape(-1, 2) for idx in pieces]
+    sizes = np.array([len(h) for h in hulls])
+    first = np.cumsum(sizes) - sizes
+    P = np.concatenate(hulls).astype(float)
+    own = np.repeat(np.arange(len(hulls)), sizes)
+    i = np.arange(len(P)) - first[own]
+    nxt = first[own] + (i + 1) % sizes[own]
+    prv = first[own] + (i - 1) % sizes[own]
+    edge = P[nxt] - P
+    length = np.hypot(edge[:, 0], edge[:, 1])
+    cross = P[:, 0] * edge[:, 1] - P[:, 1] * edge[:, 0]
+    twice_area = np.add.reduceat(cross, first)  # signed: the hull's orientation
+    perimeter = np.add.reduceat(length, first)
+    normal = np.column_stack([-edge[:, 1], edge[:, 0]]) / np.maximum(length, 1e-12)[:, None]
+    normal *= np.sign(twice_area)[own, None]  # pointing into the hull
+    n0 = normal[prv]
+    # the vertex where the two moved edges meet (a zero-length edge takes its neighbour's normal)
+    n0 = np.where((length[prv] > 0)[:, None], n0, normal)
+    n1 = np.where((length > 0)[:, None], normal, n0)
+    half = 0.5 * (1 << _SHIFT)
+    inset = (0.5 - float(grow)) * (1 << _SHIFT)
+    moved = P + inset * (n0 + n1) / np.maximum(1.0 + np.sum(n0 * n1, axis=1), 0.5)[:, None]
+    moved = np.round(moved).astype(np.int32)
+    # move in only hulls at least two pixels wide (area / perimeter bounds the inradius below)
+    wide = (sizes >= 3) & (0.5 * np.abs(twice_area) > 2.0 * half * perimeter)
+    for k, h in enumerate(hulls):
+        pts = moved[first[k] : first[k] + sizes[k]] if wide[k] else h
+        cv2.fillConvexPoly(canvas, pts, value, lineType=cv2.LINE_8, shift=_SHIFT)
 
 
 def render_coverage(scene: Scene, pose, *, supersample: int = 4, n_rim: int | None = None, step_mm: float = 0.25):
@@ -127,15 +179,14 @@ def render_coverage(scene: Scene, pose, *, supersample: int = 4, n_rim: int | No
     lim = float(1 << (30 - _SHIFT))
     ok_disc &= np.logical_and.reduceat(np.all(np.abs(fine) < lim, axis=1), offsets[:-1])
     fixed = np.round(fine * (1 << _SHIFT)).astype(np.int32)
-    for k in np.nonzero(ok_disc[:-1] & ok_disc[1:])[0]:
-        hull = cv2.convexHull(fixed[offsets[k] : offsets[k + 2]])
-        cv2.fillConvexPoly(canvas, hull, 255, lineType=cv2.LINE_8, shift=_SHIFT)
+    pieces = [np.arange(offsets[k], offsets[k + 2]) for k in np.nonzero(ok_disc[:-1] & ok_disc[1:])[0]]
+    _fill_pieces(canvas, fixed, pieces, 255)
     small = cv2.resize(canvas, (u1 - u0, v1 - v0), interpolation=cv2.INTER_AREA)
     cov[v0:v1, u0:u1] = small.astype(np.float32) / 255.0
     return cov
 
 
-def render_mask_coarse(scene: Scene, pose, *, n_rim: int = 16, step_mm: float = 1.0) -> np.ndarray:
+def render_mask_coarse(scene: Scene, pose, *, n_rim: int = 16, step_mm: float = 1.0, grow_px: float = 0.0) -> np.ndarray:
     """Binary mask of the arm at one sample per pixel (about 0.4 ms).
 
     The silhouette fit tests the same pieces without drawing them
@@ -145,7 +196,8 @@ def render_mask_coarse(scene: Scene, pose, *, n_rim: int = 16, step_mm: float = 
     The same pieces as :func:`render_coverage` (convex hulls of consecutive disc rims through the
     full camera model) filled straight into a ``uint8`` canvas, without supersampling: equal to
     ``render_coverage(scene, pose, supersample=1, n_rim=n_rim, step_mm=step_mm) >= 0.5`` at a
-    fraction of its cost. Pixels are set when their centre is inside a piece.
+    fraction of its cost. Pixels are set when their centre is inside a piece, or within
+    ``grow_px`` of it (the silhouette fit's self-occlusion test allows half a pixel).
     """
     cam = scene.camera
     H, W = cam.shape
@@ -163,10 +215,9 @@ def render_mask_coarse(scene: Scene, pose, *, n_rim: int = 16, step_mm: float = 
     uv[ok] = project_points_fast(cam, pts[ok].reshape(-1, 3)).reshape(-1, n, 2)
     lim = float(1 << (30 - _SHIFT))
     ok &= np.all(np.abs(uv) < lim, axis=(1, 2))
-    fixed = np.round(uv * (1 << _SHIFT)).astype(np.int32)
-    for k in np.nonzero(ok[:-1] & ok[1:])[0]:
-        hull = cv2.convexHull(fixed[k : k + 2].reshape(-1, 2))
-        cv2.fillConvexPoly(out, hull, 1, lineType=cv2.LINE_8, shift=_SHIFT)
+    fixed = np.round(uv * (1 << _SHIFT)).astype(np.int32).reshape(-1, 2)
+    pieces = [np.arange(k * n, (k + 2) * n) for k in np.nonzero(ok[:-1] & ok[1:])[0]]
+    _fill_pieces(out, fixed, pieces, 1, grow_px)
     return out.view(bool)
 
 

@@ -81,6 +81,10 @@ from .render import _NEAR_MM, render_coverage
 __all__ = ["SilhouetteFitEstimator", "fit_result_arrays", "mask_signed_distance", "signed_distance_crop"]
 
 _PAD = 48
+# The self-occlusion test counts a pixel as inside the model's silhouette within this distance of
+# it: half a pixel (0.0, the exact silhouette, cost 10 points of beta Acc5 on G3 seed 100;
+# 0.5 is what OpenCV's fill drew before the renderer took out its overfill).
+_HULL_TOL_PX = 0.5
 
 
 def _distance(src) -> np.ndarray:
@@ -488,8 +492,9 @@ class SilhouetteFitEstimator(FlexEstimator):
         radius ``cover_margin_px + 1`` around it lies in the model's silhouette at the pose: the
         union of the convex hulls of consecutive disc rims (1 mm apart, 16 points each, the
         pieces :func:`poseflex_classic.render.render_mask_coarse` fills), tested in
-        :func:`poseflex_classic._fit_kernel.hull_cover` (about 0.15 ms with the rims). It agrees with the
-        ring test on that rendered mask for 99.9 % of the points of random poses.
+        :func:`poseflex_classic._fit_kernel.hull_cover` (about 0.15 ms with the rims), grown by
+        ``_HULL_TOL_PX``. It agrees with the ring test on that mask rendered with the same growth
+        for 99.9 % of the points of random poses.
         """
         M, P = self.model.n_samples, self.model.n_points
         u, v = x[0 : 2 * P : 2], x[1 : 2 * P : 2]
@@ -503,7 +508,7 @@ class SilhouetteFitEstimator(FlexEstimator):
         seen = (r[3 * Kn :] > _NEAR_MM) & (r[2 * Kn : 3 * Kn] < self._r2_rims)
         ok = np.all(seen.reshape(K, -1), axis=1)
         covered[M:] = _k.hull_cover(
-            ru, rv, ok, u[M:].copy(), v[M:].copy(), self._ring_u, self._ring_v, self._W, self._H, 0.5
+            ru, rv, ok, u[M:].copy(), v[M:].copy(), self._ring_u, self._ring_v, self._W, self._H, _HULL_TOL_PX
         )
         return covered
 

@@ -8,7 +8,7 @@ from hypothesis import strategies as st
 from poseflex_classic import _fit_kernel as K
 from poseflex_classic.render import render_mask, render_mask_coarse
 from poseflex_classic.scene import default_scene
-from poseflex_classic.silhouette_fit import _PAD, SilhouetteFitEstimator, clean_mask, mask_signed_distance
+from poseflex_classic.silhouette_fit import _HULL_TOL_PX, _PAD, SilhouetteFitEstimator, clean_mask, mask_signed_distance
 
 SCENE = default_scene()
 H, W = SCENE.camera.shape
@@ -163,7 +163,7 @@ def test_hull_cover_agrees_with_the_rendered_mask(est):
         x = est._evaluate(q)
         fast = est._covered_exact(q, x)[M:]
         uv = est.model.unpack(x)[0][:, M:]
-        m = render_mask_coarse(SCENE, q, n_rim=16, step_mm=1.0)
+        m = render_mask_coarse(SCENE, q, n_rim=16, step_mm=1.0, grow_px=_HULL_TOL_PX)
         u = np.rint(uv[0, :, None] + ring[:, 0]).astype(int)
         v = np.rint(uv[1, :, None] + ring[:, 1]).astype(int)
         ok = (u >= 0) & (u < W) & (v >= 0) & (v < H)

@@ -47,6 +47,27 @@ def test_mask_boundary_within_a_quarter_pixel_of_independent_ray_caster(q):
     assert band.sum() > 200  # the check saw a real boundary
 
 
+def test_coverage_has_no_bias_against_independent_ray_caster():
+    # OpenCV's polygon fill sets pixels within half a pixel of the polygon; uncorrected, the
+    # coverage of the pixels along the boundary ran 0.045 above the reference (-0.001 now)
+    q = POSES[1]
+    cov = render_coverage(SCENE, q)
+    band = _boundary_band(cov >= 0.5, width=1)
+    ys, xs = np.nonzero(band)
+    pick = np.random.default_rng(1).choice(len(xs), size=min(400, len(xs)), replace=False)
+    ys, xs = ys[pick], xs[pick]
+    cam = SCENE.camera
+    sub = 8
+    offs = (np.arange(sub) + 0.5) / sub - 0.5
+    ref = np.zeros(len(xs))
+    for dy in offs:
+        for dx in offs:
+            ref += ray_hits(cam.K, cam.dist, SCENE.T_cam_robot, ARM_DOC, q, np.column_stack([xs + dx, ys + dy]), step=0.05)
+    ref /= sub * sub
+    bias = float(np.mean(cov[ys, xs] - ref))
+    assert abs(bias) < 0.015, bias
+
+
 def test_coverage_is_anti_aliased_and_consistent():
     cov = render_coverage(SCENE, POSES[1])
     assert cov.min() == 0.0 and cov.max() == 1.0
