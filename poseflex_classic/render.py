@@ -81,14 +81,15 @@ def _fill_pieces(canvas, fixed, pieces, value, grow: float = 0.0):
     canvas : (h, w) uint8 ndarray
     fixed : (N, 2) int32 ndarray
         Points in canvas pixels with ``_SHIFT`` fractional bits.
-    pieces : list of index arrays into ``fixed``
+    pieces : list of (start, stop)
+        Each piece is ``fixed[start:stop]``.
     value : int
     grow : float
         Canvas pixels by which the pieces are grown (0.5: OpenCV's own fill).
     """
     if not pieces:
         return
-    hulls = [cv2.convexHull(fixed[idx]).reshape(-1, 2) for idx in pieces]
+    hulls = [cv2.convexHull(fixed[a:b])[:, 0] for a, b in pieces]
     sizes = np.array([len(h) for h in hulls])
     first = np.cumsum(sizes) - sizes
     P = np.concatenate(hulls).astype(float)
@@ -113,9 +114,8 @@ def _fill_pieces(canvas, fixed, pieces, value, grow: float = 0.0):
     moved = np.round(moved).astype(np.int32)
     # move in only hulls at least two pixels wide (area / perimeter bounds the inradius below)
     wide = (sizes >= 3) & (0.5 * np.abs(twice_area) > 2.0 * half * perimeter)
-    for k, h in enumerate(hulls):
-        pts = moved[first[k] : first[k] + sizes[k]] if wide[k] else h
-        cv2.fillConvexPoly(canvas, pts, value, lineType=cv2.LINE_8, shift=_SHIFT)
+    for h, a, m, w in zip(hulls, first.tolist(), sizes.tolist(), wide.tolist(), strict=True):
+        cv2.fillConvexPoly(canvas, moved[a : a + m] if w else h, value, lineType=cv2.LINE_8, shift=_SHIFT)
 
 
 def render_coverage(scene: Scene, pose, *, supersample: int = 4, n_rim: int | None = None, step_mm: float = 0.25):
@@ -179,7 +179,7 @@ def render_coverage(scene: Scene, pose, *, supersample: int = 4, n_rim: int | No
     lim = float(1 << (30 - _SHIFT))
     ok_disc &= np.logical_and.reduceat(np.all(np.abs(fine) < lim, axis=1), offsets[:-1])
     fixed = np.round(fine * (1 << _SHIFT)).astype(np.int32)
-    pieces = [np.arange(offsets[k], offsets[k + 2]) for k in np.nonzero(ok_disc[:-1] & ok_disc[1:])[0]]
+    pieces = [(offsets[k], offsets[k + 2]) for k in np.nonzero(ok_disc[:-1] & ok_disc[1:])[0]]
     _fill_pieces(canvas, fixed, pieces, 255)
     small = cv2.resize(canvas, (u1 - u0, v1 - v0), interpolation=cv2.INTER_AREA)
     cov[v0:v1, u0:u1] = small.astype(np.float32) / 255.0
@@ -216,7 +216,7 @@ def render_mask_coarse(scene: Scene, pose, *, n_rim: int = 16, step_mm: float = 
     lim = float(1 << (30 - _SHIFT))
     ok &= np.all(np.abs(uv) < lim, axis=(1, 2))
     fixed = np.round(uv * (1 << _SHIFT)).astype(np.int32).reshape(-1, 2)
-    pieces = [np.arange(k * n, (k + 2) * n) for k in np.nonzero(ok[:-1] & ok[1:])[0]]
+    pieces = [(k * n, (k + 2) * n) for k in np.nonzero(ok[:-1] & ok[1:])[0]]
     _fill_pieces(out, fixed, pieces, 1, grow_px)
     return out.view(bool)
 
