@@ -65,14 +65,17 @@ __all__ = [
     "smooth_states",
 ]
 
-# Defaults (rad/s^2, rad), tuned on simulated 30 fps sequences (benchmarks/bench_track.py, seeds
-# 500-503) and checked on held-out ones (600-603). The accelerations are high because the
-# per-frame fit's errors are correlated from frame to frame (they follow the pose), so a stiff
-# filter lags without averaging them away; (3, 4, 1.5, 5) gave a worst-parameter median 0.92x the
-# per-frame fit's on seeds 500-503, these 0.65x.
-ACCEL_STD = (12.0, 16.0, 6.0, 20.0)  # bends..., yaw, roll; a shorter tuple is padded with the bend value
-SIGMA_FLOOR_DEG = (0.7, 1.2, 0.3, 0.8)
-GN_SIGMA_SCALE = (6.6, 13.2, 4.9, 6.3)  # factors on the fit's Gauss-Newton sigma (see gn_sigma_scale)
+# Defaults (rad/s^2, degrees, factors), tuned on simulated 30 fps sequences
+# (benchmarks/bench_track.py, seeds 500-503 and 600-603) and checked on 700-703. The simulated
+# trajectories' accelerations have an RMS of 0.7-1.3 rad/s^2 (at most 2.3-4.1); the process noise
+# is about three times that, since the filter must also follow what the fit gets wrong for a few
+# frames. The floors are near the per-frame fit's median error on clear frames. (Before the
+# renderer's masks lost their 0.15 px overfill the fit's errors carried a bias that followed the
+# pose, and (12, 16, 6, 20) with floors (0.7, 1.2, 0.3, 0.8) did better; now the errors are close
+# to independent from frame to frame, and a stiffer filter averages them.)
+ACCEL_STD = (3.0, 4.0, 1.5, 5.0)  # bends..., yaw, roll; a shorter tuple is padded with the bend value
+SIGMA_FLOOR_DEG = (0.15, 0.3, 0.05, 0.1)
+GN_SIGMA_SCALE = (2.0, 4.0, 1.5, 2.0)  # factors on the fit's Gauss-Newton sigma (see gn_sigma_scale)
 
 
 def _per_param(values, d: int, name: str) -> np.ndarray:
