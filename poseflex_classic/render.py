@@ -186,7 +186,9 @@ def render_coverage(scene: Scene, pose, *, supersample: int = 4, n_rim: int | No
     return cov
 
 
-def render_mask_coarse(scene: Scene, pose, *, n_rim: int = 16, step_mm: float = 1.0, grow_px: float = 0.0) -> np.ndarray:
+def render_mask_coarse(
+    scene: Scene, pose, *, n_rim: int = 16, step_mm: float = 1.0, grow_px: float = 0.0
+) -> np.ndarray:
     """Binary mask of the arm at one sample per pixel (about 0.4 ms).
 
     The silhouette fit tests the same pieces without drawing them

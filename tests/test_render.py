@@ -24,21 +24,27 @@ def _boundary_band(mask, width=2):
     return (cv2.dilate(m, k) - cv2.erode(m, k)).astype(bool)
 
 
-@pytest.mark.parametrize("q", POSES)
-def test_mask_boundary_within_a_quarter_pixel_of_independent_ray_caster(q):
-    mask = render_mask(SCENE, q)
+def _reference_coverage(q, xs, ys, sub=8):
+    """The independent ray caster's coverage of pixels ``(xs, ys)``, ``sub`` x ``sub`` rays each."""
     cam = SCENE.camera
-    band = _boundary_band(mask)
-    ys, xs = np.nonzero(band)
-    pick = np.random.default_rng(0).choice(len(xs), size=min(600, len(xs)), replace=False)
-    ys, xs = ys[pick], xs[pick]
-    sub = 8
     offs = (np.arange(sub) + 0.5) / sub - 0.5
     cov = np.zeros(len(xs))
     for dy in offs:
         for dx in offs:
-            cov += ray_hits(cam.K, cam.dist, SCENE.T_cam_robot, ARM_DOC, q, np.column_stack([xs + dx, ys + dy]), step=0.05)
-    cov /= sub * sub
+            cov += ray_hits(
+                cam.K, cam.dist, SCENE.T_cam_robot, ARM_DOC, q, np.column_stack([xs + dx, ys + dy]), step=0.05
+            )
+    return cov / (sub * sub)
+
+
+@pytest.mark.parametrize("q", POSES)
+def test_mask_boundary_within_a_quarter_pixel_of_independent_ray_caster(q):
+    mask = render_mask(SCENE, q)
+    band = _boundary_band(mask)
+    ys, xs = np.nonzero(band)
+    pick = np.random.default_rng(0).choice(len(xs), size=min(600, len(xs)), replace=False)
+    ys, xs = ys[pick], xs[pick]
+    cov = _reference_coverage(q, xs, ys)
     ours = mask[ys, xs]
     # a pixel the reference covers by >= 3/4 must be in the mask, one covered by <= 1/4 must not:
     # along a locally straight edge that bounds the boundary error by a quarter pixel
@@ -56,14 +62,7 @@ def test_coverage_has_no_bias_against_independent_ray_caster():
     ys, xs = np.nonzero(band)
     pick = np.random.default_rng(1).choice(len(xs), size=min(400, len(xs)), replace=False)
     ys, xs = ys[pick], xs[pick]
-    cam = SCENE.camera
-    sub = 8
-    offs = (np.arange(sub) + 0.5) / sub - 0.5
-    ref = np.zeros(len(xs))
-    for dy in offs:
-        for dx in offs:
-            ref += ray_hits(cam.K, cam.dist, SCENE.T_cam_robot, ARM_DOC, q, np.column_stack([xs + dx, ys + dy]), step=0.05)
-    ref /= sub * sub
+    ref = _reference_coverage(q, xs, ys)
     bias = float(np.mean(cov[ys, xs] - ref))
     assert abs(bias) < 0.015, bias
 
