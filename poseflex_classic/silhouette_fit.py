@@ -78,7 +78,13 @@ from .casadi_model import build_rim_model, build_silhouette_model
 from .estimators import FlexEstimator, FlexFrame, FlexResult, available, get_flex
 from .render import _NEAR_MM, render_coverage
 
-__all__ = ["SilhouetteFitEstimator", "fit_result_arrays", "mask_signed_distance", "signed_distance_crop"]
+__all__ = [
+    "SilhouetteFitEstimator",
+    "fit_result_arrays",
+    "mask_signed_distance",
+    "signed_distance_crop",
+    "smooth_distance",
+]
 
 _PAD = 48
 # The self-occlusion test counts a pixel as inside the model's silhouette within this distance of
@@ -169,14 +175,33 @@ def mask_signed_distance(mask, *, pad: int = _PAD, border: int = 3) -> np.ndarra
     return sdf
 
 
-def signed_distance_crop(mask, *, pad: int = 48, margin: int = 24, border: int = 3) -> np.ndarray:
+def smooth_distance(sdf, sigma_px: float, box=None):
+    """``sdf`` blurred in place by a Gaussian of ``sigma_px`` (none when 0), and returned.
+
+    A binary mask's outline is a staircase, so its distance image has bumps of about 0.2 px
+    along the outline. Looked up bilinearly, they give the fit's cost shallow local minima along
+    its flat directions (a distal bend, mostly), and where a solve stops depends on where it
+    started: six solves from starts within 0.03 rad of the truth on one clean mask ended up to
+    4.3 degrees apart in beta. A blur of 0.7 px takes that below 0.05 and leaves the straight
+    ramps of the distance image as they are. ``box = (r0, r1, c0, c1)`` blurs that part only.
+    """
+    if sigma_px > 0:
+        r0, r1, c0, c1 = box if box is not None else (0, sdf.shape[0], 0, sdf.shape[1])
+        sdf[r0:r1, c0:c1] = cv2.GaussianBlur(sdf[r0:r1, c0:c1], (0, 0), float(sigma_px), borderType=cv2.BORDER_REPLICATE)
+    return sdf
+
+
+def signed_distance_crop(
+    mask, *, pad: int = 48, margin: int = 24, border: int = 3, smooth_px: float = 0.0
+) -> np.ndarray:
     """Signed distance to the mask's outline, computed only around the mask (px, outside > 0).
 
     The same image as :func:`mask_signed_distance` (mask extended
     by replication into the ``pad`` border) inside the mask's bounding box grown by ``margin``,
     where it is exact; outside that box, the distance to the box of the mask (a lower bound of the
     true distance, with the right gradient direction). The distance transforms, most of the fit's
-    per-frame set-up, then run on a few per cent of the pixels.
+    per-frame set-up, then run on a few per cent of the pixels. ``smooth_px`` blurs the box only
+    (see :func:`smooth_distance`).
 
     Parameters
     ----------
@@ -205,7 +230,7 @@ def signed_distance_crop(mask, *, pad: int = 48, margin: int = 24, border: int =
     dy = np.maximum(np.maximum(r0 - np.arange(Hp), np.arange(Hp) - r1), 0).astype(np.float32)
     dx = np.maximum(np.maximum(c0 - np.arange(Wp), np.arange(Wp) - c1), 0).astype(np.float32)
     sdf = np.sqrt(dy[:, None] ** 2 + dx[None, :] ** 2) - np.float32(0.5)
-    sdf[R0:R1, C0:C1] = np.where(sub > 0, 0.5 - inside, outside - 0.5)
+    sdf[R0:R1, C0:C1] = smooth_distance(np.where(sub > 0, 0.5 - inside, outside - 0.5), smooth_px)
     return sdf
 
 
@@ -302,6 +327,9 @@ class SilhouetteFitEstimator(FlexEstimator):
     n_escalate, escalate_misfit : float
         When the cold pick's rendered mask differs from the observed one in more than
         ``escalate_misfit`` times the mask's area, ``n_escalate`` further grid starts are tried.
+    sdf_smooth_px : float
+        Gaussian blur (px) of the mask's distance image (:func:`smooth_distance`): without it a
+        solve stops where the staircase of the mask's outline happens to stop it.
     step_tol, cost_rtol : float
         The solver stops when the largest parameter step (rad) falls below ``step_tol`` or a
         step lowers the cost by less than ``cost_rtol`` times the cost. Loose values (1e-3)
@@ -338,6 +366,7 @@ class SilhouetteFitEstimator(FlexEstimator):
         cost_rtol: float = 0.0,
         grid_first: bool = True,
         skip_skeleton_px: float = 1.2,
+        sdf_smooth_px: float = 0.7,
 
     ) -> None:
         super().__init__(scene)
@@ -367,6 +396,9 @@ class SilhouetteFitEstimator(FlexEstimator):
         self.cost_rtol = float(cost_rtol)
         self.grid_first = bool(grid_first)
         self.skip_skeleton_px = float(skip_skeleton_px)
+        if sdf_smooth_px < 0:
+            raise ValueError(f"sdf_smooth_px must be >= 0, got {sdf_smooth_px}")
+        self.sdf_smooth_px = float(sdf_smooth_px)
         arm = scene.arm
         self.n = arm.n_segments
         self._grid = self._start_grid()
@@ -630,17 +662,16 @@ class SilhouetteFitEstimator(FlexEstimator):
         if init is not None:
             # a warm start stays near the mask, where the cropped distance image is exact
             q0 = init.as_array() if isinstance(init, PCCPose) else np.asarray(init, dtype=float)
-            best = self._solve(q0, signed_distance_crop(obs, pad=_PAD))
+            best = self._solve(q0, signed_distance_crop(obs, pad=_PAD, smooth_px=self.sdf_smooth_px))
             tried += 1
             if self._rms(best) > self.warm_accept_px:
                 # the cold search scores poses far from the mask too: the whole distance image
-                sdf = mask_signed_distance(obs)
-                best_cold = self._cold(frame, sdf, obs)
+                best_cold = self._cold_search(frame, obs)[0]
                 tried += self.n_starts
                 if best_cold[1] < best[1]:
                     best = best_cold
         else:
-            best = self._cold(frame, mask_signed_distance(obs), obs)
+            best = self._cold_search(frame, obs)[0]
             tried += self.n_starts
         q, cost, res, J, act, iters = best
         if not np.all(np.isfinite(q)) or not np.isfinite(cost):
@@ -655,6 +686,24 @@ class SilhouetteFitEstimator(FlexEstimator):
             "starts": tried,
         }
         return FlexResult(canon, "ok", cost, std, extras)
+
+    def _cold_search(self, frame, obs):
+        """The cold search on the mask's distance image, its pick polished on the smoothed one.
+
+        The search (grid, skeleton, rescans, escalation) was tuned on the unsmoothed image, and
+        smoothing changes which basins its short runs reach; the final solve from its pick on
+        the smoothed image (:func:`smooth_distance`, the mask's box grown by ``_PAD``) takes the
+        pose to the bottom of its valley. Returns the solution and the smoothed image.
+        """
+        sdf = mask_signed_distance(obs)
+        pick = self._cold(frame, sdf, obs)
+        if self.sdf_smooth_px <= 0:
+            return pick, sdf
+        rows, cols = np.flatnonzero(obs.any(axis=1)), np.flatnonzero(obs.any(axis=0))
+        box = (rows[0], rows[-1] + 1 + 2 * _PAD, cols[0], cols[-1] + 1 + 2 * _PAD)  # padded image
+        smooth_distance(sdf, self.sdf_smooth_px, box)
+        fin = self._solve(pick[0], sdf)
+        return (fin if np.isfinite(fin[1]) else pick), sdf
 
     def _cold(self, frame, sdf, obs=None):
         """Best solution from the coarse grid, the skeleton's starts and the bend rescan.

@@ -772,7 +772,8 @@ class TrackingEstimator(FlexEstimator):
 
         mask = sf.clean_mask(mask) if hasattr(sf, "clean_mask") else mask
         self._obs = mask
-        return signed_distance_crop(mask, pad=getattr(sf, "_PAD", 48)), "ok"
+        smooth = getattr(self.fit, "sdf_smooth_px", 0.0)
+        return signed_distance_crop(mask, pad=getattr(sf, "_PAD", 48), smooth_px=smooth), "ok"
 
     def _solution(self, sol) -> Measurement:
         """A solver result ``(q, cost, res, J, act, iters)`` of the fit as a measurement."""
@@ -850,7 +851,11 @@ class TrackingEstimator(FlexEstimator):
         from .silhouette_fit import mask_signed_distance
 
         with np.errstate(invalid="ignore", divide="ignore"):
-            m = self._solution(self.fit._cold(frame, mask_signed_distance(self._obs), self._obs))
+            if hasattr(self.fit, "_cold_search"):
+                sol = self.fit._cold_search(frame, self._obs)[0]
+            else:
+                sol = self.fit._cold(frame, mask_signed_distance(self._obs), self._obs)
+            m = self._solution(sol)
         return m if m.z is not None else None
 
     def _check(self, sdf) -> Measurement | None:

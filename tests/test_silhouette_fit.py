@@ -12,7 +12,7 @@ from poseflex_classic.estimators import FlexFrame, available, get_flex
 from poseflex_classic.metrics import flex_errors_deg
 from poseflex_classic.render import render_mask
 from poseflex_classic.scene import default_scene
-from poseflex_classic.silhouette_fit import SilhouetteFitEstimator, mask_signed_distance
+from poseflex_classic.silhouette_fit import SilhouetteFitEstimator, clean_mask, mask_signed_distance, smooth_distance
 
 SCENE = default_scene()
 # well-conditioned poses of G3's range (moderate bends, the bend plane not edge-on)
@@ -108,6 +108,19 @@ def test_warm_start_from_nearby_pose(est):
         est.init = None
     assert r2.extras["starts"] == 1
     np.testing.assert_allclose(r2.pose.as_array(), r.pose.as_array(), atol=1e-9)
+
+
+@pytest.mark.parametrize("pose", POSES)
+def test_solves_from_nearby_starts_meet_on_the_smoothed_distance_image(est, pose):
+    # on the raw distance image the outline's staircase stops solves where they happen to be
+    # (the spread of six solves from starts within 0.03 rad was 0.8-4.3 degrees in beta); on
+    # the smoothed one they meet
+    q = pose.as_array()
+    sdf = smooth_distance(mask_signed_distance(clean_mask(render_mask(SCENE, q))), est.sdf_smooth_px)
+    rng = np.random.default_rng(0)
+    sols = np.array([est._solve(q + rng.normal(0.0, 0.03, q.size), sdf)[0] for _ in range(6)])
+    spread = np.degrees(np.ptp(sols, axis=0))
+    assert np.all(spread < 0.2), spread
 
 
 def test_solver_built_once(est):
