@@ -72,7 +72,8 @@ __all__ = [
 # frames. The floors are near the per-frame fit's median error on clear frames. (Before the
 # renderer's masks lost their 0.15 px overfill the fit's errors carried a bias that followed the
 # pose, and (12, 16, 6, 20) with floors (0.7, 1.2, 0.3, 0.8) did better; now the errors are close
-# to independent from frame to frame, and a stiffer filter averages them.)
+# to independent from frame to frame. Half these accelerations did worse on both sets: the track
+# then leaves a wrong basin too slowly.)
 ACCEL_STD = (3.0, 4.0, 1.5, 5.0)  # bends..., yaw, roll; a shorter tuple is padded with the bend value
 SIGMA_FLOOR_DEG = (0.15, 0.3, 0.05, 0.1)
 GN_SIGMA_SCALE = (2.0, 4.0, 1.5, 2.0)  # factors on the fit's Gauss-Newton sigma (see gn_sigma_scale)
