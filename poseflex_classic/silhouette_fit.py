@@ -856,17 +856,25 @@ class SilhouetteFitEstimator(FlexEstimator):
         )
 
     def _sigma(self, res, J, act):
+        """One-sigma per parameter from the Gauss-Newton curvature at the solution.
+
+        A parameter the residuals do not constrain (a distal bend whose segment is hidden
+        whichever way it bends: its Jacobian column is zero) gets ``inf``; the others come from
+        the curvature on the directions that are constrained, so they stay finite.
+        """
         c = self.huber_px
         a = np.abs(res)
         wr = self._w * act * np.where(a <= c, 1.0, c / np.maximum(a, 1e-12))
         A = (J * wr[:, None]).T @ J
         dof = max(act.sum() - len(J[0]), 1.0)
         s2 = float(np.sum(wr * res**2) / dof)
-        try:
-            cov = s2 * np.linalg.inv(A)
-        except np.linalg.LinAlgError:
+        if not np.all(np.isfinite(A)):
             return np.full(J.shape[1], np.inf)
-        d = np.diag(cov)
+        lam, V = np.linalg.eigh(A)
+        seen = lam > 1e-9 * max(lam[-1], 1e-300)
+        d = s2 * np.einsum("ij,j,ij->i", V[:, seen], 1.0 / lam[seen], V[:, seen])
+        loose = np.any(np.abs(V[:, ~seen]) > 0.1, axis=1)  # a share in an unconstrained direction
+        d[loose] = np.inf
         return self.sigma_scale * np.sqrt(np.where(d > 0, d, np.inf))
 
 

@@ -123,6 +123,21 @@ def test_solves_from_nearby_starts_meet_on_the_smoothed_distance_image(est, pose
     assert np.all(spread < 0.2), spread
 
 
+def test_a_hidden_distal_bend_is_unresolved_and_the_rest_stays_resolved(est):
+    # G3 seed 300 frame 3 (rounded): the distal segment is hidden whichever way it bends, so
+    # beta and -beta render the very same mask; the other three parameters are seen
+    q = np.radians([48.9, -35.0, -17.0, 101.3])
+    mask = render_mask(SCENE, q)
+    mirror = q.copy()
+    mirror[1] = -mirror[1]
+    assert np.array_equal(mask, render_mask(SCENE, mirror))
+    r = est.estimate(FlexFrame("x", mask=mask), init=PCCPose.from_array(q))
+    assert r.ok
+    std = np.degrees(r.std)
+    assert np.isinf(std[1])
+    assert np.all(std[[0, 2, 3]] < 10.0), std
+
+
 def test_solver_built_once(est):
     fn = est.model.silhouette
     for pose in POSES[:2]:
