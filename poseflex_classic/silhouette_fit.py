@@ -367,7 +367,6 @@ class SilhouetteFitEstimator(FlexEstimator):
         grid_first: bool = True,
         skip_skeleton_px: float = 1.2,
         sdf_smooth_px: float = 0.7,
-
     ) -> None:
         super().__init__(scene)
         if n_samples < 4:
@@ -666,12 +665,12 @@ class SilhouetteFitEstimator(FlexEstimator):
             tried += 1
             if self._rms(best) > self.warm_accept_px:
                 # the cold search scores poses far from the mask too: the whole distance image
-                best_cold = self._cold_search(frame, obs)[0]
+                best_cold = self._cold_search(frame, obs)
                 tried += self.n_starts
                 if best_cold[1] < best[1]:
                     best = best_cold
         else:
-            best = self._cold_search(frame, obs)[0]
+            best = self._cold_search(frame, obs)
             tried += self.n_starts
         q, cost, res, J, act, iters = best
         if not np.all(np.isfinite(q)) or not np.isfinite(cost):
@@ -693,17 +692,17 @@ class SilhouetteFitEstimator(FlexEstimator):
         The search (grid, skeleton, rescans, escalation) was tuned on the unsmoothed image, and
         smoothing changes which basins its short runs reach; the final solve from its pick on
         the smoothed image (:func:`smooth_distance`, the mask's box grown by ``_PAD``) takes the
-        pose to the bottom of its valley. Returns the solution and the smoothed image.
+        pose to the bottom of its valley.
         """
         sdf = mask_signed_distance(obs)
         pick = self._cold(frame, sdf, obs)
-        if self.sdf_smooth_px <= 0:
-            return pick, sdf
-        rows, cols = np.flatnonzero(obs.any(axis=1)), np.flatnonzero(obs.any(axis=0))
-        box = (rows[0], rows[-1] + 1 + 2 * _PAD, cols[0], cols[-1] + 1 + 2 * _PAD)  # padded image
-        smooth_distance(sdf, self.sdf_smooth_px, box)
-        fin = self._solve(pick[0], sdf)
-        return (fin if np.isfinite(fin[1]) else pick), sdf
+        found = _mask_box(obs, 0)
+        if self.sdf_smooth_px <= 0 or found is None:
+            return pick
+        _, (r0, r1, c0, c1) = found
+        box = (r0, r1 + 1 + 2 * _PAD, c0, c1 + 1 + 2 * _PAD)  # in the padded image
+        fin = self._solve(pick[0], smooth_distance(sdf, self.sdf_smooth_px, box))
+        return fin if np.isfinite(fin[1]) else pick
 
     def _cold(self, frame, sdf, obs=None):
         """Best solution from the coarse grid, the skeleton's starts and the bend rescan.

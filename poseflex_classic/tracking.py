@@ -847,16 +847,10 @@ class TrackingEstimator(FlexEstimator):
 
         Run on the whole distance image, as the fit does; None when the fit has no such search.
         """
-        if self._obs is None or not hasattr(self.fit, "_cold"):
+        if self._obs is None or not hasattr(self.fit, "_cold_search"):
             return None
-        from .silhouette_fit import mask_signed_distance
-
         with np.errstate(invalid="ignore", divide="ignore"):
-            if hasattr(self.fit, "_cold_search"):
-                sol = self.fit._cold_search(frame, self._obs)[0]
-            else:
-                sol = self.fit._cold(frame, mask_signed_distance(self._obs), self._obs)
-            m = self._solution(sol)
+            m = self._solution(self.fit._cold_search(frame, self._obs))
         return m if m.z is not None else None
 
     def _check(self, sdf) -> Measurement | None:
