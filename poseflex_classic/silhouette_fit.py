@@ -330,6 +330,14 @@ class SilhouetteFitEstimator(FlexEstimator):
     sdf_smooth_px : float
         Gaussian blur (px) of the mask's distance image (:func:`smooth_distance`): without it a
         solve stops where the staircase of the mask's outline happens to stop it.
+    bend_prior : float
+        Weight (px^2 per rad^2 of cost) of a prior pulling the bends toward straight, in the cold
+        search's final solve only. Where the mask does not show a distal bend (the segment hidden
+        behind the proximal one for a wide range of bends; 8.7 % of clean G3 frames) every bend of
+        that range fits equally, and the least one is returned instead of wherever the search's
+        start left it. Where the bend is seen, the cost's own curvature in it is over 4000 times
+        this on 99 % of frames (274 clean G3 frames; median 2 x 10^5), so the pull there is
+        under 0.015 degrees per radian of bend. 0 turns it off.
     step_tol, cost_rtol : float
         The solver stops when the largest parameter step (rad) falls below ``step_tol`` or a
         step lowers the cost by less than ``cost_rtol`` times the cost. Loose values (1e-3)
@@ -367,6 +375,7 @@ class SilhouetteFitEstimator(FlexEstimator):
         grid_first: bool = True,
         skip_skeleton_px: float = 1.2,
         sdf_smooth_px: float = 0.7,
+        bend_prior: float = 0.1,
     ) -> None:
         super().__init__(scene)
         if n_samples < 4:
@@ -398,6 +407,9 @@ class SilhouetteFitEstimator(FlexEstimator):
         if sdf_smooth_px < 0:
             raise ValueError(f"sdf_smooth_px must be >= 0, got {sdf_smooth_px}")
         self.sdf_smooth_px = float(sdf_smooth_px)
+        if bend_prior < 0:
+            raise ValueError(f"bend_prior must be >= 0, got {bend_prior}")
+        self.bend_prior = float(bend_prior)
         arm = scene.arm
         self.n = arm.n_segments
         self._grid = self._start_grid()
@@ -574,20 +586,38 @@ class SilhouetteFitEstimator(FlexEstimator):
 
     # ------------------------------------------------------------------ solver
 
-    def _solve(self, q0, sdf, max_iter=None):
-        """Bounded Levenberg-Marquardt on the Huber cost; returns (q, cost, res, J, act, iters)."""
+    def _prior(self, q, centre):
+        """The bends' prior term: its cost, and its gradient and curvature (zero without one)."""
+        p = np.zeros(self._nq)
+        if centre is None:
+            return 0.0, p, p
+        p[: self.n] = self.bend_prior
+        d = q - centre
+        return 0.5 * float(np.sum(p * d * d)), p * d, p
+
+    def _solve(self, q0, sdf, max_iter=None, centre=None):
+        """Bounded Levenberg-Marquardt on the Huber cost; returns (q, cost, res, J, act, iters).
+
+        With ``centre``, the cost includes the bends' prior ``bend_prior / 2 |bends - centre|^2``
+        (rad): a bend the mask does not show then goes to the centre instead of staying where
+        the solve started. ``res`` and ``J`` are the data's alone.
+        """
         max_iter = self.max_iter if max_iter is None else max_iter
         c = self.huber_px
         w = self._w
+        centre = None if centre is None else np.asarray(centre, dtype=float)
         q = np.clip(np.asarray(q0, dtype=float), self.lower, self.upper)
         res, J, act, cov = self._residuals(q, sdf)
-        cost = self._cost(res, act)
+        pc, pg, pd = self._prior(q, centre)
+        cost = self._cost(res, act) + pc
         lam = 1e-2
         it = 0
         for _outer in range(3):
             for _ in range(max_iter):
                 it += 1
                 A, g = _k.normal_equations(J, res, act, w, c)
+                A[np.diag_indices_from(A)] += pd
+                g += pg
                 improved = False
                 for _try in range(6):
                     try:
@@ -596,11 +626,12 @@ class SilhouetteFitEstimator(FlexEstimator):
                         lam *= 10
                         continue
                     res_n, J_n, _, _ = self._residuals(q_new, sdf, cov)
-                    cost_n = self._cost(res_n, act)
+                    pc_n, pg_n, _ = self._prior(q_new, centre)
+                    cost_n = self._cost(res_n, act) + pc_n
                     if cost_n < cost:
                         step = np.max(np.abs(q_new - q))
                         gain = cost - cost_n
-                        q, res, J, cost = q_new, res_n, J_n, cost_n
+                        q, res, J, cost, pg = q_new, res_n, J_n, cost_n, pg_n
                         lam = max(lam / 3, 1e-6)
                         improved = True
                         break
@@ -612,7 +643,8 @@ class SilhouetteFitEstimator(FlexEstimator):
             if np.array_equal(act_new, act) and np.array_equal(cov_new, cov):
                 break
             res, J, act, cov = res_g, J_g, act_new, cov_new
-            cost = self._cost(res, act)
+            pc, pg, _ = self._prior(q, centre)
+            cost = self._cost(res, act) + pc
         return q, cost, res, J, act, it
 
     # ------------------------------------------------------------------ public
@@ -701,7 +733,8 @@ class SilhouetteFitEstimator(FlexEstimator):
             return pick
         _, (r0, r1, c0, c1) = found
         box = (r0, r1 + 1 + 2 * _PAD, c0, c1 + 1 + 2 * _PAD)  # in the padded image
-        fin = self._solve(pick[0], smooth_distance(sdf, self.sdf_smooth_px, box))
+        centre = np.zeros(self._nq) if self.bend_prior > 0 else None
+        fin = self._solve(pick[0], smooth_distance(sdf, self.sdf_smooth_px, box), centre=centre)
         return fin if np.isfinite(fin[1]) else pick
 
     def _cold(self, frame, sdf, obs=None):

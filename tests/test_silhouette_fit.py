@@ -138,6 +138,19 @@ def test_a_hidden_distal_bend_is_unresolved_and_the_rest_stays_resolved(est):
     assert np.all(std[[0, 2, 3]] < 10.0), std
 
 
+def test_a_hidden_distal_bend_comes_out_straight_from_a_cold_start(est):
+    # the same frame from a cold start: the mask does not show beta (every beta from about -64 to
+    # the limit renders it), so the fit's bend prior takes the least bend the mask allows, the
+    # straight one; without the prior, beta stays wherever the search's start left it
+    q = np.radians([48.9, -35.0, -17.0, 101.3])
+    frame = FlexFrame("x", mask=render_mask(SCENE, q))
+    r = est.estimate(frame)
+    assert r.ok and abs(np.degrees(r.pose.bends[1])) < 1.0, np.degrees(r.pose.as_array())
+    assert np.all(flex_errors_deg(q[None], r.pose.as_array()[None])[0, [0, 2, 3]] < 2.0)
+    free = SilhouetteFitEstimator(SCENE, bend_prior=0.0).estimate(frame)
+    assert abs(np.degrees(free.pose.bends[1])) > 10.0
+
+
 def test_solver_built_once(est):
     fn = est.model.silhouette
     for pose in POSES[:2]:
