@@ -65,18 +65,24 @@ __all__ = [
     "smooth_states",
 ]
 
-# Defaults (rad/s^2, degrees, factors), tuned on simulated 30 fps sequences
-# (benchmarks/bench_track.py, seeds 500-503 and 600-603) and checked on 700-703. The simulated
-# trajectories' accelerations have an RMS of 0.7-1.3 rad/s^2 (at most 2.3-4.1); the process noise
-# is about three times that, since the filter must also follow what the fit gets wrong for a few
-# frames. The floors are near the per-frame fit's median error on clear frames. (Before the
-# renderer's masks lost their 0.15 px overfill the fit's errors carried a bias that followed the
-# pose, and (12, 16, 6, 20) with floors (0.7, 1.2, 0.3, 0.8) did better; now the errors are close
-# to independent from frame to frame. Half these accelerations did worse on both sets: the track
-# then leaves a wrong basin too slowly.)
-ACCEL_STD = (3.0, 4.0, 1.5, 5.0)  # bends..., yaw, roll; a shorter tuple is padded with the bend value
-SIGMA_FLOOR_DEG = (0.15, 0.3, 0.05, 0.1)
-GN_SIGMA_SCALE = (2.0, 4.0, 1.5, 2.0)  # factors on the fit's Gauss-Newton sigma (see gn_sigma_scale)
+# Defaults (rad/s^2, degrees, factors) for simulated 30 fps sequences. The simulated trajectories'
+# accelerations have an RMS of 0.7-1.3 rad/s^2 (at most 2.3-4.1). Chosen on 24 simulated
+# sequences (seeds 800-823 pooled, in benchmarks/bench_track.py's setting; 500-503, 600-603 and
+# 700-703 are the benchmark's, so they stay out of the choice): on clear
+# frames the fit's error is its data floor, close to a constant bias from frame to frame, which
+# smoothing cannot remove, so the measurement is trusted as the fit's Gauss-Newton sigma says
+# (factors 1, floors 0.05 deg) and the process noise is several times the trajectories' own so
+# that the track does not lag; occluded and lost frames are caught by the gate and the RMS test.
+# Against the previous (3, 4, 1.5, 5), (0.15, 0.3, 0.05, 0.1), (2, 4, 1.5, 2), the pooled beta
+# median went from 0.59 to 0.53 deg and its mean from 7.5 to 7.3 deg.
+ACCEL_STD = (6.0, 8.0, 3.0, 10.0)  # bends..., yaw, roll; a shorter tuple is padded with the bend value
+SIGMA_FLOOR_DEG = (0.05, 0.05, 0.05, 0.05)
+GN_SIGMA_SCALE = (1.0, 1.0, 1.0, 1.0)  # factors on the fit's Gauss-Newton sigma (see gn_sigma_scale)
+
+
+# measurement one-sigma (rad) of a parameter the fit does not resolve: no information, but finite
+# so that the filter's algebra (and the gate) treats the row as a measurement that weighs nothing
+_UNMEASURED_SIGMA = 100.0
 
 
 def _per_param(values, d: int, name: str) -> np.ndarray:
@@ -626,8 +632,9 @@ class TrackingEstimator(FlexEstimator):
     cold_after : int
         Frames in a row without a used measurement after which the cold search runs again.
     unresolved_sigma_deg : float
-        Measurement one-sigma (degrees) of a parameter whose fit sigma is not finite, and the
-        cap of every measurement sigma.
+        The cap of every measurement one-sigma (degrees). A parameter whose fit sigma is not
+        finite is not measured at all (its measurement sigma is :data:`_UNMEASURED_SIGMA`), so
+        the track carries its prediction on.
     max_hypotheses, window, margin :
         Of the :class:`BranchTracker`.
     check_every : int
@@ -733,9 +740,11 @@ class TrackingEstimator(FlexEstimator):
         if not r.extras.get("rms_px", 0.0) <= self.max_rms_px:  # NaN too
             return Measurement(None, None, r.cost, "poor-fit", FlexResult(r.pose, "poor-fit", r.cost, r.std, r.extras))
         std = np.full(self.d, np.nan) if r.std is None else np.asarray(r.std, dtype=float)
-        # a parameter the fit could not resolve (singular curvature) is measured, but only loosely
-        std = np.where(np.isfinite(std), std, self.unresolved_sigma)
         s = np.minimum(np.maximum(self.sigma_scale * std, self.sigma_floor), self.unresolved_sigma)
+        # a parameter the fit could not resolve (singular curvature: a distal bend hidden whichever
+        # way it bends) is not measured: its solve only echoes the start, and an echo counted as a
+        # measurement frame after frame would shrink the track's sigma with no information
+        s = np.where(np.isfinite(std), s, _UNMEASURED_SIGMA)
         return Measurement(r.pose.as_array(), np.diag(s**2), r.cost, "ok", r)
 
     def measure(self, frame: FlexFrame, init) -> tuple[np.ndarray | None, np.ndarray | None, FlexResult]:
@@ -796,7 +805,10 @@ class TrackingEstimator(FlexEstimator):
     def _warm(self, q0, sdf) -> Measurement:
         try:
             with np.errstate(invalid="ignore", divide="ignore"):
-                return self._solution(self.fit._solve(np.asarray(q0, dtype=float), sdf))
+                q0 = np.asarray(q0, dtype=float)
+                # the fit's bend prior (when it has one): a bend the mask does not show goes straight
+                centre = np.zeros(q0.size) if getattr(self.fit, "bend_prior", 0.0) > 0 else None
+                return self._solution(self.fit._solve(q0, sdf, centre=centre))
         except (np.linalg.LinAlgError, ValueError, ArithmeticError, RuntimeError) as exc:
             reason = f"solver-failed: {str(exc)[:50]}"
             return Measurement(None, None, float("nan"), reason, FlexResult.failed(reason))
@@ -926,7 +938,8 @@ class TrackingEstimator(FlexEstimator):
         if not np.all(np.isfinite(x)):
             return FlexResult.failed(fr.status if fr.status != "ok" else "no-track", **extras)
         pose = PCCPose.from_array(canonical_array(x[:d]))
-        std = np.sqrt(np.maximum(np.diag(P)[:d], 0.0))
+        # never reported less certain than the joint range (an unmeasured parameter's variance is huge)
+        std = np.minimum(np.sqrt(np.maximum(np.diag(P)[:d], 0.0)), self._prior_std)
         extras["state"] = np.asarray(x).copy()
         if step.used:
             return FlexResult(pose, "ok", fr.cost, std, extras)

@@ -9,6 +9,7 @@ import pytest
 from poseflex_classic.arm import canonical_array
 from poseflex_classic.estimators import FlexFrame, available, get_flex
 from poseflex_classic.metrics import flex_errors_deg
+from poseflex_classic.render import render_mask
 from poseflex_classic.scene import default_scene
 from poseflex_classic.sequence import plan_sequence, sample_trajectory, simulate_sequence
 from poseflex_classic.tracking import (
@@ -248,6 +249,22 @@ def test_lost_first_frames_get_the_prior_then_the_track(short_sequence, tracker)
     assert np.all(res[0].std > 5 * res[3].std)
     err = flex_errors_deg(plan.poses[:4], np.array([r.pose.as_array() for r in res[2:]]))
     assert err.max() < 5.0
+
+def test_a_bend_the_masks_do_not_show_keeps_its_uncertainty(scene, tracker):
+    # the frame of the fit's hidden-bend test, eight times: every beta from about -64 deg to the
+    # limit renders the same mask, so no number of such frames tells beta; the track must not
+    # grow confident in it (counting the fit's unresolved beta as a loose measurement frame after
+    # frame took its sigma from 30 to 13 deg here), while the seen parameters stay measured
+    q = np.radians([48.9, -35.0, -17.0, 101.3])
+    mask = render_mask(scene, q)
+    res = list(tracker.estimate_sequence([FlexFrame(f"{i}", mask=mask) for i in range(8)]))
+    assert all(r.ok for r in res)
+    std = np.degrees(np.array([r.std for r in res]))
+    assert np.all(std[:, 1] > 45.0), std[:, 1]
+    assert np.all(std[-1, [0, 2, 3]] < 3.0), std[-1]
+    err = flex_errors_deg(q[None], res[-1].pose.as_array()[None])[0]
+    assert np.all(err[[0, 2, 3]] < 2.0), err
+
 
 def test_video_with_a_corrupt_frame(tmp_path, scene, short_sequence, tracker):
     from poseflex_classic.video import VideoSource
