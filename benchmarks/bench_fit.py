@@ -20,6 +20,7 @@ from poseflex_classic.arm import PCCPose, canonical_array, wrap_angle
 from poseflex_classic.bench import parse_timing_args
 from poseflex_classic.estimators import FlexFrame, available, get_flex
 from poseflex_classic.metrics import flex_errors_deg, format_flex_table, summarize_flex
+from poseflex_classic.render import render_mask
 from poseflex_classic.scene import default_scene
 from poseflex_classic.silhouette_fit import SilhouetteFitEstimator, fit_result_arrays
 from poseflex_classic.simulate import simulate_frames
@@ -38,6 +39,23 @@ def within_sigma(truth, q, s):
     e[:, -1] = wrap_angle(e[:, -1])
     ok = np.isfinite(e) & np.isfinite(s)
     return [float(np.mean(np.abs(e[ok[:, j], j]) <= s[ok[:, j], j])) for j in range(e.shape[1])]
+
+
+def hidden_distal_bend(scene, truth, step_deg=10.0, tol_px=3):
+    """Frames whose rendered mask does not change (within ``tol_px`` pixels) when the distal bend
+    moves ``step_deg`` either way (clipped to the joint limit): the mask does not show it, and no
+    estimator that sees only the mask can tell it within a range of at least twice the step."""
+    lim = scene.arm.bend_limit
+    out = np.zeros(len(truth), bool)
+    for i, t in enumerate(truth):
+        m0 = render_mask(scene, t)
+        same = True
+        for d in (-step_deg, step_deg):
+            tt = np.array(t, dtype=float)
+            tt[-3] = np.clip(tt[-3] + np.radians(d), -lim, lim)
+            same &= np.count_nonzero(render_mask(scene, tt) != m0) <= tol_px
+        out[i] = same
+    return out
 
 
 def run(est, frames, repeat=1):
@@ -88,6 +106,15 @@ def main():
         )
         med = np.nanmedian(s, axis=0)
         print("median sigma (deg): " + " ".join(f"{np.degrees(x):.2f}" for x in med))
+        if corrupt is None:
+            hidden = hidden_distal_bend(scene, truth)
+            if hidden.any():
+                acc = 100 * np.mean(flex_errors_deg(truth[~hidden], q[~hidden]) < 5.0, axis=0)
+                print(
+                    f"distal bend not shown by the mask (unchanged by +-10 deg) on {int(hidden.sum())} of "
+                    f"{len(hidden)} frames; Acc5 on the other {int((~hidden).sum())}: "
+                    + " ".join(f"{a:.1f}%" for a in acc)
+                )
         for m, est in others.items():
             r2, ms2 = run(est, frames, args.repeat)
             q2, _ = fit_result_arrays(r2, 4)

@@ -335,9 +335,11 @@ class SilhouetteFitEstimator(FlexEstimator):
         search's final solve only. Where the mask does not show a distal bend (the segment hidden
         behind the proximal one for a wide range of bends; 8.7 % of clean G3 frames) every bend of
         that range fits equally, and the least one is returned instead of wherever the search's
-        start left it. Where the bend is seen, the cost's own curvature in it is over 4000 times
-        this on 99 % of frames (274 clean G3 frames; median 2 x 10^5), so the pull there is
-        under 0.015 degrees per radian of bend. 0 turns it off.
+        start left it. Where the bend is seen, the cost's own curvature in it is over 4 x 10^4
+        times this on 99 % of frames (274 clean G3 frames; median 2 x 10^6), so the pull there
+        is under 0.0015 degrees per radian of bend. (0.1 did the same on hidden bends but cost
+        2 degrees of beta median on occluded masks, where the bend is seen only weakly.) 0 turns
+        it off.
     step_tol, cost_rtol : float
         The solver stops when the largest parameter step (rad) falls below ``step_tol`` or a
         step lowers the cost by less than ``cost_rtol`` times the cost. Loose values (1e-3)
@@ -375,7 +377,7 @@ class SilhouetteFitEstimator(FlexEstimator):
         grid_first: bool = True,
         skip_skeleton_px: float = 1.2,
         sdf_smooth_px: float = 0.7,
-        bend_prior: float = 0.1,
+        bend_prior: float = 0.01,
     ) -> None:
         super().__init__(scene)
         if n_samples < 4:
