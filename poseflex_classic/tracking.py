@@ -351,7 +351,10 @@ def smooth_states(steps: list[TrackStep], F, Q) -> tuple[np.ndarray, np.ndarray]
     """Rauch-Tung-Striebel smoothing (filterpy's :func:`~filterpy.kalman.rts_smoother`) of a track.
 
     Steps before the track started (``x`` None) are filled by running the model backwards from
-    the first smoothed state, with the covariance grown by ``Q`` per frame.
+    the first smoothed state, with the covariance grown by ``Q`` per frame. A re-initialisation
+    (a step whose reason is ``"reinit"`` or ``"init"``) starts a new stretch, smoothed on its
+    own: the jump of the state there is not motion, and smoothed across it the jump would be
+    spread back over the frames before it (by 12 degrees in roll in the test of this).
 
     Returns
     -------
@@ -367,11 +370,16 @@ def smooth_states(steps: list[TrackStep], F, Q) -> tuple[np.ndarray, np.ndarray]
     if not live:
         return xs, Ps
     i0 = live[0]
-    X = np.array([steps[i].x for i in range(i0, T)])
-    P = np.array([steps[i].P for i in range(i0, T)])
-    n = len(X)
-    xs_s, Ps_s, _, _ = rts_smoother(X, P, np.broadcast_to(F, (n, D, D)), np.broadcast_to(Q, (n, D, D)))
-    xs[i0:], Ps[i0:] = xs_s, Ps_s
+    starts = [i0] + [i for i in range(i0 + 1, T) if steps[i].reason in ("init", "reinit")]
+    for a, b in zip(starts, [*starts[1:], T], strict=True):
+        X = np.array([steps[i].x for i in range(a, b)])
+        P = np.array([steps[i].P for i in range(a, b)])
+        n = len(X)
+        if n == 1:
+            xs[a], Ps[a] = X[0], P[0]
+            continue
+        xs_s, Ps_s, _, _ = rts_smoother(X, P, np.broadcast_to(F, (n, D, D)), np.broadcast_to(Q, (n, D, D)))
+        xs[a:b], Ps[a:b] = xs_s, Ps_s
     Finv = np.linalg.inv(F)
     for i in range(i0 - 1, -1, -1):  # before the first measurement: back-predict
         xs[i] = Finv @ xs[i + 1]

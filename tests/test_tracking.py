@@ -100,6 +100,22 @@ def test_persistent_disagreement_reinitialises():
     assert reasons[3] == "ok"
 
 
+def test_smoothing_does_not_carry_a_reinitialisation_back_into_the_track_before_it():
+    # 20 frames at one pose, then a persistent other one: the filter gates, then re-initialises;
+    # the smoother must not treat that jump as motion and bend the first stretch toward it
+    rng = np.random.default_rng(7)
+    a, b = np.array([0.5, 0.2, 0.0, 0.0]), np.array([1.0, -0.5, 0.3, 1.5])
+    z = np.vstack([a + rng.normal(0, 1, (20, 4)) * SIGMA / 4, b + rng.normal(0, 1, (20, 4)) * SIGMA / 4])
+    steps = filter_measurements(z, np.broadcast_to(SIGMA / 4, z.shape), max_rejects=2)
+    k = next(i for i, s in enumerate(steps) if s.reason == "reinit")
+    tr = PoseTracker(2)
+    xs, _ = smooth_states(steps, tr.F, tr.Q)
+    before = flex_errors_deg(np.broadcast_to(a, (k - 2, 4)), xs[: k - 2, :4])
+    after = flex_errors_deg(np.broadcast_to(b, (40 - k, 4)), xs[k:, :4])
+    assert before.max() < 2.0, before.max(axis=0)
+    assert after.max() < 2.0, after.max(axis=0)
+
+
 def test_rts_smoothing_reduces_error():
     rng = np.random.default_rng(4)
     truth = sample_trajectory(150, rng=5)
