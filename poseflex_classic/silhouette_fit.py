@@ -589,13 +589,9 @@ class SilhouetteFitEstimator(FlexEstimator):
     # ------------------------------------------------------------------ solver
 
     def _prior(self, q, centre):
-        """The bends' prior term: its cost, and its gradient and curvature (zero without one)."""
-        p = np.zeros(self._nq)
-        if centre is None:
-            return 0.0, p, p
-        p[: self.n] = self.bend_prior
-        d = q - centre
-        return 0.5 * float(np.sum(p * d * d)), p * d, p
+        """The bends' prior term about ``centre``: its cost and gradient (bends only)."""
+        d = q[: self.n] - centre[: self.n]
+        return 0.5 * self.bend_prior * float(d @ d), self.bend_prior * d
 
     def _solve(self, q0, sdf, max_iter=None, centre=None):
         """Bounded Levenberg-Marquardt on the Huber cost; returns (q, cost, res, J, act, iters).
@@ -607,10 +603,12 @@ class SilhouetteFitEstimator(FlexEstimator):
         max_iter = self.max_iter if max_iter is None else max_iter
         c = self.huber_px
         w = self._w
-        centre = None if centre is None else np.asarray(centre, dtype=float)
+        prior = centre is not None and self.bend_prior > 0
+        centre = np.asarray(centre, dtype=float) if prior else None
+        n = self.n
         q = np.clip(np.asarray(q0, dtype=float), self.lower, self.upper)
         res, J, act, cov = self._residuals(q, sdf)
-        pc, pg, pd = self._prior(q, centre)
+        pc, pg = self._prior(q, centre) if prior else (0.0, None)
         cost = self._cost(res, act) + pc
         lam = 1e-2
         it = 0
@@ -618,8 +616,9 @@ class SilhouetteFitEstimator(FlexEstimator):
             for _ in range(max_iter):
                 it += 1
                 A, g = _k.normal_equations(J, res, act, w, c)
-                A[np.diag_indices_from(A)] += pd
-                g += pg
+                if prior:
+                    A[range(n), range(n)] += self.bend_prior
+                    g[:n] += pg
                 improved = False
                 for _try in range(6):
                     try:
@@ -628,7 +627,7 @@ class SilhouetteFitEstimator(FlexEstimator):
                         lam *= 10
                         continue
                     res_n, J_n, _, _ = self._residuals(q_new, sdf, cov)
-                    pc_n, pg_n, _ = self._prior(q_new, centre)
+                    pc_n, pg_n = self._prior(q_new, centre) if prior else (0.0, None)
                     cost_n = self._cost(res_n, act) + pc_n
                     if cost_n < cost:
                         step = np.max(np.abs(q_new - q))
@@ -645,7 +644,7 @@ class SilhouetteFitEstimator(FlexEstimator):
             if np.array_equal(act_new, act) and np.array_equal(cov_new, cov):
                 break
             res, J, act, cov = res_g, J_g, act_new, cov_new
-            pc, pg, _ = self._prior(q, centre)
+            pc, pg = self._prior(q, centre) if prior else (0.0, None)
             cost = self._cost(res, act) + pc
         return q, cost, res, J, act, it
 
