@@ -640,9 +640,10 @@ class TrackingEstimator(FlexEstimator):
     cold_after : int
         Frames in a row without a used measurement after which the cold search runs again.
     unresolved_sigma_deg : float
-        The cap of every measurement one-sigma (degrees). A parameter whose fit sigma is not
-        finite is not measured at all (its measurement sigma is :data:`_UNMEASURED_SIGMA`), so
-        the track carries its prediction on.
+        The cap of every measurement one-sigma (degrees), and the one-sigma of a parameter whose
+        estimator reports no sigma. A parameter whose fit sigma is infinite (unresolved) is not
+        measured at all (its measurement sigma is :data:`_UNMEASURED_SIGMA`), so the track
+        carries its prediction on.
     max_hypotheses, window, margin :
         Of the :class:`BranchTracker`.
     check_every : int
@@ -748,11 +749,14 @@ class TrackingEstimator(FlexEstimator):
         if not r.extras.get("rms_px", 0.0) <= self.max_rms_px:  # NaN too
             return Measurement(None, None, r.cost, "poor-fit", FlexResult(r.pose, "poor-fit", r.cost, r.std, r.extras))
         std = np.full(self.d, np.nan) if r.std is None else np.asarray(r.std, dtype=float)
+        # no sigma reported (another estimator, say): measured, but only loosely
+        std = np.where(np.isnan(std), self.unresolved_sigma, std)
         s = np.minimum(np.maximum(self.sigma_scale * std, self.sigma_floor), self.unresolved_sigma)
-        # a parameter the fit could not resolve (singular curvature: a distal bend hidden whichever
-        # way it bends) is not measured: its solve only echoes the start, and an echo counted as a
-        # measurement frame after frame would shrink the track's sigma with no information
-        s = np.where(np.isfinite(std), s, _UNMEASURED_SIGMA)
+        # a parameter the fit reports unresolved (infinite sigma, singular curvature: a distal bend
+        # hidden whichever way it bends) is not measured: its solve only echoes the start, and an
+        # echo counted as a measurement frame after frame would shrink the track's sigma with no
+        # information
+        s = np.where(np.isinf(std), _UNMEASURED_SIGMA, s)
         return Measurement(r.pose.as_array(), np.diag(s**2), r.cost, "ok", r)
 
     def measure(self, frame: FlexFrame, init) -> tuple[np.ndarray | None, np.ndarray | None, FlexResult]:
@@ -946,7 +950,7 @@ class TrackingEstimator(FlexEstimator):
         if not np.all(np.isfinite(x)):
             return FlexResult.failed(fr.status if fr.status != "ok" else "no-track", **extras)
         pose = PCCPose.from_array(canonical_array(x[:d]))
-        # never reported less certain than the joint range (an unmeasured parameter's variance is huge)
+        # never reported as more uncertain than the joint range (an unmeasured parameter's variance is huge)
         std = np.minimum(np.sqrt(np.maximum(np.diag(P)[:d], 0.0)), self._prior_std)
         extras["state"] = np.asarray(x).copy()
         if step.used:

@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from poseflex_classic.arm import canonical_array
-from poseflex_classic.estimators import FlexFrame, available, get_flex
+from poseflex_classic.arm import PCCPose, canonical_array
+from poseflex_classic.estimators import FlexFrame, FlexResult, available, get_flex
 from poseflex_classic.metrics import flex_errors_deg
 from poseflex_classic.render import render_mask
 from poseflex_classic.scene import default_scene
@@ -280,6 +280,15 @@ def test_a_bend_the_masks_do_not_show_keeps_its_uncertainty(scene, tracker):
     assert np.all(std[-1, [0, 2, 3]] < 3.0), std[-1]
     err = flex_errors_deg(q[None], res[-1].pose.as_array()[None])[0]
     assert np.all(err[[0, 2, 3]] < 2.0), err
+
+
+def test_a_parameter_without_a_sigma_is_measured_loosely_and_an_unresolved_one_not_at_all(tracker):
+    pose = PCCPose.from_array([0.5, 0.2, 0.0, 1.0])
+    unreported = tracker._measurement(FlexResult(pose, "ok", 1.0, None, {"rms_px": 0.5}))
+    np.testing.assert_allclose(np.sqrt(np.diag(unreported.R)), tracker.unresolved_sigma)
+    unresolved = tracker._measurement(FlexResult(pose, "ok", 1.0, np.radians([1, np.inf, 1, 1]), {"rms_px": 0.5}))
+    sd = np.sqrt(np.diag(unresolved.R))
+    assert sd[1] > 10.0 and np.all(sd[[0, 2, 3]] < np.radians(2.0)), sd
 
 
 def test_video_with_a_corrupt_frame(tmp_path, scene, short_sequence, tracker):
