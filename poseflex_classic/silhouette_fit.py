@@ -725,16 +725,17 @@ class SilhouetteFitEstimator(FlexEstimator):
         The search (grid, skeleton, rescans, escalation) was tuned on the unsmoothed image, and
         smoothing changes which basins its short runs reach; the final solve from its pick on
         the smoothed image (:func:`smooth_distance`, the mask's box grown by ``_PAD``) takes the
-        pose to the bottom of its valley.
+        pose to the bottom of its valley. That solve also carries the bends' prior
+        (``bend_prior``); with neither smoothing nor prior the pick is returned as it is.
         """
         sdf = mask_signed_distance(obs)
         pick = self._cold(frame, sdf, obs)
+        centre = np.zeros(self._nq) if self.bend_prior > 0 else None
         found = _mask_box(obs, 0)
-        if self.sdf_smooth_px <= 0 or found is None:
+        if found is None or (self.sdf_smooth_px <= 0 and centre is None):
             return pick
         _, (r0, r1, c0, c1) = found
         box = (r0, r1 + 1 + 2 * _PAD, c0, c1 + 1 + 2 * _PAD)  # in the padded image
-        centre = np.zeros(self._nq) if self.bend_prior > 0 else None
         fin = self._solve(pick[0], smooth_distance(sdf, self.sdf_smooth_px, box), centre=centre)
         return fin if np.isfinite(fin[1]) else pick
 
