@@ -47,8 +47,8 @@ def main():
         qt = f.pose.as_array()
         err = flex_errors_deg(qt[None], r.pose.as_array()[None])[0]
         sdf = mask_signed_distance(clean_mask(f.mask))
-        res_t, _, act_t, _ = est._residuals(qt, sdf)
-        res_e, _, act_e, _ = est._residuals(r.pose.as_array(), sdf)
+        res_t, _, act_t, _, _ = est._residuals(qt, sdf)
+        res_e, _, act_e, _, _ = est._residuals(r.pose.as_array(), sdf)
         c_t, c_e = est._cost(res_t, act_t), est._cost(res_e, act_e)
         kind = "ok" if np.nanmax(err) <= 5 else ("mismatch" if c_t >= c_e else "search")
         counts[kind] += 1

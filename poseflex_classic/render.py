@@ -29,6 +29,7 @@ __all__ = [
     "RenderedFrame",
     "cast_rays",
     "render_coverage",
+    "render_coverage_box",
     "render_frame",
     "render_mask",
     "render_mask_coarse",
@@ -133,6 +134,25 @@ def render_coverage(scene: Scene, pose, *, supersample: int = 4, n_rim: int | No
     step_mm : float
         Spacing of the discs along the backbone.
     """
+    H, W = scene.camera.shape
+    cov = np.zeros((H, W), np.float32)
+    small, (v0, v1, u0, u1) = render_coverage_box(scene, pose, supersample=supersample, n_rim=n_rim, step_mm=step_mm)
+    if small is not None:
+        cov[v0:v1, u0:u1] = small.astype(np.float32) / 255.0
+    return cov
+
+
+def render_coverage_box(
+    scene: Scene, pose, *, supersample: int = 4, n_rim: int | None = None, step_mm: float = 0.25
+):
+    """The coverage of :func:`render_coverage` on the arm's bounding box only.
+
+    Returns ``(small, (v0, v1, u0, u1))``: ``small`` is a ``(v1 - v0, u1 - u0)`` uint8 array,
+    255 times the covered fraction of the image's pixels ``[v0:v1, u0:u1]`` (every pixel
+    outside the box is uncovered), or None when no part of the arm is in view. A caller
+    comparing with a mask (the silhouette fit's :meth:`pixel_misfit`) then works on the box,
+    not on the whole image.
+    """
     cam = scene.camera
     H, W = cam.shape
     S = int(supersample)
@@ -162,9 +182,8 @@ def render_coverage(scene: Scene, pose, *, supersample: int = 4, n_rim: int | No
     if valid.any():
         uv[valid] = project_points_fast(cam, pts[valid])
     ok_disc = np.logical_and.reduceat(valid, offsets[:-1])
-    cov = np.zeros((H, W), np.float32)
     if not ok_disc.any():
-        return cov
+        return None, (0, 0, 0, 0)
     good = uv[np.repeat(ok_disc, n_disc)]
     margin = 2
     u0 = int(max(np.floor(good[:, 0].min()) - margin, 0))
@@ -172,7 +191,7 @@ def render_coverage(scene: Scene, pose, *, supersample: int = 4, n_rim: int | No
     u1 = int(min(np.ceil(good[:, 0].max()) + margin, W))
     v1 = int(min(np.ceil(good[:, 1].max()) + margin, H))
     if u1 <= u0 or v1 <= v0:
-        return cov
+        return None, (0, 0, 0, 0)
     canvas = np.zeros(((v1 - v0) * S, (u1 - u0) * S), np.uint8)
     # fine pixel centre j has coarse coordinate (j + 0.5) / S - 0.5
     fine = (uv - [u0, v0] + 0.5) * S - 0.5
@@ -182,8 +201,7 @@ def render_coverage(scene: Scene, pose, *, supersample: int = 4, n_rim: int | No
     pieces = [(offsets[k], offsets[k + 2]) for k in np.nonzero(ok_disc[:-1] & ok_disc[1:])[0]]
     _fill_pieces(canvas, fixed, pieces, 255)
     small = cv2.resize(canvas, (u1 - u0, v1 - v0), interpolation=cv2.INTER_AREA)
-    cov[v0:v1, u0:u1] = small.astype(np.float32) / 255.0
-    return cov
+    return small, (v0, v1, u0, u1)
 
 
 def render_mask_coarse(

@@ -76,7 +76,7 @@ from . import _fit_kernel as _k
 from .arm import PCCPose, wrap_angle
 from .casadi_model import build_rim_model, build_silhouette_model
 from .estimators import FlexEstimator, FlexFrame, FlexResult, available, get_flex
-from .render import _NEAR_MM, render_coverage
+from .render import _NEAR_MM, render_coverage_box
 
 __all__ = [
     "SilhouetteFitEstimator",
@@ -557,15 +557,17 @@ class SilhouetteFitEstimator(FlexEstimator):
         )
         return covered
 
-    def _residuals(self, q, sdf, covered=None):
-        """Residuals, Jacobian, active flags and the covered flags used."""
-        x = self._evaluate(q)
+    def _residuals(self, q, sdf, covered=None, x=None):
+        """Residuals, Jacobian, active flags, the covered flags used and the model's output ``x``
+        at ``q`` (evaluated unless given)."""
+        if x is None:
+            x = self._evaluate(q)
         if covered is None:
             covered = self._covered_exact(q, x) if self.exact_cover else self._covered(x)
         res, J, act = _k.residuals(
             x, self._nq, self.model.n_samples, sdf, covered, self._W, self._H, float(_PAD), self._r2max
         )
-        return res, J, act, covered
+        return res, J, act, covered, x
 
     def _cost(self, res, act):
         """Huber cost over the active points, plus a fixed charge per inactive point."""
@@ -607,7 +609,7 @@ class SilhouetteFitEstimator(FlexEstimator):
         centre = np.asarray(centre, dtype=float) if prior else None
         n = self.n
         q = np.clip(np.asarray(q0, dtype=float), self.lower, self.upper)
-        res, J, act, cov = self._residuals(q, sdf)
+        res, J, act, cov, x = self._residuals(q, sdf)
         pc, pg = self._prior(q, centre) if prior else (0.0, None)
         cost = self._cost(res, act) + pc
         lam = 1e-2
@@ -626,13 +628,13 @@ class SilhouetteFitEstimator(FlexEstimator):
                     except np.linalg.LinAlgError:
                         lam *= 10
                         continue
-                    res_n, J_n, _, _ = self._residuals(q_new, sdf, cov)
+                    res_n, J_n, _, _, x_n = self._residuals(q_new, sdf, cov)
                     pc_n, pg_n = self._prior(q_new, centre) if prior else (0.0, None)
                     cost_n = self._cost(res_n, act) + pc_n
                     if cost_n < cost:
                         step = np.max(np.abs(q_new - q))
                         gain = cost - cost_n
-                        q, res, J, cost, pg = q_new, res_n, J_n, cost_n, pg_n
+                        q, res, J, cost, pg, x = q_new, res_n, J_n, cost_n, pg_n, x_n
                         lam = max(lam / 3, 1e-6)
                         improved = True
                         break
@@ -640,7 +642,7 @@ class SilhouetteFitEstimator(FlexEstimator):
                 if not improved or step < self.step_tol or gain < self.cost_rtol * cost:
                     break
             # re-gate: the set of points in the image may change with the pose
-            res_g, J_g, act_new, cov_new = self._residuals(q, sdf)
+            res_g, J_g, act_new, cov_new, _ = self._residuals(q, sdf, x=x)
             if np.array_equal(act_new, act) and np.array_equal(cov_new, cov):
                 break
             res, J, act, cov = res_g, J_g, act_new, cov_new
@@ -857,10 +859,17 @@ class SilhouetteFitEstimator(FlexEstimator):
 
         The coverage is rendered at 2x sampling with 24-point rims on 0.5 mm discs (about 2 ms;
         a coarser discretisation than :mod:`poseflex_classic.simulate` uses, so simulated data
-        does not compare against its own renderer), and ``sum |coverage - obs|`` is returned.
+        does not compare against its own renderer), and ``sum |coverage - obs|`` is returned,
+        summed exactly on the rendered arm's box (in 1/255 steps) plus the observed pixels
+        outside it.
         """
-        cov = render_coverage(self.scene, q, supersample=2, n_rim=24, step_mm=0.5)
-        return float(np.abs(cov - obs).sum())
+        obs = np.asarray(obs, dtype=bool)
+        small, (v0, v1, u0, u1) = render_coverage_box(self.scene, q, supersample=2, n_rim=24, step_mm=0.5)
+        if small is None:
+            return float(np.count_nonzero(obs))
+        inside = np.ascontiguousarray(obs[v0:v1, u0:u1]).view(np.uint8)
+        diff = cv2.sumElems(cv2.absdiff(small, inside * np.uint8(255)))[0]
+        return diff / 255.0 + float(np.count_nonzero(obs) - np.count_nonzero(inside))
 
     def _select(self, cands, obs):
         """The candidate whose rendered mask matches ``obs`` best, among those whose outline cost

@@ -92,7 +92,7 @@ def test_residuals_and_lm_pieces_match_numpy(est, q, obs):
     sdf = mask_signed_distance(render_mask_coarse(SCENE, obs))
     x = est._evaluate(q)
     covered = est._covered_exact(q, x)
-    res, J, act, _ = est._residuals(q, sdf, covered)
+    res, J, act, _, _ = est._residuals(q, sdf, covered)
     res_r, J_r, act_r = _residuals_ref(est, q, sdf, covered)
     np.testing.assert_allclose(res, res_r, atol=1e-9)
     np.testing.assert_allclose(J, J_r, atol=1e-7)

@@ -256,10 +256,10 @@ def test_foreshortened_distal_edge_points_are_hidden(est):
     M = est.model.n_samples
     edge = slice(M, 3 * M)
     assert est.exact_cover
-    res, _, act, _ = est._residuals(q, sdf)
+    res, _, act, _, _ = est._residuals(q, sdf)
     seen = res[edge][act[edge] > 0]
     assert np.sqrt(np.mean(seen**2)) < 0.6 and np.abs(seen).max() < 2.0
-    res_c, _, act_c, _ = est._residuals(q, sdf, covered=est._covered(est._evaluate(q)))
+    res_c, _, act_c, _, _ = est._residuals(q, sdf, covered=est._covered(est._evaluate(q)))
     assert np.abs(res_c[edge][act_c[edge] > 0]).max() > 4.0  # the capsule test alone misses them
 
 
@@ -269,6 +269,17 @@ def test_pixel_misfit_tells_apart_basins_the_outline_does_not():
     est = SilhouetteFitEstimator(SCENE, use_skeleton=False)
     obs = render_mask(SCENE, truth)
     assert est.pixel_misfit(truth, obs) + 50 < est.pixel_misfit(other, obs)
+
+
+@pytest.mark.parametrize("q", [POSES[0].as_array(), np.array([0.6, -0.8, 0.2, 1.6]), np.array([0.2, 0.1, 0.0, 0.0])])
+def test_pixel_misfit_on_the_box_is_the_whole_image_sum(est, q):
+    # summed on the rendered arm's box plus the observed pixels outside it
+    from poseflex_classic.render import render_coverage
+
+    obs = render_mask(SCENE, np.array([0.59, -0.79, 0.0, 1.58]))
+    obs[:40, :40] = True  # observed pixels far from the arm count too
+    whole = float(np.abs(render_coverage(SCENE, q, supersample=2, n_rim=24, step_mm=0.5) - obs).sum())
+    assert est.pixel_misfit(q, obs) == pytest.approx(whole, rel=1e-5)
 
 
 @pytest.mark.parametrize(
