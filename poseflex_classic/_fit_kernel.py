@@ -31,6 +31,7 @@ __all__ = [
     "batch_costs",
     "capsule_cover",
     "damped_step",
+    "exact_cover",
     "huber_cost",
     "hull_cover",
     "normal_equations",
@@ -403,3 +404,39 @@ def damped_step(A, g, lam, q, lower, upper):
     for k in range(n):
         out[k] = min(max(q[k] - dq[k], lower[k]), upper[k])
     return out
+
+
+@njit(cache=True)
+def exact_cover(x, rims, P, M, nq, own, n_disc, margin, ring_u, ring_v, W, H, tol, near_mm, r2_rims):
+    """The covered flags of :meth:`SilhouetteFitEstimator._covered_exact` in one call.
+
+    ``x`` is the silhouette model's packed output (``2 P`` pixel coordinates, their Jacobian,
+    then the ``M`` half-widths), ``rims`` the rim model's (``u``, ``v``, ``r^2`` and ``z`` of
+    ``n_disc`` rims, each a block). The backbone centres are tested against the capsules of the
+    other parts (:func:`capsule_cover`), the edge points and the cap against the union of the
+    rims' hulls (:func:`hull_cover`).
+    """
+    u = np.empty(P)
+    v = np.empty(P)
+    for i in range(P):
+        u[i] = x[2 * i]
+        v[i] = x[2 * i + 1]
+    o = 2 * P + 2 * P * nq
+    half = x[o : o + M].copy()
+    cu = u[:M].copy()
+    cv = v[:M].copy()
+    covered = np.zeros(P, np.bool_)
+    covered[:M] = capsule_cover(cu, cv, own[:M], cu, cv, half, margin)
+    Kn = rims.size // 4
+    n = Kn // n_disc
+    ru = rims[:Kn].copy().reshape(n_disc, n)
+    rv = rims[Kn : 2 * Kn].copy().reshape(n_disc, n)
+    ok = np.ones(n_disc, np.bool_)
+    for k in range(n_disc):
+        for j in range(n):
+            idx = k * n + j
+            if not (rims[3 * Kn + idx] > near_mm and rims[2 * Kn + idx] < r2_rims):
+                ok[k] = False
+                break
+    covered[M:] = hull_cover(ru, rv, ok, u[M:].copy(), v[M:].copy(), ring_u, ring_v, W, H, tol)
+    return covered

@@ -541,21 +541,23 @@ class SilhouetteFitEstimator(FlexEstimator):
         ``_HULL_TOL_PX``. It agrees with the ring test on that mask rendered with the same growth
         for 99.9 % of the points of random poses.
         """
-        M, P = self.model.n_samples, self.model.n_points
-        u, v = x[0 : 2 * P : 2], x[1 : 2 * P : 2]
-        cu, cv = u[:M].copy(), v[:M].copy()
-        covered = np.zeros(P, dtype=bool)
-        covered[:M] = _k.capsule_cover(cu, cv, self._own[:M], cu, cv, self._half(x), self.cover_margin_px)
-        r = self._evaluate_rims(q)
-        K = self._n_disc
-        Kn = r.size // 4
-        ru, rv = r[:Kn].reshape(K, -1), r[Kn : 2 * Kn].reshape(K, -1)
-        seen = (r[3 * Kn :] > _NEAR_MM) & (r[2 * Kn : 3 * Kn] < self._r2_rims)
-        ok = np.all(seen.reshape(K, -1), axis=1)
-        covered[M:] = _k.hull_cover(
-            ru, rv, ok, u[M:].copy(), v[M:].copy(), self._ring_u, self._ring_v, self._W, self._H, _HULL_TOL_PX
+        return _k.exact_cover(
+            x,
+            self._evaluate_rims(q),
+            self.model.n_points,
+            self.model.n_samples,
+            self._nq,
+            self._own,
+            self._n_disc,
+            self.cover_margin_px,
+            self._ring_u,
+            self._ring_v,
+            self._W,
+            self._H,
+            _HULL_TOL_PX,
+            _NEAR_MM,
+            self._r2_rims,
         )
-        return covered
 
     def _residuals(self, q, sdf, covered=None, x=None):
         """Residuals, Jacobian, active flags, the covered flags used and the model's output ``x``
