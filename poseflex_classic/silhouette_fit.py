@@ -69,11 +69,13 @@ picked, which separates model mismatches from missed basins.
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 
 from . import _fit_kernel as _k
-from .arm import PCCPose, wrap_angle
+from .arm import PCCPose
 from .casadi_model import build_rim_model, build_silhouette_model
 from .estimators import FlexEstimator, FlexFrame, FlexResult, available, get_flex
 from .render import _NEAR_MM, render_coverage_box
@@ -87,6 +89,7 @@ __all__ = [
 ]
 
 _PAD = 48
+_TWO_PI = 2.0 * math.pi
 # The self-occlusion test counts a pixel as inside the model's silhouette within this distance of
 # it: half a pixel (0.0, the exact silhouette, cost 10 points of beta Acc5 on G3 seed 100;
 # 0.5 is what OpenCV's fill drew before the renderer took out its overfill).
@@ -924,9 +927,14 @@ class SilhouetteFitEstimator(FlexEstimator):
 
 
 def _close(a, b, tol=0.5):
-    d = np.abs(a - b)
-    d[-1] = abs(wrap_angle(a[-1] - b[-1]))
-    return bool(np.all(d < tol))
+    """Whether poses ``a`` and ``b`` differ by less than ``tol`` in every parameter (the roll,
+    last, wrapped as :func:`poseflex_classic.arm.wrap_angle` does). In plain Python: it runs
+    thousands of times per frame on four numbers."""
+    a, b = a.tolist(), b.tolist()
+    for x, y in zip(a[:-1], b[:-1], strict=True):
+        if not abs(x - y) < tol:
+            return False
+    return abs(math.pi - (math.pi - (a[-1] - b[-1])) % _TWO_PI) < tol
 
 
 def fit_result_arrays(results, n_params):
