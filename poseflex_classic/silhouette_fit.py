@@ -637,7 +637,7 @@ class SilhouetteFitEstimator(FlexEstimator):
                     pc_n, pg_n = self._prior(q_new, centre) if prior else (0.0, None)
                     cost_n = self._cost(res_n, act) + pc_n
                     if cost_n < cost:
-                        step = np.max(np.abs(q_new - q))
+                        step = float(np.abs(q_new - q).max())
                         gain = cost - cost_n
                         q, res, J, cost, pg, x = q_new, res_n, J_n, cost_n, pg_n, x_n
                         lam = max(lam / 3, 1e-6)
