@@ -335,10 +335,10 @@ class SilhouetteFitEstimator(FlexEstimator):
         solve stops where the staircase of the mask's outline happens to stop it.
     bend_prior : float
         Weight (px^2 per rad^2 of cost) of a prior pulling the bends toward straight, in the cold
-        search's final solve only. Where the mask does not show a distal bend (the segment hidden
-        behind the proximal one for a wide range of bends; 8.7 % of clean G3 frames) every bend of
-        that range fits equally, and the least one is returned instead of wherever the search's
-        start left it. Where the bend is seen, the cost's own curvature in it is over 4 x 10^4
+        search's final solve only (and in a tracker's warm solves). Where the mask does not show
+        a distal bend (the segment hidden behind the proximal one for a wide range of bends; 8.7 %
+        of clean G3 frames) every bend of that range fits equally, and the least one is returned
+        instead of wherever the search's start left it. Where the bend is seen, the cost's own curvature in it is over 4 x 10^4
         times this on 99 % of frames (274 clean G3 frames; median 2 x 10^6), so the pull there
         is under 0.0015 degrees per radian of bend. (0.1 did the same on hidden bends but cost
         2 degrees of beta median on occluded masks, where the bend is seen only weakly.) 0 turns
@@ -595,27 +595,26 @@ class SilhouetteFitEstimator(FlexEstimator):
 
     # ------------------------------------------------------------------ solver
 
-    def _prior(self, q, centre):
-        """The bends' prior term about ``centre``: its cost and gradient (bends only)."""
-        d = q[: self.n] - centre[: self.n]
+    def _prior(self, q):
+        """The bends' prior term toward straight: its cost and gradient (bends only)."""
+        d = q[: self.n]
         return 0.5 * self.bend_prior * float(d @ d), self.bend_prior * d
 
-    def _solve(self, q0, sdf, max_iter=None, centre=None):
+    def _solve(self, q0, sdf, max_iter=None, prior=False):
         """Bounded Levenberg-Marquardt on the Huber cost; returns (q, cost, res, J, act, iters).
 
-        With ``centre``, the cost includes the bends' prior ``bend_prior / 2 |bends - centre|^2``
-        (rad): a bend the mask does not show then goes to the centre instead of staying where
-        the solve started. ``res`` and ``J`` are the data's alone.
+        With ``prior`` (and ``bend_prior > 0``), the cost includes the bends' prior
+        ``bend_prior / 2 |bends|^2`` (rad): a bend the mask does not show then goes straight
+        instead of staying where the solve started. ``res`` and ``J`` are the data's alone.
         """
         max_iter = self.max_iter if max_iter is None else max_iter
         c = self.huber_px
         w = self._w
-        prior = centre is not None and self.bend_prior > 0
-        centre = np.asarray(centre, dtype=float) if prior else None
+        prior = prior and self.bend_prior > 0
         n = self.n
         q = np.clip(np.asarray(q0, dtype=float), self.lower, self.upper)
         res, J, act, cov, x = self._residuals(q, sdf)
-        pc, pg = self._prior(q, centre) if prior else (0.0, None)
+        pc, pg = self._prior(q) if prior else (0.0, None)
         cost = self._cost(res, act) + pc
         lam = 1e-2
         it = 0
@@ -634,7 +633,7 @@ class SilhouetteFitEstimator(FlexEstimator):
                         lam *= 10
                         continue
                     res_n, J_n, _, _, x_n = self._residuals(q_new, sdf, cov)
-                    pc_n, pg_n = self._prior(q_new, centre) if prior else (0.0, None)
+                    pc_n, pg_n = self._prior(q_new) if prior else (0.0, None)
                     cost_n = self._cost(res_n, act) + pc_n
                     if cost_n < cost:
                         step = float(np.abs(q_new - q).max())
@@ -651,7 +650,7 @@ class SilhouetteFitEstimator(FlexEstimator):
             if np.array_equal(act_new, act) and np.array_equal(cov_new, cov):
                 break
             res, J, act, cov = res_g, J_g, act_new, cov_new
-            pc, pg = self._prior(q, centre) if prior else (0.0, None)
+            pc, pg = self._prior(q) if prior else (0.0, None)
             cost = self._cost(res, act) + pc
         return q, cost, res, J, act, it
 
@@ -737,13 +736,12 @@ class SilhouetteFitEstimator(FlexEstimator):
         """
         sdf = mask_signed_distance(obs)
         pick = self._cold(frame, sdf, obs)
-        centre = np.zeros(self._nq) if self.bend_prior > 0 else None
         found = _mask_box(obs, 0)
-        if found is None or (self.sdf_smooth_px <= 0 and centre is None):
+        if found is None or (self.sdf_smooth_px <= 0 and self.bend_prior <= 0):
             return pick
         _, (r0, r1, c0, c1) = found
         box = (r0, r1 + 1 + 2 * _PAD, c0, c1 + 1 + 2 * _PAD)  # in the padded image
-        fin = self._solve(pick[0], smooth_distance(sdf, self.sdf_smooth_px, box), centre=centre)
+        fin = self._solve(pick[0], smooth_distance(sdf, self.sdf_smooth_px, box), prior=True)
         return fin if np.isfinite(fin[1]) else pick
 
     def _cold(self, frame, sdf, obs=None):

@@ -375,9 +375,6 @@ def smooth_states(steps: list[TrackStep], F, Q) -> tuple[np.ndarray, np.ndarray]
         X = np.array([steps[i].x for i in range(a, b)])
         P = np.array([steps[i].P for i in range(a, b)])
         n = len(X)
-        if n == 1:
-            xs[a], Ps[a] = X[0], P[0]
-            continue
         xs_s, Ps_s, _, _ = rts_smoother(X, P, np.broadcast_to(F, (n, D, D)), np.broadcast_to(Q, (n, D, D)))
         xs[a:b], Ps[a:b] = xs_s, Ps_s
     Finv = np.linalg.inv(F)
@@ -817,10 +814,8 @@ class TrackingEstimator(FlexEstimator):
     def _warm(self, q0, sdf) -> Measurement:
         try:
             with np.errstate(invalid="ignore", divide="ignore"):
-                q0 = np.asarray(q0, dtype=float)
-                # the fit's bend prior (when it has one): a bend the mask does not show goes straight
-                centre = np.zeros(q0.size) if getattr(self.fit, "bend_prior", 0.0) > 0 else None
-                return self._solution(self.fit._solve(q0, sdf, centre=centre))
+                # with the fit's bend prior: a bend the mask does not show goes straight
+                return self._solution(self.fit._solve(np.asarray(q0, dtype=float), sdf, prior=True))
         except (np.linalg.LinAlgError, ValueError, ArithmeticError, RuntimeError) as exc:
             reason = f"solver-failed: {str(exc)[:50]}"
             return Measurement(None, None, float("nan"), reason, FlexResult.failed(reason))
