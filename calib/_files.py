@@ -37,6 +37,22 @@ def calibration_provenance(cal: Calibration, command: str | None = None) -> dict
         "views_used": len(used),
         "images_used": ", ".join(used),
     }
+    if cal.covariance is not None:
+        from ._uncertainty import projection_uncertainty, uncertain_region
+
+        umap = projection_uncertainty(cal, covariance=cal.covariance)
+        region = uncertain_region(umap, cal.uncertainty_threshold_px)
+        info["corner_noise_px"] = round(cal.covariance.noise_px, 5)
+        info["projection_uncertainty"] = (
+            "one sigma, camera frame held fixed, full covariance of the intrinsics: median "
+            f"{np.median(umap.sigma_px):.3f} px, largest {umap.max_sigma_px:.3f} px"
+        )
+        info["uncertain_region"] = region.describe()
+        if region:
+            info["uncertainty_warning"] = (
+                f"do not trust this lens model to {cal.uncertainty_threshold_px:.2f} px in the "
+                "region above; add views whose corners reach it"
+            )
     if cal.rejected:
         info["images_rejected"] = "; ".join(f"{s} ({r})" for s, r in cal.rejected)
     if cal.warnings:

@@ -21,7 +21,13 @@ from poseflex_classic.camera import Camera
 
 from ._board import Board
 
-__all__ = ["projection_difference", "random_board_poses", "render_board_view"]
+__all__ = [
+    "board_inside",
+    "board_pose_towards",
+    "projection_difference",
+    "random_board_poses",
+    "render_board_view",
+]
 
 _BLACK, _WHITE, _BACKGROUND = 30.0, 225.0, 110.0
 
@@ -187,45 +193,93 @@ def random_board_poses(
     width, and it is tilted by up to ``tilt`` radians about x and y. The aimed pixels fill the
     central ``spread`` of the image per axis; poses that leave the image are redrawn.
     """
-    from poseflex_classic.camera import project_points, undistort_points
-
     if int(n) < 1:
         raise ValueError(f"n must be >= 1, got {n}")
     rng = np.random.default_rng(rng)
-    bw, bh = board.size_mm
-    x0 = -board.square_mm if board.kind == "chessboard" else 0.0
-    centre = np.array([x0 + bw / 2, x0 + bh / 2, 0.0])
-    outline = np.array(
-        [[x0, x0, 0], [x0 + bw, x0, 0], [x0 + bw, x0 + bh, 0], [x0, x0 + bh, 0]], float
-    )
-    r_valid = camera.max_valid_radius()
     out: list[np.ndarray] = []
     for _ in range(200 * int(n)):
         if len(out) == n:
             break
         u = rng.uniform(0.5 - spread / 2, 0.5 + spread / 2) * camera.width
         v = rng.uniform(0.5 - spread / 2, 0.5 + spread / 2) * camera.height
-        ray = np.append(undistort_points(camera, [[u, v]])[0], 1.0)
-        z = camera.fx * bw / (rng.uniform(0.8, 1.2) * fill * camera.width)
-        R = _rot(rng.uniform(-tilt, tilt), rng.uniform(-tilt, tilt), rng.uniform(-0.3, 0.3))
-        T = np.eye(4)
-        T[:3, :3] = R
-        T[:3, 3] = ray * z - R @ centre
-        pc = outline @ R.T + T[:3, 3]
-        if np.any(pc[:, 2] <= 0) or np.any(np.linalg.norm(pc[:, :2] / pc[:, 2:], axis=1) > r_valid):
-            continue
-        uv = project_points(camera, outline, T)
-        if (
-            np.all(np.isfinite(uv))
-            and uv[:, 0].min() > margin_px
-            and uv[:, 1].min() > margin_px
-            and uv[:, 0].max() < camera.width - 1 - margin_px
-            and uv[:, 1].max() < camera.height - 1 - margin_px
-        ):
+        f = rng.uniform(0.8, 1.2) * fill
+        angles = (rng.uniform(-tilt, tilt), rng.uniform(-tilt, tilt), rng.uniform(-0.3, 0.3))
+        T = board_pose_towards(camera, board, (u, v), fill=f, angles=angles)
+        if board_inside(camera, board, T, margin_px=margin_px):
             out.append(T)
     if len(out) < n:
         raise ValueError(f"could only place {len(out)} of {n} boards inside the image")
     return out
+
+
+def _squares_outline(board: Board) -> np.ndarray:
+    """The outer edge of the squared area ``(4, 3)``, mm in the board frame (TL, TR, BR, BL)."""
+    bw, bh = board.size_mm
+    x0 = -board.square_mm if board.kind == "chessboard" else 0.0
+    return np.array(
+        [[x0, x0, 0], [x0 + bw, x0, 0], [x0 + bw, x0 + bh, 0], [x0, x0 + bh, 0]], float
+    )
+
+
+def _board_centre(board: Board) -> np.ndarray:
+    return _squares_outline(board).mean(axis=0)
+
+
+def board_pose_towards(
+    camera: Camera,
+    board: Board,
+    centre_px,
+    *,
+    fill: float,
+    angles=(0.0, 0.0, 0.0),
+    ray_xy=None,
+) -> np.ndarray:
+    """The pose ``T_cam_board`` that puts the board's centre on the ray through ``centre_px``.
+
+    The board is as far away as makes its width ``fill`` of the image width when seen face on,
+    and turned by ``angles = (about x, about y, about z)`` radians (``R = Rz Ry Rx``).
+    ``ray_xy``, the normalised ray of ``centre_px`` when already known, saves its undistortion.
+    """
+    from poseflex_classic.camera import undistort_points
+
+    if ray_xy is None:
+        u, v = (float(c) for c in centre_px)
+        ray_xy = undistort_points(camera, [[u, v]])[0]
+    ray = np.append(np.asarray(ray_xy, float), 1.0)
+    z = camera.fx * board.size_mm[0] / (float(fill) * camera.width)
+    R = _rot(*angles)
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = ray * z - R @ _board_centre(board)
+    return T
+
+
+def board_inside(
+    camera: Camera, board: Board, T_cam_board, *, margin_px: float = 6.0, r_valid=None
+) -> bool:
+    """Whether the whole squared area is in front of ``camera`` and inside its image.
+
+    ``r_valid``: the camera's :meth:`~poseflex_classic.camera.Camera.max_valid_radius`, when
+    already known.
+    """
+    from poseflex_classic.camera import project_points
+
+    outline = _squares_outline(board)
+    T = np.asarray(T_cam_board, float)
+    pc = outline @ T[:3, :3].T + T[:3, 3]
+    if np.any(pc[:, 2] <= 0):
+        return False
+    r_valid = camera.max_valid_radius() if r_valid is None else float(r_valid)
+    if np.any(np.linalg.norm(pc[:, :2] / pc[:, 2:], axis=1) > r_valid):
+        return False
+    uv = project_points(camera, pc)
+    return bool(
+        np.all(np.isfinite(uv))
+        and uv[:, 0].min() > margin_px
+        and uv[:, 1].min() > margin_px
+        and uv[:, 0].max() < camera.width - 1 - margin_px
+        and uv[:, 1].max() < camera.height - 1 - margin_px
+    )
 
 
 def projection_difference(

@@ -15,7 +15,15 @@ import numpy as np
 
 from ._solve import Calibration
 
-__all__ = ["format_report", "grid_coverage", "plot_report", "ros_coverage", "view_params"]
+__all__ = [
+    "format_report",
+    "grid_coverage",
+    "plot_report",
+    "plot_uncertainty",
+    "ros_coverage",
+    "uncertainty_lines",
+    "view_params",
+]
 
 ROS_RANGES = {"X": 0.7, "Y": 0.7, "size": 0.4, "skew": 0.5}
 
@@ -88,8 +96,77 @@ def ros_coverage(cal: Calibration) -> dict:
     return out
 
 
-def format_report(cal: Calibration, *, grid: tuple[int, int] = (8, 6)) -> str:
-    """A summary a person can read: intrinsics with one sigma, views, outliers, coverage."""
+def uncertainty_lines(cal: Calibration, *, grid: tuple[int, int] = (8, 6), next_view=True) -> list[str]:
+    """The report's projection-uncertainty section: a coarse grid, the uncertain region, the
+    next view to take, and a hint when a chessboard leaves the image corners uncovered.
+
+    ``next_view``: True to search for it, False to leave it out, or a ready
+    :class:`ViewSuggestion` (or None).
+    """
+    from ._uncertainty import (
+        corner_cell_gaps,
+        projection_uncertainty,
+        suggest_next_view,
+        uncertain_region,
+    )
+
+    cov = cal.covariance
+    if cov is None:
+        return []
+    w, h = cal.camera.size
+    umap = projection_uncertainty(cal, covariance=cov)
+    coarse = _coarse_sigma(cal, cov, grid)
+    lines = [
+        "",
+        "projection uncertainty (one sigma, px: the largest displacement in any direction of "
+        "where a camera-frame ray lands; full covariance of the intrinsics, board poses "
+        f"marginalised, camera frame held fixed; corner noise {cov.noise_px:.4f} px):",
+        f"  at the centres of a {grid[0]}x{grid[1]} grid (columns: u px, rows: v px)",
+        "        " + " ".join(f"{(i + 0.5) * w / grid[0]:6.0f}" for i in range(grid[0])),
+    ]
+    for j, row in enumerate(coarse):
+        lines.append(f"  {(j + 0.5) * h / grid[1]:5.0f} " + " ".join(f"{x:6.3f}" for x in row))
+    lines.append(
+        f"  over a {len(umap.x_px)}x{len(umap.y_px)} grid to the image edges: median "
+        f"{np.median(umap.sigma_px):.3f} px, largest {umap.max_sigma_px:.3f} px"
+    )
+    if cov.rank_deficient:
+        lines.append("  some combination of intrinsics is not determined by the views (sigma inf)")
+    region = uncertain_region(umap, cal.uncertainty_threshold_px)
+    lines.append("  " + region.describe())
+    if region and region.central_fraction > 0:
+        lines.append("  WARNING: the uncertain region reaches the central 90 % of the image")
+    sugg = suggest_next_view(cal, covariance=cov) if next_view is True else (next_view or None)
+    if sugg is not None:
+        lines.append("next view: " + sugg.describe())
+    gaps = corner_cell_gaps(cal, grid)
+    if gaps and cal.board.kind == "chessboard":
+        c, r = cal.board.pattern_size
+        sq = cal.board.square_mm
+        lines.append(
+            f"image corners without board corners: {', '.join(gaps)} (corner cells of the "
+            f"{grid[0]}x{grid[1]} grid). A chessboard is found only when it is seen whole, so "
+            "it rarely reaches them; a ChArUco board is detected in part and does, e.g. "
+            f"`poseflex board --board charuco:{c + 1}x{r + 1}:{sq:g}:{0.75 * sq:g}:DICT_5X5_250`"
+        )
+    return lines
+
+
+def _coarse_sigma(cal: Calibration, cov, grid: tuple[int, int]) -> np.ndarray:
+    from ._uncertainty import _largest_sigma, projection_covariance
+
+    w, h = cal.camera.size
+    gx, gy = grid
+    xx, yy = np.meshgrid((np.arange(gx) + 0.5) * w / gx - 0.5, (np.arange(gy) + 0.5) * h / gy - 0.5)
+    C = projection_covariance(cal.camera, cov, np.stack([xx.ravel(), yy.ravel()], axis=1))
+    return _largest_sigma(C).reshape(gy, gx)
+
+
+def format_report(
+    cal: Calibration, *, grid: tuple[int, int] = (8, 6), next_view=True
+) -> str:
+    """A summary a person can read: intrinsics with one sigma, views, outliers, coverage, and
+    the projection uncertainty with the next view to take (see :func:`uncertainty_lines`)."""
     cam, std = cal.camera, cal.std
     lines = [
         f"calibration of {cam.width}x{cam.height} images, board {cal.board.spec}",
@@ -146,6 +223,7 @@ def format_report(cal: Calibration, *, grid: tuple[int, int] = (8, 6)) -> str:
     lines.append("ROS coverage (min..max, progress to ROS's target range):")
     for k, (lo, hi, prog) in cov.items():
         lines.append(f"  {k:5s} {lo:5.2f}..{hi:5.2f}  {100 * prog:3.0f} %")
+    lines += uncertainty_lines(cal, grid=grid, next_view=next_view)
     if cal.warnings:
         lines += ["", "warnings:"]
         lines += [f"  {w}" for w in cal.warnings]
@@ -166,8 +244,11 @@ def _save(plt, fig, path: Path) -> Path:
     return path
 
 
-def plot_report(cal: Calibration, out_dir, *, prefix: str = "calib") -> list[Path]:
-    """Write per-view errors, residual vectors and coverage plots as PNG; return their paths."""
+def plot_report(
+    cal: Calibration, out_dir, *, prefix: str = "calib", next_view=None
+) -> list[Path]:
+    """Write per-view errors, residual vectors, coverage and projection-uncertainty plots as
+    PNG; return their paths. ``next_view``: a :class:`ViewSuggestion` to draw on the map."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -218,4 +299,41 @@ def plot_report(cal: Calibration, out_dir, *, prefix: str = "calib") -> list[Pat
     _image_axes(ax, w, h)
     ax.set_title(f"coverage: {np.count_nonzero(counts)} of {counts.size} cells")
     paths.append(_save(plt, fig, out_dir / f"{prefix}_coverage.png"))
+    if cal.covariance is not None:
+        paths.append(plot_uncertainty(cal, out_dir / f"{prefix}_uncertainty.png", next_view=next_view))
     return paths
+
+
+def plot_uncertainty(cal: Calibration, path, *, next_view=None, grid=(80, 60)) -> Path:
+    """The one-sigma projection uncertainty over the image, with the observed corners, the
+    threshold's contour and, if given, the suggested next view's outline."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ._uncertainty import projection_uncertainty
+
+    umap = projection_uncertainty(cal, grid=grid, covariance=cal.covariance)
+    w, h = cal.camera.size
+    thr = cal.uncertainty_threshold_px
+    fig, ax = plt.subplots(figsize=(7.5, 7 * h / w + 0.6))
+    s = umap.sigma_px
+    vmax = float(np.percentile(s[np.isfinite(s)], 99)) if np.isfinite(s).any() else 1.0
+    im = ax.imshow(s, extent=(0, w - 1, h - 1, 0), cmap="magma", vmin=0, vmax=max(vmax, thr))
+    if np.nanmin(s) < thr < np.nanmax(s[np.isfinite(s)]):
+        ax.contour(umap.x_px, umap.y_px, s, levels=[thr], colors="c", linewidths=1.2)
+    uv = np.concatenate([v.uv_px for v in cal.views])
+    ax.plot(uv[:, 0], uv[:, 1], ".", ms=1.5, color="w", alpha=0.6)
+    if next_view is not None:
+        o = np.vstack([next_view.outline_px, next_view.outline_px[:1]])
+        ax.plot(o[:, 0], o[:, 1], "-", color="lime", lw=1.5, label="suggested next view")
+        ax.legend(loc="lower right", fontsize=8)
+    fig.colorbar(im, ax=ax, label="one-sigma projection uncertainty (px)", shrink=0.8)
+    _image_axes(ax, w, h)
+    ax.set_title(
+        f"projection uncertainty (camera frame fixed): max {umap.max_sigma_px:.2f} px; "
+        f"cyan: {thr:.2f} px",
+        fontsize=10,
+    )
+    return _save(plt, fig, Path(path))

@@ -204,6 +204,11 @@ class Calibration:
     release_object : bool
     object_points_mm : (n_corners, 3) ndarray or None
         The refined board points of ``release_object``.
+    covariance : IntrinsicsCovariance or None
+        The full covariance of the freed intrinsics, board poses marginalised (see
+        :func:`intrinsics_covariance`).
+    uncertainty_threshold_px : float
+        The one-sigma projection uncertainty above which a part of the image is flagged.
     """
 
     camera: Camera
@@ -221,6 +226,8 @@ class Calibration:
     release_object: bool = False
     object_points_mm: np.ndarray | None = None
     extra: dict = field(default_factory=dict)
+    covariance: object = None
+    uncertainty_threshold_px: float = 0.5
 
     @property
     def model_name(self) -> str:
@@ -504,6 +511,7 @@ def calibrate(
     min_views: int = 3,
     folds: int = 5,
     name: str = "camera",
+    uncertainty_threshold_px: float = 0.5,
     rng=None,
 ) -> Calibration:
     """Calibrate a camera from board detections.
@@ -528,6 +536,9 @@ def calibrate(
         Cross-validation folds of ``model='auto'``.
     name : str
         The camera name written to files.
+    uncertainty_threshold_px : float
+        A part of the central 90 % of the image where the one-sigma projection uncertainty
+        exceeds this gets a warning (see :func:`uncertain_region`).
     rng : None, int or numpy.random.Generator
         For the cross-validation split.
 
@@ -545,6 +556,8 @@ def calibrate(
         raise ValueError("release_object: only for chessboards (every view must see every corner)")
     if int(min_views) < 2:
         raise ValueError(f"min_views must be >= 2, got {min_views}")
+    if not uncertainty_threshold_px > 0:
+        raise ValueError(f"uncertainty_threshold_px must be > 0, got {uncertainty_threshold_px}")
     dets = list(detections)
     if not dets:
         raise ValueError("detections: no images given")
@@ -633,7 +646,7 @@ def calibrate(
     warn = extra_warn + plausibility_warnings(camera, std)
     if rms > 1.0:
         warn.append(f"RMS reprojection error {rms:.2f} px is high (corners or model poor)")
-    return Calibration(
+    cal = Calibration(
         camera=camera,
         board=board,
         rms_px=float(rms),
@@ -648,4 +661,23 @@ def calibrate(
         detections=tuple(dets),
         release_object=bool(release_object),
         object_points_mm=new_obj,
+        uncertainty_threshold_px=float(uncertainty_threshold_px),
     )
+    return _with_uncertainty(cal)
+
+
+def _with_uncertainty(cal: Calibration) -> Calibration:
+    """The calibration with its intrinsics covariance, and a warning for an uncertain region."""
+    import dataclasses
+
+    from ._uncertainty import intrinsics_covariance, projection_uncertainty, uncertain_region
+
+    try:
+        cov = intrinsics_covariance(cal)
+    except ValueError as exc:  # fewer corner coordinates than unknowns
+        return dataclasses.replace(cal, warnings=(*cal.warnings, f"no uncertainty: {exc}"))
+    region = uncertain_region(projection_uncertainty(cal, covariance=cov), cal.uncertainty_threshold_px)
+    warn = list(cal.warnings)
+    if region.central_fraction > 0:
+        warn.append("projection uncertainty: " + region.describe())
+    return dataclasses.replace(cal, covariance=cov, warnings=tuple(warn))

@@ -72,7 +72,9 @@ def test_calib1_matches_the_matlab_toolbox(shared_data):
         assert np.all(np.abs(v.tvec - t) <= 0.1 * np.abs(t) + 1e-9)
     sig = np.array([cal.std[k] for k in ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2")])
     assert np.all(np.abs(sig - std[:8]) <= 0.5 * std[:8])
-    assert cal.warnings == ()
+    # the only warning: the principal point's 6-9 px sigma (Bouguet's too) moves every ray
+    assert len(cal.warnings) == 1 and "projection uncertainty" in cal.warnings[0]
+    assert "over 100 % of the image" in cal.warnings[0]
 
 
 def test_calib1_with_all_terms_free_warns_about_k3_and_auto_avoids_it(shared_data):

@@ -19,11 +19,13 @@ def test_report_names_the_worst_view_and_coverage(mild_views, tmp_path):
     assert "fx  =" in text and "+-" in text
     assert "missing.png: unreadable" in text
     assert "coverage: corners in" in text and "ROS coverage" in text
+    assert "projection uncertainty (one sigma" in text and "next view: board centre at" in text
     paths = plot_report(cal, tmp_path)
     assert [p.name for p in paths] == [
         "calib_view_errors.png",
         "calib_residuals.png",
         "calib_coverage.png",
+        "calib_uncertainty.png",
     ]
     assert all(p.stat().st_size > 1000 for p in paths)
 

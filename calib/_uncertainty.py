@@ -1,0 +1,650 @@
+"""How far to trust a calibration: projection uncertainty over the image, and the next view.
+
+The calibration is a least-squares problem in the intrinsics ``theta`` (the freed ones of fx,
+fy, cx, cy, k1..k6) and one pose ``(rvec, tvec)`` per view. Its Jacobian ``J`` (OpenCV's
+``projectPoints`` derivatives at the solution) gives the normal matrix ``J^T J``, whose
+intrinsics block, after the poses are eliminated by the Schur complement
+
+    S = sum_i  A_i - B_i C_i^-1 B_i^T,   A_i = Ji^T Ji,  B_i = Ji^T Ei,  C_i = Ei^T Ei
+
+(``Ji``, ``Ei`` the view's intrinsics and pose columns), is the information about ``theta``
+with the poses unknown. ``Cov(theta) = s^2 S^-1`` with ``s`` the measured corner noise
+(``sqrt(RSS / (2N - dof))``): the full covariance, not only OpenCV's diagonal
+``stdDeviationsIntrinsics``.
+
+A fixed ray of the camera frame projects to ``q(theta)``; its covariance ``G Cov G^T`` (``G``
+the 2 x P derivative of the projection) is the spread of the pixel a given ray lands on. The
+camera frame is held fixed: no rotation is fitted between the estimate and the truth (mrcal's
+figure lets the frame move with the boards, and so reports less than a user sees when the
+camera's pose in the world is fixed by other means). ``sigma_px`` is the largest one-sigma
+displacement in any direction, the square root of the largest eigenvalue of that 2 x 2
+covariance.
+
+A new view adds its own Schur term to ``S`` (views' poses are independent), so the sigma
+after a candidate view is predicted exactly in the linear model without solving again;
+:func:`suggest_next_view` scores a grid of board poses that way.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from poseflex_classic.camera import Camera
+
+from ._board import Board
+
+__all__ = [
+    "IntrinsicsCovariance",
+    "UncertainRegion",
+    "UncertaintyMap",
+    "ViewSuggestion",
+    "corner_cell_gaps",
+    "free_intrinsics",
+    "intrinsics_covariance",
+    "predicted_max_sigma",
+    "projection_covariance",
+    "projection_uncertainty",
+    "suggest_next_view",
+    "uncertain_region",
+    "write_uncertainty_csv",
+]
+
+FULL_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")
+
+
+def free_intrinsics(flags: int, n_dist: int, aspect: float = 1.0) -> tuple[tuple[str, ...], np.ndarray]:
+    """The intrinsics a calibration with OpenCV ``flags`` frees, and their basis.
+
+    Returns
+    -------
+    names : tuple of str
+        ``'f'`` stands for the focal length when the aspect ratio is fixed (``fy = aspect f``).
+    E : (4 + n_dist, P) ndarray
+        Maps a change of the free parameters to a change of ``(fx, fy, cx, cy, dist...)``.
+
+    Examples
+    --------
+    >>> names, E = free_intrinsics(0, 5)
+    >>> names
+    ('fx', 'fy', 'cx', 'cy', 'k1', 'k2', 'p1', 'p2', 'k3')
+    >>> free_intrinsics(14464, 5)[0]  # FIX_K3..K6 and zero tangential, as in OpenCV's calib1
+    ('fx', 'fy', 'cx', 'cy', 'k1', 'k2', 'p1', 'p2')
+    """
+    import cv2
+
+    n_dist = int(n_dist)
+    n_full = 4 + n_dist
+    cols: list[np.ndarray] = []
+    names: list[str] = []
+
+    def unit(i: int) -> np.ndarray:
+        e = np.zeros(n_full)
+        e[i] = 1.0
+        return e
+
+    if not flags & cv2.CALIB_FIX_FOCAL_LENGTH:
+        if flags & cv2.CALIB_FIX_ASPECT_RATIO:
+            e = unit(0)
+            e[1] = float(aspect)
+            cols.append(e)
+            names.append("f")
+        else:
+            cols += [unit(0), unit(1)]
+            names += ["fx", "fy"]
+    if not flags & cv2.CALIB_FIX_PRINCIPAL_POINT:
+        cols += [unit(2), unit(3)]
+        names += ["cx", "cy"]
+    fixed = {
+        "k1": flags & cv2.CALIB_FIX_K1,
+        "k2": flags & cv2.CALIB_FIX_K2,
+        "p1": flags & (cv2.CALIB_ZERO_TANGENT_DIST | cv2.CALIB_FIX_TANGENT_DIST),
+        "p2": flags & (cv2.CALIB_ZERO_TANGENT_DIST | cv2.CALIB_FIX_TANGENT_DIST),
+        "k3": flags & cv2.CALIB_FIX_K3,
+        "k4": flags & cv2.CALIB_FIX_K4 or not flags & cv2.CALIB_RATIONAL_MODEL,
+        "k5": flags & cv2.CALIB_FIX_K5 or not flags & cv2.CALIB_RATIONAL_MODEL,
+        "k6": flags & cv2.CALIB_FIX_K6 or not flags & cv2.CALIB_RATIONAL_MODEL,
+    }
+    for j, name in enumerate(FULL_NAMES[4 : 4 + min(n_dist, 8)]):
+        if not fixed[name]:
+            cols.append(unit(4 + j))
+            names.append(name)
+    E = np.stack(cols, axis=1) if cols else np.zeros((n_full, 0))
+    return tuple(names), E
+
+
+@dataclass(frozen=True, eq=False)
+class IntrinsicsCovariance:
+    """The full covariance of the freed intrinsics, the board poses marginalised out.
+
+    Attributes
+    ----------
+    names : tuple of str
+        The freed intrinsics (see :func:`free_intrinsics`).
+    basis : (4 + n_dist, P) ndarray
+        From free parameters to ``(fx, fy, cx, cy, dist...)``.
+    information : (P, P) ndarray
+        The Schur complement ``S`` of the normal matrix, for unit corner noise (px^-2).
+    noise_px : float
+        The corner noise measured from the residuals, per axis, px.
+    cov : (P, P) ndarray
+        ``noise_px**2 S^-1``.
+    n_corners, n_views : int
+    rank_deficient : bool
+        ``S`` is singular: some combination of intrinsics is not determined (its sigma is inf).
+    """
+
+    names: tuple[str, ...]
+    basis: np.ndarray
+    information: np.ndarray
+    noise_px: float
+    cov: np.ndarray
+    n_corners: int
+    n_views: int
+    rank_deficient: bool = False
+
+    @property
+    def std(self) -> dict:
+        """One-sigma standard deviations by name."""
+        return {n: float(np.sqrt(max(c, 0.0))) for n, c in zip(self.names, np.diag(self.cov), strict=True)}
+
+    def with_information(self, extra: np.ndarray) -> IntrinsicsCovariance:
+        """The covariance after adding ``extra`` information (a new view's Schur term)."""
+        S = self.information + extra
+        cov, bad = _invert(S, self.noise_px)
+        return IntrinsicsCovariance(
+            self.names, self.basis, S, self.noise_px, cov, self.n_corners, self.n_views + 1, bad
+        )
+
+
+def _invert(S: np.ndarray, noise_px: float) -> tuple[np.ndarray, bool]:
+    """``noise^2 S^-1`` and whether ``S`` is singular (then its null directions get inf)."""
+    P = S.shape[0]
+    if P == 0:
+        return np.zeros((0, 0)), False
+    d = np.sqrt(np.clip(np.diag(S), 1e-300, None))
+    Sn = S / np.outer(d, d)  # equilibrate: fx in px and k3 differ by ten orders
+    w, V = np.linalg.eigh(Sn)
+    bad = bool(w.min() <= 1e-12 * w.max())
+    winv = np.where(w > 1e-12 * w.max(), 1.0 / np.where(w > 0, w, 1.0), np.inf)
+    with np.errstate(invalid="ignore"):
+        inv = (V * winv) @ V.T
+    if bad:
+        inv = np.where(np.isfinite(inv), inv, np.inf)
+    return noise_px**2 * inv / np.outer(d, d), bad
+
+
+def _jacobian(camera: Camera, points, rvec, tvec) -> tuple[np.ndarray, np.ndarray]:
+    """Projected pixels ``(N, 2)`` and OpenCV's Jacobian ``(2N, 10 + n_dist)``."""
+    import cv2
+
+    uv, jac = cv2.projectPoints(
+        np.asarray(points, float).reshape(-1, 1, 3),
+        np.asarray(rvec, float).reshape(3),
+        np.asarray(tvec, float).reshape(3),
+        camera.K,
+        camera.dist,
+    )
+    return uv.reshape(-1, 2), jac
+
+
+def _view_information(camera: Camera, points, rvec, tvec, basis: np.ndarray) -> np.ndarray:
+    """One view's Schur term ``A - B C^-1 B^T`` (unit noise), its pose eliminated."""
+    _, jac = _jacobian(camera, points, rvec, tvec)
+    Je = jac[:, :6]
+    Ji = jac[:, 6 : 10 + camera.dist.size] @ basis
+    A = Ji.T @ Ji
+    B = Ji.T @ Je
+    C = Je.T @ Je
+    return A - B @ np.linalg.solve(C, B.T)
+
+
+def intrinsics_covariance(cal) -> IntrinsicsCovariance:
+    """The full covariance of the intrinsics of a :class:`Calibration`, poses marginalised.
+
+    The corner noise is measured from the residuals with the degrees of freedom taken off:
+    ``noise^2 = RSS / (2N - P - 6 n_views)``. With ``release_object`` the refined board points
+    are used as exact (their own uncertainty is not propagated).
+    """
+    camera = cal.camera
+    names, E = free_intrinsics(cal.flags, camera.dist.size, camera.fy / camera.fx)
+    P = len(names)
+    S = np.zeros((P, P))
+    rss, n = 0.0, 0
+    board_points = (
+        cal.object_points_mm if cal.object_points_mm is not None else cal.board.object_points()
+    )
+    for v in cal.views:
+        S += _view_information(camera, board_points[v.ids], v.rvec, v.tvec, E)
+        rss += float(np.sum(v.residual_px**2))
+        n += v.ids.size
+    dof = 2 * n - P - 6 * len(cal.views)
+    if dof <= 0:
+        raise ValueError(f"cal: {2 * n} corner coordinates cannot determine {P + 6 * len(cal.views)} unknowns")
+    noise = float(np.sqrt(rss / dof))
+    cov, bad = _invert(S, noise)
+    return IntrinsicsCovariance(names, E, S, noise, cov, n, len(cal.views), bad)
+
+
+def _projection_jacobian(camera: Camera, uv_px: np.ndarray, basis: np.ndarray) -> np.ndarray:
+    """``(N, 2, P)``: how the pixel of the fixed ray behind each ``uv_px`` moves with theta."""
+    from poseflex_classic.camera import undistort_points
+
+    xy = undistort_points(camera, uv_px)
+    p = np.hstack([xy, np.ones((xy.shape[0], 1))])
+    _, jac = _jacobian(camera, p, np.zeros(3), np.zeros(3))
+    G = jac[:, 6 : 10 + camera.dist.size] @ basis
+    return G.reshape(-1, 2, basis.shape[1])
+
+
+def projection_covariance(camera: Camera, cov: IntrinsicsCovariance, uv_px) -> np.ndarray:
+    """The ``(N, 2, 2)`` covariance (px^2) of where the camera-frame ray behind each pixel lands.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> cam = Camera.from_focal(100.0, 64, 48, dist=(0, 0, 0, 0, 0))
+    >>> names, E = free_intrinsics(0, 5)
+    >>> c = IntrinsicsCovariance(names, E, np.eye(9), 1.0, np.diag([1.0, 1, 4, 4, 0, 0, 0, 0, 0]), 0, 0)
+    >>> projection_covariance(cam, c, [[31.5, 23.5]]).round(6).tolist()  # at the centre: cx, cy
+    [[[4.0, 0.0], [0.0, 4.0]]]
+    """
+    uv = np.asarray(uv_px, float)
+    if uv.ndim != 2 or uv.shape[1] != 2:
+        raise ValueError(f"uv_px must have shape (N, 2), got {uv.shape}")
+    G = _projection_jacobian(camera, uv, cov.basis)
+    return np.einsum("nip,pq,njq->nij", G, cov.cov, G, optimize=True)
+
+
+def _largest_sigma(C: np.ndarray) -> np.ndarray:
+    """sqrt of the largest eigenvalue of each symmetric 2 x 2 in ``(..., 2, 2)``."""
+    a, b, c = C[..., 0, 0], C[..., 0, 1], C[..., 1, 1]
+    with np.errstate(invalid="ignore"):
+        lam = 0.5 * (a + c) + np.sqrt(0.25 * (a - c) ** 2 + b * b)
+    return np.sqrt(np.where(np.isnan(lam), np.inf, np.clip(lam, 0, None)))
+
+
+def image_grid(size: tuple[int, int], grid: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel positions of a ``grid = (cols, rows)`` spanning the image, pixel centres 0..w-1."""
+    w, h = size
+    gx, gy = (int(g) for g in grid)
+    if gx < 2 or gy < 2:
+        raise ValueError(f"grid must be at least 2x2, got {grid}")
+    return np.linspace(0, w - 1, gx), np.linspace(0, h - 1, gy)
+
+
+@dataclass(frozen=True, eq=False)
+class UncertaintyMap:
+    """One-sigma projection uncertainty on a regular grid over the image.
+
+    Attributes
+    ----------
+    x_px : (cols,) ndarray
+    y_px : (rows,) ndarray
+    sigma_px : (rows, cols) ndarray
+        The largest one-sigma displacement in any direction, px.
+    cov_px2 : (rows, cols, 2, 2) ndarray
+    noise_px : float
+        The corner noise the covariance is scaled by.
+    """
+
+    x_px: np.ndarray
+    y_px: np.ndarray
+    sigma_px: np.ndarray
+    cov_px2: np.ndarray
+    noise_px: float
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return int(np.rint(self.x_px[-1])) + 1, int(np.rint(self.y_px[-1])) + 1
+
+    @property
+    def max_sigma_px(self) -> float:
+        return float(np.max(self.sigma_px))
+
+    def rows(self) -> np.ndarray:
+        """``(rows * cols, 3)`` of ``x, y, sigma_px``, row by row."""
+        xx, yy = np.meshgrid(self.x_px, self.y_px)
+        return np.stack([xx.ravel(), yy.ravel(), self.sigma_px.ravel()], axis=1)
+
+
+def projection_uncertainty(
+    cal, *, grid: tuple[int, int] = (40, 30), covariance: IntrinsicsCovariance | None = None
+) -> UncertaintyMap:
+    """The projection uncertainty of a calibration over the image (camera frame held fixed).
+
+    Parameters
+    ----------
+    cal : Calibration
+    grid : (cols, rows)
+        Grid points spanning the image from pixel 0 to w - 1 (and h - 1).
+    covariance : IntrinsicsCovariance, optional
+        Default :func:`intrinsics_covariance` of ``cal``.
+
+    Returns
+    -------
+    UncertaintyMap
+    """
+    cov = covariance if covariance is not None else intrinsics_covariance(cal)
+    camera = cal.camera
+    xs, ys = image_grid(camera.size, grid)
+    xx, yy = np.meshgrid(xs, ys)
+    C = projection_covariance(camera, cov, np.stack([xx.ravel(), yy.ravel()], axis=1))
+    C = C.reshape(len(ys), len(xs), 2, 2)
+    return UncertaintyMap(xs, ys, _largest_sigma(C), C, cov.noise_px)
+
+
+def write_uncertainty_csv(path, umap: UncertaintyMap):
+    """Write ``x,y,sigma_px`` (SPEC section 6), one row per grid point; return the path."""
+    from pathlib import Path
+
+    path = Path(path)
+    lines = ["x,y,sigma_px"]
+    lines += [f"{x:.2f},{y:.2f},{s:.5f}" for x, y, s in umap.rows()]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+# ------------------------------------------------------------------------ regions
+
+_PART_NAMES = (
+    ("top-left corner", "top edge", "top-right corner"),
+    ("left edge", "centre", "right edge"),
+    ("bottom-left corner", "bottom edge", "bottom-right corner"),
+)
+
+
+@dataclass(frozen=True)
+class UncertainRegion:
+    """Where sigma exceeds a threshold.
+
+    Attributes
+    ----------
+    threshold_px : float
+    fraction : float
+        Of the image (grid points).
+    central_fraction : float
+        Of the central 90 % of the image (per axis), where most work happens.
+    parts : tuple of (name, fraction)
+        The ninths of the image (``'top-left corner'``, ``'top edge'``, ... ``'centre'``) the
+        region reaches, with the share of each above the threshold.
+    box_px : (x0, y0, x1, y1)
+    max_sigma_px : float
+    max_at_px : (x, y)
+    """
+
+    threshold_px: float
+    fraction: float
+    central_fraction: float
+    parts: tuple[tuple[str, float], ...]
+    box_px: tuple[float, float, float, float]
+    max_sigma_px: float
+    max_at_px: tuple[float, float]
+
+    def __bool__(self) -> bool:
+        return self.fraction > 0
+
+    def describe(self) -> str:
+        """One line naming the region."""
+        if not self:
+            return (
+                f"sigma <= {self.threshold_px:.2f} px everywhere (largest {self.max_sigma_px:.3f} px "
+                f"at ({self.max_at_px[0]:.0f}, {self.max_at_px[1]:.0f}))"
+            )
+        if self.fraction == 1.0:
+            parts = "the whole image"
+        else:
+            parts = ", ".join(f"{n} {100 * f:.0f} %" for n, f in self.parts)
+        x0, y0, x1, y1 = self.box_px
+        return (
+            f"sigma > {self.threshold_px:.2f} px over {100 * self.fraction:.0f} % of the image "
+            f"({100 * self.central_fraction:.0f} % of its central 90 %): {parts}; within "
+            f"x {x0:.0f}..{x1:.0f}, y {y0:.0f}..{y1:.0f} px; largest {self.max_sigma_px:.2f} px "
+            f"at ({self.max_at_px[0]:.0f}, {self.max_at_px[1]:.0f})"
+        )
+
+
+def uncertain_region(umap: UncertaintyMap, threshold_px: float = 0.5) -> UncertainRegion:
+    """The part of the image where the one-sigma projection uncertainty exceeds ``threshold_px``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> s = np.zeros((3, 3)); s[0, 0] = 1.0
+    >>> m = UncertaintyMap(np.array([0.0, 50, 99]), np.array([0.0, 25, 49]), s, None, 0.1)
+    >>> r = uncertain_region(m, 0.5)
+    >>> r.parts, round(r.fraction, 3)
+    ((('top-left corner', 1.0),), 0.111)
+    """
+    if not threshold_px > 0:
+        raise ValueError(f"threshold_px must be > 0, got {threshold_px}")
+    s = umap.sigma_px
+    over = s > threshold_px
+    w, h = umap.size
+    xx, yy = np.meshgrid(umap.x_px, umap.y_px)
+    mx, my = 0.05 * (w - 1), 0.05 * (h - 1)
+    central = (xx >= mx) & (xx <= w - 1 - mx) & (yy >= my) & (yy <= h - 1 - my)
+    col = np.clip((xx / w * 3).astype(int), 0, 2)
+    row = np.clip((yy / h * 3).astype(int), 0, 2)
+    parts = []
+    for r in range(3):
+        for c in range(3):
+            cell = (row == r) & (col == c)
+            f = float(np.mean(over[cell])) if np.any(cell) else 0.0
+            if f > 0:
+                parts.append((_PART_NAMES[r][c], f))
+    i = np.unravel_index(int(np.argmax(s)), s.shape)
+    if over.any():
+        box = (float(xx[over].min()), float(yy[over].min()), float(xx[over].max()), float(yy[over].max()))
+    else:
+        box = (0.0, 0.0, 0.0, 0.0)
+    return UncertainRegion(
+        float(threshold_px),
+        float(np.mean(over)),
+        float(np.mean(over[central])) if central.any() else 0.0,
+        tuple(parts),
+        box,
+        float(s[i]),
+        (float(xx[i]), float(yy[i])),
+    )
+
+
+def corner_cell_gaps(cal, grid: tuple[int, int] = (8, 6)) -> list[str]:
+    """The image corners (corner cells of ``grid``) that hold no detected board corner."""
+    from ._report import grid_coverage
+
+    uv = np.concatenate([v.uv_px for v in cal.views])
+    counts = grid_coverage(uv, cal.camera.size, grid)
+    names = {(0, 0): "top-left", (0, -1): "top-right", (-1, 0): "bottom-left", (-1, -1): "bottom-right"}
+    return [n for (r, c), n in names.items() if counts[r, c] == 0]
+
+
+# ------------------------------------------------------------------------ the next view
+
+
+@dataclass(frozen=True, eq=False)
+class ViewSuggestion:
+    """The board pose that lowers the largest sigma over the image the most.
+
+    Attributes
+    ----------
+    T_cam_board : (4, 4) ndarray
+    centre_px : (2,) ndarray
+        Where the board's centre appears.
+    distance_mm : float
+        Camera to board centre.
+    fill : float
+        The board's width over the image width, face on at that distance.
+    tilt_x, tilt_y : float
+        Rotation of the board about the camera's x and y axes, radians.
+    outline_px : (4, 2) ndarray
+        The board's outer corners in the image.
+    max_sigma_px : float
+        Now.
+    predicted_max_sigma_px : float
+        After adding the view, at the current corner noise (linear prediction).
+    n_candidates : int
+        Board poses scored.
+    image_size : (width, height)
+    """
+
+    T_cam_board: np.ndarray
+    centre_px: np.ndarray
+    distance_mm: float
+    fill: float
+    tilt_x: float
+    tilt_y: float
+    outline_px: np.ndarray
+    max_sigma_px: float
+    predicted_max_sigma_px: float
+    n_candidates: int
+    image_size: tuple[int, int]
+
+    def describe(self) -> str:
+        w, h = self.image_size
+        u, v = self.centre_px
+        w_part = _PART_NAMES[min(2, max(0, int(v / h * 3)))][min(2, max(0, int(u / w * 3)))]
+        return (
+            f"board centre at ({self.centre_px[0]:.0f}, {self.centre_px[1]:.0f}) px ({w_part}), "
+            f"{self.distance_mm:.0f} mm away (about {100 * self.fill:.0f} % of the image width), "
+            f"tilted {np.degrees(self.tilt_x):+.0f} deg about x and "
+            f"{np.degrees(self.tilt_y):+.0f} deg about y: largest sigma {self.max_sigma_px:.3f} "
+            f"-> {self.predicted_max_sigma_px:.3f} px (predicted, {self.n_candidates} poses scored)"
+        )
+
+
+def _max_sigma(G: np.ndarray, cov: np.ndarray) -> float:
+    if not np.all(np.isfinite(cov)):
+        return float("inf")
+    gu, gv = G[:, 0, :], G[:, 1, :]
+    cu, cv = gu @ cov, gv @ cov
+    C = np.empty((G.shape[0], 2, 2))
+    C[:, 0, 0] = np.sum(cu * gu, axis=1)
+    C[:, 0, 1] = C[:, 1, 0] = np.sum(cu * gv, axis=1)
+    C[:, 1, 1] = np.sum(cv * gv, axis=1)
+    return float(np.max(_largest_sigma(C)))
+
+
+def predicted_max_sigma(
+    cal,
+    poses,
+    *,
+    grid: tuple[int, int] = (40, 30),
+    covariance: IntrinsicsCovariance | None = None,
+) -> np.ndarray:
+    """The largest sigma over the image after adding each board pose on its own.
+
+    Parameters
+    ----------
+    cal : Calibration
+    poses : sequence of (4, 4) array_like
+        Candidate ``T_cam_board``; every board corner is taken as seen.
+
+    Returns
+    -------
+    max_sigma_px : (len(poses),) ndarray
+    """
+    import cv2
+
+    cov = covariance if covariance is not None else intrinsics_covariance(cal)
+    camera = cal.camera
+    xs, ys = image_grid(camera.size, grid)
+    xx, yy = np.meshgrid(xs, ys)
+    G = _projection_jacobian(camera, np.stack([xx.ravel(), yy.ravel()], axis=1), cov.basis)
+    obj = cal.board.object_points()
+    out = []
+    for T in poses:
+        T = np.asarray(T, float)
+        rvec = cv2.Rodrigues(T[:3, :3])[0].ravel()
+        extra = _view_information(camera, obj, rvec, T[:3, 3], cov.basis)
+        out.append(_max_sigma(G, cov.with_information(extra).cov))
+    return np.array(out)
+
+
+def _candidate_poses(
+    camera: Camera, board: Board, fills, tilts, positions
+) -> list[tuple[np.ndarray, float, float, float]]:
+    from poseflex_classic.camera import undistort_points
+
+    from ._render import board_inside, board_pose_towards
+
+    gx, gy = positions
+    uu, vv = np.meshgrid(
+        np.linspace(0.06, 0.94, gx) * (camera.width - 1),
+        np.linspace(0.06, 0.94, gy) * (camera.height - 1),
+    )
+    uv = np.stack([uu.ravel(), vv.ravel()], axis=1)
+    rays = undistort_points(camera, uv)
+    r_valid = camera.max_valid_radius()
+    out = []
+    for fill in fills:
+        for tx in tilts:
+            for ty in tilts:
+                for c, ray in zip(uv, rays, strict=True):
+                    T = board_pose_towards(
+                        camera, board, c, fill=fill, angles=(tx, ty, 0.0), ray_xy=ray
+                    )
+                    if board_inside(camera, board, T, margin_px=4.0, r_valid=r_valid):
+                        out.append((T, fill, tx, ty))
+    return out
+
+
+def suggest_next_view(
+    cal,
+    *,
+    grid: tuple[int, int] = (40, 30),
+    fills=(0.25, 0.4, 0.6),
+    tilts=(-0.6, 0.0, 0.6),
+    positions: tuple[int, int] = (9, 7),
+    covariance: IntrinsicsCovariance | None = None,
+) -> ViewSuggestion | None:
+    """From the current views, the board pose that would lower the largest sigma the most.
+
+    Candidates: the board's centre aimed at each of ``positions = (cols, rows)`` pixels spread
+    over the image, at each ``fill`` (board width over image width, which sets the distance),
+    tilted about x and y by each pair of ``tilts`` (radians); only poses that show the whole
+    board inside the image are kept. Each is scored by :func:`predicted_max_sigma`.
+
+    Returns
+    -------
+    ViewSuggestion, or None when no candidate fits inside the image.
+    """
+    import cv2
+
+    from poseflex_classic.camera import project_points
+
+    from ._render import _squares_outline
+
+    cov = covariance if covariance is not None else intrinsics_covariance(cal)
+    camera = cal.camera
+    cands = _candidate_poses(camera, cal.board, fills, tilts, positions)
+    if not cands:
+        return None
+    xs, ys = image_grid(camera.size, grid)
+    xx, yy = np.meshgrid(xs, ys)
+    G = _projection_jacobian(camera, np.stack([xx.ravel(), yy.ravel()], axis=1), cov.basis)
+    now = _max_sigma(G, cov.cov)
+    obj = cal.board.object_points()
+    scores = []
+    for T, *_ in cands:
+        rvec = cv2.Rodrigues(T[:3, :3])[0].ravel()
+        extra = _view_information(camera, obj, rvec, T[:3, 3], cov.basis)
+        scores.append(_max_sigma(G, cov.with_information(extra).cov))
+    k = int(np.argmin(scores))
+    T, fill, tx, ty = cands[k]
+    outline = _squares_outline(cal.board)
+    centre = outline.mean(axis=0)
+    return ViewSuggestion(
+        T_cam_board=T,
+        centre_px=project_points(camera, centre[None], T)[0],
+        distance_mm=float(np.linalg.norm(T[:3, :3] @ centre + T[:3, 3])),
+        fill=float(fill),
+        tilt_x=float(tx),
+        tilt_y=float(ty),
+        outline_px=project_points(camera, outline, T),
+        max_sigma_px=now,
+        predicted_max_sigma_px=float(scores[k]),
+        n_candidates=len(cands),
+        image_size=camera.size,
+    )
