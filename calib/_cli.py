@@ -1,4 +1,4 @@
-"""``poseflex calibrate``, ``poseflex undistort`` and ``poseflex board``.
+"""``poseflex calibrate``, ``poseflex undistort``, ``poseflex board`` and ``poseflex camera diff``.
 
 Arguments are parsed before the heavy imports; each handler maps to one library call.
 """
@@ -64,6 +64,28 @@ def register(top, groups) -> None:
     p.add_argument("--min-views", type=int, default=3, help="fewest usable views (default 3)")
     p.add_argument("--name", default="camera", help="camera name written to the file")
     p.add_argument("--report-dir", default=None, help="write report.txt and PNG plots here")
+    p.add_argument(
+        "--uncertainty",
+        default=None,
+        metavar="FILE.csv",
+        help="write the one-sigma projection uncertainty over the image here: columns x,y,sigma_px "
+        "(px; the largest displacement in any direction, full covariance of the intrinsics, "
+        "camera frame held fixed) on a regular grid (see --uncertainty-grid)",
+    )
+    p.add_argument(
+        "--uncertainty-grid",
+        default="40x30",
+        metavar="COLSxROWS",
+        help="grid of --uncertainty, at least 40x30 (default 40x30)",
+    )
+    p.add_argument(
+        "--uncertainty-threshold",
+        type=float,
+        default=0.5,
+        metavar="PX",
+        help="name the region where the one-sigma projection uncertainty exceeds this in the "
+        "report and the camera file, and warn when it reaches the central 90 %% (default 0.5)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the cross-validation split")
     p.add_argument("--quiet", action="store_true", help="print no report")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -100,6 +122,53 @@ def register(top, groups) -> None:
     p.add_argument("--margin-mm", type=float, default=10.0, help="white margin (default 10)")
     p.set_defaults(func=run_board)
 
+    p = top.add_parser(
+        "camera",
+        help="work with camera files (compare two lens models)",
+        description="Work with camera files.",
+    )
+    sub = p.add_subparsers(dest="kind", metavar="KIND")
+    sub.required = True
+    p = sub.add_parser(
+        "diff",
+        help="displacement between two lens models over the image (max, p95, map PNG)",
+        formatter_class=fmt,
+        description="The displacement between two lens models of one camera: for each pixel of "
+        "a grid over the central part of the image, how far apart the two models put the same "
+        "camera-frame ray (A's ray projected with B, the camera frame held fixed). Prints the "
+        "max, p95 and median, px.\n\nExample:\n"
+        "  poseflex camera diff cam_a.yaml cam_b.yaml --png diff.png",
+    )
+    p.add_argument("camera_a", metavar="A.yaml", help="camera file (ROS YAML, OpenCV YAML, JSON)")
+    p.add_argument("camera_b", metavar="B.yaml", help="camera file of the same image size")
+    p.add_argument("--png", default=None, help="write the displacement map here")
+    p.add_argument(
+        "--central",
+        type=float,
+        default=0.9,
+        help="fraction of the image per axis the grid spans (default 0.9: the central 90 %%)",
+    )
+    p.add_argument("--grid", default="80x60", metavar="COLSxROWS", help="default 80x60")
+    p.add_argument(
+        "--fit-rotation",
+        action="store_true",
+        help="first turn the rays by the rotation that best aligns the models (as mrcal's "
+        "projection_diff; for calibrations whose camera frames may differ)",
+    )
+    p.set_defaults(func=run_camera_diff)
+
+
+def _grid(text: str, option: str, least=(2, 2)) -> tuple[int, int]:
+    from poseflex_classic.cli import UsageError
+
+    try:
+        gx, gy = (int(t) for t in text.lower().split("x"))
+    except ValueError:
+        raise UsageError(f"{option} must be COLSxROWS such as 40x30, got {text!r}") from None
+    if gx < least[0] or gy < least[1]:
+        raise UsageError(f"{option} must be at least {least[0]}x{least[1]}, got {text}")
+    return gx, gy
+
 
 def _check(args) -> None:
     from poseflex_classic.cli import UsageError
@@ -110,6 +179,9 @@ def _check(args) -> None:
         raise UsageError(f"--subpix-window must be >= 1, got {args.subpix_window}")
     if args.min_views < 2:
         raise UsageError(f"--min-views must be >= 2, got {args.min_views}")
+    if not args.uncertainty_threshold > 0:
+        raise UsageError(f"--uncertainty-threshold must be > 0, got {args.uncertainty_threshold}")
+    _grid(args.uncertainty_grid, "--uncertainty-grid", (40, 30))
 
 
 def run_calibrate(args) -> int:
@@ -151,16 +223,24 @@ def run_calibrate(args) -> int:
         drop_outliers=args.drop_outliers,
         min_views=args.min_views,
         name=args.name,
+        uncertainty_threshold_px=args.uncertainty_threshold,
         rng=args.seed,
     )
     command = "poseflex " + " ".join(args.argv)
     calib.write_calibration(args.out, cal, format=fmt, command=command)
-    text = calib.format_report(cal)
+    if args.uncertainty:
+        if cal.covariance is None:
+            raise UsageError(f"{args.uncertainty}: no uncertainty: too few corners for the unknowns")
+        umap = calib.projection_uncertainty(cal, grid=_grid(args.uncertainty_grid, "", (40, 30)))
+        calib.write_uncertainty_csv(args.uncertainty, umap)
+    need_text = not args.quiet or args.report_dir
+    nxt = calib.suggest_next_view(cal) if need_text and cal.covariance is not None else None
+    text = calib.format_report(cal, next_view=nxt) if need_text else ""
     if args.report_dir:
         out = Path(args.report_dir)
         out.mkdir(parents=True, exist_ok=True)
         (out / "report.txt").write_text(text)
-        calib.plot_report(cal, out)
+        calib.plot_report(cal, out, next_view=nxt)
     if not args.quiet:
         print(calib.summarize_detections(dets))
         print(text, end="")
@@ -207,4 +287,34 @@ def run_board(args) -> int:
     paths = calib.write_board(args.out, board, dpi=args.dpi, margin_mm=args.margin_mm)
     for p in paths:
         print(p)
+    return 0
+
+
+def run_camera_diff(args) -> int:
+    from poseflex_classic.cli import UsageError
+
+    if not 0 < args.central <= 1:
+        raise UsageError(f"--central must be in (0, 1], got {args.central}")
+    grid = _grid(args.grid, "--grid")
+    import calib
+
+    a = calib.read_camera_file(args.camera_a)
+    b = calib.read_camera_file(args.camera_b)
+    if a.size != b.size:
+        raise UsageError(
+            f"{args.camera_b}: image size {b.width}x{b.height} differs from {args.camera_a}'s "
+            f"{a.width}x{a.height}"
+        )
+    diff = calib.camera_difference(
+        a, b, central=args.central, grid=grid, fit_rotation=args.fit_rotation
+    )
+    frame = "rotation fitted" if args.fit_rotation else "camera frame held fixed"
+    print(
+        f"displacement {args.camera_a} -> {args.camera_b} over the central "
+        f"{100 * args.central:.0f} % ({grid[0]}x{grid[1]} grid, {frame}): "
+        f"max {diff.max_px:.4f} px, p95 {diff.p95_px:.4f} px, median {diff.median_px:.4f} px"
+    )
+    if args.png:
+        calib.plot_camera_diff(diff, args.png, title=f"{args.camera_a} vs {args.camera_b}")
+        print(f"wrote {args.png}")
     return 0

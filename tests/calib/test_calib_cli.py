@@ -135,3 +135,39 @@ def test_undistort_command(tmp_path, mild_image_dir):
     new = read_camera_file(tmp_path / "new.yaml")
     assert np.all(new.dist == 0) and new.fx < cam.fx  # alpha 1 keeps every source pixel
     assert main([*base, "--alpha", "2"]) == 2
+
+
+def test_calibrate_writes_the_uncertainty_grid(mild_image_dir, tmp_path, capsys):
+    csv = tmp_path / "u.csv"
+    argv = ["calibrate", str(mild_image_dir), "--board", "chessboard:7x5:14", "--out"]
+    argv += [str(tmp_path / "c.yaml"), "--no-progress", "--uncertainty", str(csv)]
+    assert main([*argv, "--uncertainty-threshold", "0.05"]) == 0
+    out = capsys.readouterr().out
+    assert "projection uncertainty (one sigma" in out and "next view: board centre at" in out
+    assert "sigma > 0.05 px over" in out
+    lines = csv.read_text().splitlines()
+    assert lines[0] == "x,y,sigma_px" and len(lines) == 1 + 40 * 30
+    xys = np.array([[float(t) for t in line.split(",")] for line in lines[1:]])
+    assert xys[:, 0].min() == 0 and xys[:, 0].max() == 319 and xys[:, 1].max() == 239
+    assert np.all(xys[:, 2] > 0) and np.all(np.isfinite(xys[:, 2]))
+    assert "# uncertain_region: sigma > 0.05 px" in (tmp_path / "c.yaml").read_text()
+    assert main([*argv[:-1], str(tmp_path / "v.csv"), "--uncertainty-grid", "20x10"]) == 2
+    assert "--uncertainty-grid must be at least 40x30" in capsys.readouterr().err
+
+
+def test_camera_diff_command(tmp_path, capsys):
+    from calib import write_calibration
+    from poseflex_classic.camera import Camera
+
+    a = Camera.from_focal(260.0, 320, 240, dist=(-0.12, 0.05, 0, 0, 0))
+    write_calibration(tmp_path / "a.yaml", a)
+    write_calibration(tmp_path / "b.yaml", a.replace(K=a.K + np.array([[0, 0, 0.3], [0, 0, 0.4], [0, 0, 0]])))
+    write_calibration(tmp_path / "small.yaml", Camera.from_focal(260.0, 160, 120))
+    png = tmp_path / "d.png"
+    rc = main(["camera", "diff", str(tmp_path / "a.yaml"), str(tmp_path / "b.yaml"), "--png", str(png)])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "max 0.5000 px, p95 0.5000 px" in out and "camera frame held fixed" in out
+    assert png.stat().st_size > 1000
+    assert main(["camera", "diff", str(tmp_path / "a.yaml"), str(tmp_path / "small.yaml")]) == 2
+    assert "image size 160x120 differs" in capsys.readouterr().err
