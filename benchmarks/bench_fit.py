@@ -16,14 +16,14 @@ import time
 
 import numpy as np
 
-from poseflex_classic.arm import PCCPose, canonical_array, wrap_angle
-from poseflex_classic.bench import parse_timing_args
 from poseflex_classic.estimators import FlexFrame, available, get_flex
-from poseflex_classic.metrics import flex_errors_deg, format_flex_table, summarize_flex
-from poseflex_classic.render import render_mask
-from poseflex_classic.scene import default_scene
-from poseflex_classic.silhouette_fit import SilhouetteFitEstimator, fit_result_arrays
-from poseflex_classic.simulate import simulate_frames
+from poseflex_classic.flex.eval.bench import parse_timing_args
+from poseflex_classic.flex.eval.metrics import flex_errors_deg, format_flex_table, summarize_flex
+from poseflex_classic.flex.fit.estimator import SilhouetteFitEstimator, fit_result_arrays
+from poseflex_classic.flex.model.arm import PCCPose, canonical_array, wrap_angle
+from poseflex_classic.flex.model.scene import default_scene
+from poseflex_classic.flex.sim.render import render_mask
+from poseflex_classic.flex.sim.simulate import simulate_frames
 
 CONDITIONS = (
     ("G3 clean", None),

@@ -10,9 +10,9 @@ import time
 
 import numpy as np
 
-from poseflex_classic.render import render_frame, render_mask
-from poseflex_classic.scene import default_scene
-from poseflex_classic.simulate import sample_poses
+from poseflex_classic.flex.model.scene import default_scene
+from poseflex_classic.flex.sim.render import render_frame, render_mask
+from poseflex_classic.flex.sim.simulate import sample_poses
 
 
 def main() -> None:

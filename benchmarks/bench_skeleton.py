@@ -21,14 +21,14 @@ import time
 import cv2
 import numpy as np
 
-from poseflex_classic.bench import CONDITIONS, PAPER_SKL_MEAN_DEG
 from poseflex_classic.estimators import FlexFrame
-from poseflex_classic.metrics import format_flex_table, summarize_flex
-from poseflex_classic.scene import default_scene
-from poseflex_classic.segment import iou, segment_arm
-from poseflex_classic.sequence import simulate_sequence
-from poseflex_classic.simulate import simulate_frames
-from poseflex_classic.skeleton import SkeletonEstimator
+from poseflex_classic.flex.eval.bench import CONDITIONS, PAPER_SKL_MEAN_DEG
+from poseflex_classic.flex.eval.metrics import format_flex_table, summarize_flex
+from poseflex_classic.flex.model.scene import default_scene
+from poseflex_classic.flex.segment import iou, segment_arm
+from poseflex_classic.flex.sim.sequence import simulate_sequence
+from poseflex_classic.flex.sim.simulate import simulate_frames
+from poseflex_classic.flex.skeleton.estimator import SkeletonEstimator
 
 SEG_CONDITIONS = ("clean", "occlusion:0.5", "blur:0.5", "dark:0.5", "bright:0.5")
 

@@ -1,6 +1,6 @@
 """Benchmark of the tracker (method ``track``) against the per-frame fit on simulated sequences.
 
-Sequences of ``--T`` frames at 30 fps (``poseflex_classic.sequence``) with 10 % whole frames lost,
+Sequences of ``--T`` frames at 30 fps (``poseflex_classic.flex.sim.sequence``) with 10 % whole frames lost,
 20 % partly occluded and 10 % motion-blurred. Per parameter, median / mean error (degrees) and
 Acc5 of: the per-frame ``fit`` (cold, every frame on its own), the online ``track``, and the
 RTS-smoothed track; the fraction of frames with a finite estimate; CPU ms per frame
@@ -18,13 +18,13 @@ import time
 
 import numpy as np
 
-from poseflex_classic.bench import parse_timing_args
 from poseflex_classic.estimators import FlexFrame
-from poseflex_classic.metrics import flex_errors_deg
-from poseflex_classic.scene import default_scene
-from poseflex_classic.sequence import plan_sequence, simulate_sequence
-from poseflex_classic.silhouette_fit import SilhouetteFitEstimator
-from poseflex_classic.tracking import TrackingEstimator, align_measurement
+from poseflex_classic.flex.eval.bench import parse_timing_args
+from poseflex_classic.flex.eval.metrics import flex_errors_deg
+from poseflex_classic.flex.fit.estimator import SilhouetteFitEstimator
+from poseflex_classic.flex.model.scene import default_scene
+from poseflex_classic.flex.sim.sequence import plan_sequence, simulate_sequence
+from poseflex_classic.flex.track.estimator import TrackingEstimator, align_measurement
 
 NAMES = ("alpha", "beta", "gamma", "delta")
 

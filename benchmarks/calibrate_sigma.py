@@ -15,11 +15,11 @@ import argparse
 
 import numpy as np
 
-from poseflex_classic.arm import canonical_array, wrap_angle
 from poseflex_classic.estimators import FlexFrame
-from poseflex_classic.scene import default_scene
-from poseflex_classic.silhouette_fit import SilhouetteFitEstimator, fit_result_arrays
-from poseflex_classic.simulate import simulate_frames
+from poseflex_classic.flex.fit.estimator import SilhouetteFitEstimator, fit_result_arrays
+from poseflex_classic.flex.model.arm import canonical_array, wrap_angle
+from poseflex_classic.flex.model.scene import default_scene
+from poseflex_classic.flex.sim.simulate import simulate_frames
 
 HELD_OUT_SEEDS = (900, 901, 902, 903)  # bench_fit.py uses 100-102 and 7
 

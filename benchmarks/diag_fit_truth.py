@@ -16,10 +16,10 @@ import argparse
 import numpy as np
 
 from poseflex_classic.estimators import FlexFrame
-from poseflex_classic.metrics import flex_errors_deg
-from poseflex_classic.scene import default_scene
-from poseflex_classic.silhouette_fit import SilhouetteFitEstimator, clean_mask, mask_signed_distance
-from poseflex_classic.simulate import simulate_frames
+from poseflex_classic.flex.eval.metrics import flex_errors_deg
+from poseflex_classic.flex.fit.estimator import SilhouetteFitEstimator, clean_mask, mask_signed_distance
+from poseflex_classic.flex.model.scene import default_scene
+from poseflex_classic.flex.sim.simulate import simulate_frames
 
 
 def group_rms(est, res, act):

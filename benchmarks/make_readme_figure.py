@@ -10,10 +10,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 from poseflex_classic.estimators import available, get_flex
-from poseflex_classic.pipeline import frames_from_arrays
-from poseflex_classic.plotting import plot_frame
-from poseflex_classic.scene import default_scene
-from poseflex_classic.simulate import simulate_frames
+from poseflex_classic.flex.eval.pipeline import frames_from_arrays
+from poseflex_classic.flex.eval.plotting import plot_frame
+from poseflex_classic.flex.model.scene import default_scene
+from poseflex_classic.flex.sim.simulate import simulate_frames
 
 
 def main(out: str = "docs/demo.png") -> None:

@@ -36,11 +36,11 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm import tqdm
 
-from poseflex_classic.arm import canonical_array
-from poseflex_classic.metrics import flex_errors_deg
-from poseflex_classic.render import render_coverage
-from poseflex_classic.scene import default_scene
-from poseflex_classic.simulate import simulate_frames
+from poseflex_classic.flex.eval.metrics import flex_errors_deg
+from poseflex_classic.flex.model.arm import canonical_array
+from poseflex_classic.flex.model.scene import default_scene
+from poseflex_classic.flex.sim.render import render_coverage
+from poseflex_classic.flex.sim.simulate import simulate_frames
 
 PARAMS = ("alpha", "beta", "gamma", "delta")
 COLUMNS = (*PARAMS, "any", "beta, a fixed")

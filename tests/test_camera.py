@@ -13,7 +13,7 @@ from poseflex_classic.camera import (
     undistort_points,
     write_camera,
 )
-from poseflex_classic.scene import default_scene
+from poseflex_classic.flex.model.scene import default_scene
 
 CAM = default_scene().camera
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from poseflex_classic.cli import build_parser, main
-from poseflex_classic.dataset import read_pose_csv
+from poseflex_classic.flex.io.dataset import read_pose_csv
 
 
 def _run(capsys, *argv):

@@ -12,7 +12,7 @@ import sys
 import time
 
 BENCH_SECTIONS: dict[str, str] = {
-    "flex": "poseflex_classic.bench:flex_section",
+    "flex": "poseflex_classic.flex.eval.bench:flex_section",
     "markers": "poseflex_classic.markers.bench:markers_section",
     "cnn": "poseflex_classic.cnn.bench:cnn_section",  # a one-line note without torch
 }

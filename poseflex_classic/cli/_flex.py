@@ -76,9 +76,9 @@ def register(top, groups) -> None:
 
 
 def simulate_flex(args) -> int:
-    from ..corrupt import parse_corruptions, vary_arm
-    from ..scene import default_scene, read_scene
-    from ..simulate import write_dataset
+    from ..flex.model.scene import default_scene, read_scene
+    from ..flex.sim.corrupt import parse_corruptions, vary_arm
+    from ..flex.sim.simulate import write_dataset
 
     if args.n < 1:
         raise ValueError(f"--n must be >= 1, got {args.n}")
@@ -89,7 +89,7 @@ def simulate_flex(args) -> int:
     if args.variant:
         scene = scene.replace(arm=vary_arm(scene.arm, args.variant))
     if args.sequence is not None:
-        from ..sequence import write_sequence
+        from ..flex.sim.sequence import write_sequence
 
         out = write_sequence(
             args.out,
@@ -119,7 +119,7 @@ def simulate_flex(args) -> int:
 
 
 def estimate_flex(args) -> int:
-    from ..pipeline import estimate_dataset, write_meta
+    from ..flex.eval.pipeline import estimate_dataset, write_meta
 
     options = {"smooth": True} if args.smooth else {}
     text = estimate_dataset(
@@ -136,7 +136,7 @@ def estimate_flex(args) -> int:
 def evaluate_flex(args) -> int:
     from pathlib import Path
 
-    from ..pipeline import evaluate_files
+    from ..flex.eval.pipeline import evaluate_files
 
     table, js = evaluate_files(args.truth, args.pred)
     print(table)

@@ -1,0 +1,354 @@
+"""CasADi-symbolic twin of the PCC arm and the camera: the model side of the silhouette fit.
+
+The forward model of :mod:`poseflex_classic.flex.model.arm` (SPEC section 3, the paper's Eq. 8-10 with the
+length-preserving yaw) is rebuilt here in CasADi so that its Jacobians come from automatic
+differentiation:
+
+1. the planar chain at fixed arc lengths (the local length inside each part is then a constant,
+   so every part contributes ``u sinc(phi)`` and ``u (phi / 2) sinc^2(phi / 2)`` with
+   ``phi = theta u / l``; ``sinc`` is a Taylor series near 0 and ``sin(x) / x`` on a guarded
+   argument elsewhere, so neither branch can produce a NaN and gradients are exact through
+   ``theta = 0``);
+2. ``R_e(delta) R_y(-gamma)`` (Rodrigues) and ``T_cam_robot``;
+3. the silhouette of the tube: at each backbone sample the two points where rays from the
+   camera graze the tube (exact for a straight cylinder: the tangent points of the cross-section
+   circle seen from the camera), and at the tip the rim point of the end disc that reaches
+   farthest along the arm's image direction;
+4. OpenCV's distortion model (k1, k2, p1, p2, k3 and the rational k4..k6), applied symbolically.
+
+:func:`build_silhouette_model` returns a compiled CasADi function of the pose: pixels and their
+Jacobian, compiled once per scene and reused for every frame; the data side (the mask's
+signed-distance image) is looked up outside CasADi, see :mod:`poseflex_classic.flex.fit.estimator`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from ..model.scene import Scene
+
+__all__ = ["SilhouetteModel", "build_rim_model", "build_silhouette_model", "ca_sinc"]
+
+_SINC_SWITCH = 1e-3
+
+
+def ca_sinc(x):
+    """``sin(x) / x`` for CasADi expressions, smooth through 0 (no NaN in either branch)."""
+    small = ca.fabs(x) < _SINC_SWITCH
+    x_safe = ca.if_else(small, 1.0, x)
+    x2 = x * x
+    return ca.if_else(small, 1.0 - x2 / 6.0 + x2 * x2 / 120.0, ca.sin(x_safe) / x_safe)
+
+
+def _safe_norm(v, eps=1e-9):
+    return ca.sqrt(ca.sumsqr(v) + eps)
+
+
+def _rotation_yaw_roll(yaw, roll):
+    cg, sg = ca.cos(yaw), ca.sin(yaw)
+    Ry = ca.vertcat(ca.horzcat(cg, 0, -sg), ca.horzcat(0, 1, 0), ca.horzcat(sg, 0, cg))
+    e = ca.vertcat(cg, 0, sg)
+    ex = ca.vertcat(
+        ca.horzcat(0, -e[2], e[1]), ca.horzcat(e[2], 0, -e[0]), ca.horzcat(-e[1], e[0], 0)
+    )
+    cd, sd = ca.cos(roll), ca.sin(roll)
+    Re = cd * ca.SX.eye(3) + sd * ex + (1 - cd) * (e @ e.T)
+    return Re @ Ry
+
+
+def arm_points_symbolic(arm, q, s):
+    """Backbone points and unit tangents (robot frame) at fixed arc lengths ``s``.
+
+    Parameters
+    ----------
+    arm : ArmConfig
+    q : (n + 2, 1) casadi.SX
+        Bends, yaw, roll.
+    s : (M,) ndarray
+        Arc lengths (mm), numeric.
+
+    Returns
+    -------
+    points, tangents : list of (3, 1) casadi.SX
+    """
+    n = arm.n_segments
+    lengths = arm.part_lengths
+    starts = arm.part_starts
+    theta = [0.0, *[q[j] for j in range(n)], 0.0]
+    R = _rotation_yaw_roll(q[n], q[n + 1])
+    pts, tans = [], []
+    for sk in np.asarray(s, dtype=float):
+        x, y, heading = 0.0, 0.0, 0.0
+        for p, (lp, sp) in enumerate(zip(lengths, starts, strict=True)):
+            u = float(np.clip(sk - sp, 0.0, lp))
+            if u <= 0.0:
+                continue
+            phi = theta[p] * (u / lp)
+            dx = u * ca_sinc(phi)
+            dy = u * 0.5 * phi * ca_sinc(0.5 * phi) ** 2
+            ch, sh = ca.cos(heading), ca.sin(heading)
+            x = x + ch * dx - sh * dy
+            y = y + sh * dx + ch * dy
+            heading = heading + phi
+        pts.append(R @ ca.vertcat(x, y, 0))
+        tans.append(R @ ca.vertcat(ca.cos(heading), ca.sin(heading), 0))
+    return pts, tans
+
+
+def _distort(camera, X):
+    """Pixel of camera-frame point ``X`` (3, 1) through OpenCV's model; also r^2 and z."""
+    k = np.zeros(8)
+    d = camera.dist
+    k[: min(8, d.size)] = d[:8]
+    k1, k2, p1, p2, k3, k4, k5, k6 = (float(v) for v in k)
+    z = ca.fmax(X[2], 1e-3)
+    x, y = X[0] / z, X[1] / z
+    r2_raw = x * x + y * y
+    r2max = camera.max_valid_radius() ** 2
+    # beyond the monotonic range OpenCV's polynomial folds back into the image; saturate there
+    scale = ca.if_else(r2_raw > r2max, ca.sqrt(r2max / ca.fmax(r2_raw, 1e-12)), 1.0)
+    x, y = x * scale, y * scale
+    r2 = x * x + y * y
+    radial = (1 + k1 * r2 + k2 * r2**2 + k3 * r2**3) / (1 + k4 * r2 + k5 * r2**2 + k6 * r2**3)
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    if d.size > 8:
+        s1, s2, s3, s4 = (float(v) for v in d[8:12])
+        xd = xd + s1 * r2 + s2 * r2**2
+        yd = yd + s3 * r2 + s4 * r2**2
+    K = camera.K
+    u = K[0, 0] * xd + K[0, 1] * yd + K[0, 2]
+    v = K[1, 1] * yd + K[1, 2]
+    return ca.vertcat(u, v), r2_raw, X[2]
+
+
+@dataclass(frozen=True, eq=False)
+class SilhouetteModel:
+    """The compiled model of one scene (built once, reused for every frame).
+
+    Attributes
+    ----------
+    s : (M,) ndarray
+        Arc lengths of the backbone samples (mm).
+    n_samples : int
+        ``M``.
+    n_points : int
+        Points per pose, ``P = 3 M + 1``: ``M`` centres, ``M`` left and ``M`` right edge points,
+        then the tip-cap point.
+    silhouette : casadi.Function
+        ``q -> packed``, one column holding, each flattened column-major, ``uv (2, P)``,
+        ``J_uv (2 P, n + 2)``, ``half (M, 1)``, ``J_half (M, n + 2)``, ``r2 (P, 1)``, ``z (P, 1)``:
+        the pixels of every point and their Jacobian (rows ``u_0, v_0, u_1, ...``), the projected
+        tube half-width at each sample and its Jacobian, and each point's normalised squared
+        radius and depth (for validity). :meth:`unpack` splits it.
+    silhouette_batch : casadi.Function
+        ``Q (n + 2, B) -> (uv (2 P, B), half (M, B))`` without Jacobians, to score many starts.
+    n_batch : int
+        ``B``.
+    """
+
+    s: np.ndarray
+    n_samples: int
+    n_points: int
+    silhouette: ca.Function
+    silhouette_batch: ca.Function
+    n_batch: int
+
+    def unpack(self, packed):
+        """Split the output of :attr:`silhouette` into its six arrays (views, no copies)."""
+        x = np.asarray(packed).ravel()
+        P, M = self.n_points, self.n_samples
+        nq = (x.size - 2 * P - M - 2 * P) // (2 * P + M)
+        o = np.cumsum([0, 2 * P, 2 * P * nq, M, M * nq, P, P])
+        return (
+            x[o[0] : o[1]].reshape(P, 2).T,
+            x[o[1] : o[2]].reshape(nq, 2 * P).T,
+            x[o[2] : o[3]],
+            x[o[3] : o[4]].reshape(nq, M).T,
+            x[o[4] : o[5]],
+            x[o[5] : o[6]],
+        )
+
+
+def _cache_dir() -> Path:
+    root = os.environ.get("POSEFLEX_CACHE") or os.path.join(
+        tempfile.gettempdir(), "poseflex-classic-cache"
+    )
+    return Path(root)
+
+
+def compiled(fn: ca.Function) -> ca.Function:
+    """``fn`` as C code compiled with the system compiler and cached on disk by its hash.
+
+    The compiled function is about ten times faster than CasADi's virtual machine; the first
+    build of a scene's model takes several seconds, later ones load the cached library. Without
+    a C compiler, or if compiling fails, ``fn`` is returned unchanged.
+    """
+    cc = shutil.which("gcc") or shutil.which("cc")
+    if cc is None:
+        return fn
+    tmp = Path(tempfile.mkdtemp(prefix="poseflex-cg-"))
+    try:
+        cg = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False})
+        cg.add(fn)
+        cg.generate(str(tmp) + os.sep)
+        code = (tmp / f"{fn.name()}.c").read_bytes()
+        key = hashlib.sha1(code + ca.__version__.encode()).hexdigest()[:16]
+        cache = _cache_dir()
+        cache.mkdir(parents=True, exist_ok=True)
+        lib = cache / f"{fn.name()}_{key}.so"
+        if not lib.exists():
+            part = tmp / "lib.so"
+            subprocess.run(
+                [
+                    cc,
+                    "-O1",
+                    "-shared",
+                    "-fPIC",
+                    str(tmp / f"{fn.name()}.c"),
+                    "-o",
+                    str(part),
+                    "-lm",
+                ],
+                check=True,
+                capture_output=True,
+            )
+            shutil.move(str(part), str(lib))
+        return ca.external(fn.name(), str(lib))
+    except (OSError, subprocess.CalledProcessError, RuntimeError):
+        return fn
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def build_silhouette_model(
+    scene: Scene, *, n_samples: int = 40, n_batch: int = 64, compile: bool = True
+) -> SilhouetteModel:
+    """Build the symbolic silhouette model of a scene once (about a second).
+
+    Parameters
+    ----------
+    scene : Scene
+    n_samples : int
+        Backbone samples, evenly spaced over the whole arm (both ends included).
+    n_batch : int
+        Width of the batched residual function used to score coarse starts.
+    compile : bool
+        Compile the Jacobian function and the batched one to C (cached on disk, see
+        :func:`compiled`).
+    """
+    if n_samples < 4:
+        raise ValueError(f"n_samples must be >= 4, got {n_samples}")
+    arm, cam = scene.arm, scene.camera
+    n = arm.n_segments
+    s = np.linspace(0.0, arm.length, n_samples)
+    q = ca.SX.sym("q", n + 2)
+    pts, tans = arm_points_symbolic(arm, q, s)
+    Rc = ca.DM(scene.T_cam_robot[:3, :3])
+    tc = ca.DM(scene.T_cam_robot[:3, 3])
+    r = arm.radius
+    centres, lefts, rights = [], [], []
+    for p, t in zip(pts, tans, strict=True):
+        c = Rc @ p + tc
+        tt = Rc @ t
+        e = -c + tt * ca.dot(tt, c)  # camera centre seen in the cross-section plane
+        dist = ca.fmax(_safe_norm(e), 1.05 * r)
+        eh = e / dist
+        w = ca.cross(tt, eh)
+        cphi = r / dist
+        sphi = ca.sqrt(1 - cphi * cphi)
+        centres.append(c)
+        lefts.append(c + r * (cphi * eh + sphi * w))
+        rights.append(c + r * (cphi * eh - sphi * w))
+    # tip cap: the end-disc rim point farthest along the arm's image direction
+    c_tip = centres[-1]
+    t_tip = Rc @ tans[-1]
+    uv_tip, _, _ = _distort(cam, c_tip)
+    uv_back, _, _ = _distort(cam, c_tip - 1.0 * t_tip)
+    tau = uv_tip - uv_back
+    tau = tau / _safe_norm(tau)
+    zt = ca.fmax(c_tip[2], 1e-3)
+    g = ca.vertcat(tau[0], tau[1], -(tau[0] * c_tip[0] + tau[1] * c_tip[1]) / zt)
+    g = g - t_tip * ca.dot(t_tip, g)
+    cap = c_tip + r * g / _safe_norm(g)
+    points3 = [*centres, *lefts, *rights, cap]
+    uv, r2, z = [], [], []
+    for X in points3:
+        a, b, c_ = _distort(cam, X)
+        uv.append(a)
+        r2.append(b)
+        z.append(c_)
+    UV = ca.horzcat(*uv)  # (2, P)
+    M = n_samples
+    half = 0.5 * ca.sqrt(ca.sum1((UV[:, M : 2 * M] - UV[:, 2 * M : 3 * M]) ** 2).T + 1e-9)
+    geometry = ca.Function(
+        "geometry",
+        [q],
+        [UV, half, ca.vertcat(*r2), ca.vertcat(*z)],
+        ["q"],
+        ["uv", "half", "r2", "z"],
+    )
+
+    q_b = ca.SX.sym("q", n + 2)
+    uv_b, half_b, _, _ = geometry(q_b)
+    J_uv = ca.jacobian(ca.vec(UV), q)  # (2 P, n + 2), u and v interleaved per point
+    J_half = ca.jacobian(half, q)
+    outs = [UV, J_uv, half, J_half, ca.vertcat(*r2), ca.vertcat(*z)]
+    flat = ca.cse(ca.vertcat(*[ca.vec(o) for o in outs]))  # one output: one conversion per call
+    with_jac = ca.Function("silhouette", [q], [flat], ["q"], ["packed"])
+    batch = ca.Function("silhouette_b", [q_b], [ca.vec(uv_b), half_b]).map(n_batch, "serial")
+    if compile:
+        with_jac = compiled(with_jac)
+        batch = compiled(batch)
+    return SilhouetteModel(s, n_samples, len(points3), with_jac, batch, n_batch)
+
+
+def build_rim_model(scene: Scene, *, n_rim: int = 16, step_mm: float = 1.0, compile: bool = True):
+    """Projected disc rims of the tube as a compiled CasADi function of the pose.
+
+    The discs and rims of :func:`poseflex_classic.flex.sim.render.render_mask_coarse` (discs every
+    ``step_mm`` along the backbone, ``n_rim`` points per rim, circumscribed so that the
+    polygon's mean radius is the tube's), through the same camera model: the fit tests which of
+    its outline points the model's own silhouette hides without drawing that mask.
+
+    Returns
+    -------
+    fn : casadi.Function
+        ``q -> packed``: ``u (K n)``, ``v (K n)``, the normalised squared radius before
+        distortion ``r2 (K n)`` and the depth ``z (K n)``, disc-major.
+    K : int
+        Number of discs.
+    """
+    arm, cam = scene.arm, scene.camera
+    n = arm.n_segments
+    K = max(int(np.ceil(arm.length / step_mm)) + 1, 2)
+    s = np.linspace(0.0, arm.length, K)
+    q = ca.SX.sym("q", n + 2)
+    pts, tans = arm_points_symbolic(arm, q, s)
+    Rc = ca.DM(scene.T_cam_robot[:3, :3])
+    tc = ca.DM(scene.T_cam_robot[:3, 3])
+    binormal = Rc @ (_rotation_yaw_roll(q[n], q[n + 1]) @ ca.DM([0.0, 0.0, 1.0]))
+    a = np.linspace(0.0, 2.0 * np.pi, int(n_rim), endpoint=False)
+    rr = arm.radius / np.sqrt(np.cos(np.pi / int(n_rim)))
+    us, vs, r2s, zs = [], [], [], []
+    for p, t in zip(pts, tans, strict=True):
+        c = Rc @ p + tc
+        normal = ca.cross(binormal, Rc @ t)
+        for ak in a:
+            uv, r2, z = _distort(cam, c + rr * (float(np.cos(ak)) * normal + float(np.sin(ak)) * binormal))
+            us.append(uv[0])
+            vs.append(uv[1])
+            r2s.append(r2)
+            zs.append(z)
+    flat = ca.cse(ca.vertcat(*us, *vs, *r2s, *zs))
+    fn = ca.Function("rims", [q], [flat], ["q"], ["packed"])
+    return (compiled(fn) if compile else fn), K

@@ -1,0 +1,380 @@
+"""Compiled residuals of the skeleton estimator's tube fit (numba; installed with skan).
+
+:func:`tube_residuals` gives the same residuals as the numpy reference in
+:func:`poseflex_classic.flex.skeleton.estimator._mask_residuals` (outline generators on the signed edge
+distance, self-occlusion, coverage of mask points), for a batch of poses; :func:`grid_costs`
+their Cauchy costs for the coarse grid, abandoning a pose as soon as its partial sum exceeds
+the ``n_keep``-th best so far; :func:`lm_fit` the Levenberg-Marquardt loop of
+:func:`poseflex_classic.flex.skeleton.estimator.fit_pcc_to_mask` around them. The tests check each against
+its numpy counterpart; the estimator uses these because a Levenberg-Marquardt iteration on a
+handful of small arrays is dominated by numpy's per-call overhead. All are cached
+(``cache=True``): the first process compiles them once (about 15-20 s), later ones load them.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+__all__ = ["grid_costs", "lm_fit", "tube_residuals"]
+
+
+@njit(cache=True)
+def _sinc(x):
+    if abs(x) < 1e-6:
+        return 1.0 - x * x / 6.0
+    return math.sin(x) / x
+
+
+@njit(cache=True)
+def _bilinear(field, u, v):
+    H, W = field.shape
+    u = min(max(u, 0.0), W - 1.000001)
+    v = min(max(v, 0.0), H - 1.000001)
+    u0, v0 = int(u), int(v)
+    fu, fv = u - u0, v - v0
+    top = field[v0, u0] * (1 - fu) + field[v0, u0 + 1] * fu
+    bot = field[v0 + 1, u0] * (1 - fu) + field[v0 + 1, u0 + 1] * fu
+    return top * (1 - fv) + bot * fv
+
+
+@njit(cache=True)
+def _side(ax, ay, bx, by, px, py):
+    """Signed distance of p from the line a->b (positive on the left), 0 for a == b."""
+    dx, dy = bx - ax, by - ay
+    n = math.sqrt(dx * dx + dy * dy)
+    if n < 1e-12:
+        return 0.0
+    return (dx * (py - ay) - dy * (px - ax)) / n
+
+
+@njit(cache=True)
+def _in_band(uv, m, M, px, py):
+    """Whether p lies inside the tube's image between samples m and m + 1, a pixel clear of
+    its two silhouette lines (the quadrilateral of their four generator points)."""
+    a0, a1 = uv[m, 0], uv[m, 1]  # + side at m
+    b0, b1 = uv[m + 1, 0], uv[m + 1, 1]  # + side at m + 1
+    c0, c1 = uv[m + 1 + M, 0], uv[m + 1 + M, 1]  # - side at m + 1
+    d0, d1 = uv[m + M, 0], uv[m + M, 1]  # - side at m
+    s1 = _side(a0, a1, b0, b1, px, py)
+    s2 = _side(b0, b1, c0, c1, px, py)
+    s3 = _side(c0, c1, d0, d1, px, py)
+    s4 = _side(d0, d1, a0, a1, px, py)
+    if s1 > 1.0 and s2 >= 0.0 and s3 > 1.0 and s4 >= 0.0:
+        return True
+    if s1 < -1.0 and s2 <= 0.0 and s3 < -1.0 and s4 <= 0.0:
+        return True
+    return False
+
+
+@njit(cache=True)
+def tube_residuals(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl):
+    """Residuals ``(B, 2M + len(C))`` of poses ``Q`` ``(B, n + 2)``; see the module docstring."""
+    return _tube(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl, 0.0, 0)[0]
+
+
+@njit(cache=True)
+def grid_costs(
+    Q, loss_c, n_keep, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl
+):
+    """Cauchy costs ``sum log1p((r / loss_c)^2)`` ``(B,)`` of poses ``Q``, exact for the ``n_keep``
+    cheapest; a pose whose partial sum already exceeds the ``n_keep``-th cheapest so far is
+    abandoned (``inf``): the terms are non-negative, so it cannot be among them."""
+    return _tube(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl, loss_c, n_keep)[1]
+
+
+@njit(cache=True)
+def _tube(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl, loss_c, n_keep):
+    """Residuals ``(B, R)`` and, for ``loss_c > 0``, bounded costs ``(B,)`` (see grid_costs)."""
+    B, p = Q.shape
+    n = p - 2
+    M = part.shape[0]
+    NP = lengths.shape[0]
+    KC = C.shape[0]
+    out = np.zeros((B, 2 * M + KC))
+    theta = np.zeros(NP)
+    bx, by, hd = np.zeros(NP), np.zeros(NP), np.zeros(NP)
+    Pc = np.zeros((M, 3))
+    tan = np.zeros((M, 3))
+    uv = np.zeros((2 * M, 2))
+    zg = np.zeros(2 * M)
+    ok = np.zeros(2 * M, np.bool_)
+    cen = np.zeros((M, 2))
+    wid = np.zeros(M)
+    box = np.zeros((M, 4))  # u min, u max, v min, v max of each band's quadrilateral
+    ch_p, sh_p = np.zeros(NP), np.zeros(NP)
+    last = np.zeros(KC, np.int64)  # each mask point's nearest sample at the previous pose
+    costs = np.zeros(B)
+    top = np.full(max(n_keep, 1), np.inf)  # the n_keep cheapest complete costs, ascending
+    bounded = loss_c > 0.0
+    k1, k2, p1, p2, k3, k4, k5, k6 = k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7]
+    for b in range(B):
+        for j in range(NP):
+            theta[j] = Q[b, j - 1] if 1 <= j <= n else 0.0
+        # base of every part
+        x0 = y0 = h0 = 0.0
+        for j in range(NP):
+            bx[j], by[j], hd[j] = x0, y0, h0
+            L, th = lengths[j], theta[j]
+            ex = L * _sinc(th)
+            ey = L * 0.5 * th * _sinc(0.5 * th) ** 2
+            ch, sh = math.cos(h0), math.sin(h0)
+            x0 += ch * ex - sh * ey
+            y0 += sh * ex + ch * ey
+            h0 += th
+        for j in range(NP):
+            ch_p[j], sh_p[j] = math.cos(hd[j]), math.sin(hd[j])
+        g, d = Q[b, p - 2], Q[b, p - 1]
+        cg, sg, cd, sd = math.cos(g), math.sin(g), math.cos(d), math.sin(d)
+        # R_e(d) R_y(-g): columns 0 and 1 (the planar x and y axes)
+        e0, e2 = cg, sg
+        # Ry columns: c0 = (cg, 0, sg), c1 = (0, 1, 0)
+        # R_e v = cd v + sd (e x v) + (1 - cd)(e.v) e
+        c0 = (cg, 0.0, sg)  # = e, so R_e c0 = e
+        r0 = (c0[0], c0[1], c0[2])
+        # e x (0,1,0) = (-e2, 0, e0); e.(0,1,0) = 0
+        r1 = (-sd * e2, cd, sd * e0)
+        for m in range(M):
+            jp = part[m]
+            L = lengths[jp]
+            kap = theta[jp] / L if L > 0 else 0.0
+            uu = u_s[m]
+            phi = kap * uu
+            dx = uu * _sinc(phi)
+            dy = uu * 0.5 * phi * _sinc(0.5 * phi) ** 2
+            ch, sh = ch_p[jp], sh_p[jp]
+            x = bx[jp] + ch * dx - sh * dy
+            y = by[jp] + sh * dx + ch * dy
+            pr0 = x * r0[0] + y * r1[0]
+            pr1 = x * r0[1] + y * r1[1]
+            pr2 = x * r0[2] + y * r1[2]
+            for i in range(3):
+                Pc[m, i] = R[i, 0] * pr0 + R[i, 1] * pr1 + R[i, 2] * pr2 + t[i]
+        for m in range(M):
+            a = m + 1 if m + 1 < M else m
+            c = m - 1 if m > 0 else m
+            s = 0.5 if (m > 0 and m + 1 < M) else 1.0
+            nn = 0.0
+            for i in range(3):
+                tan[m, i] = (Pc[a, i] - Pc[c, i]) * s
+                nn += tan[m, i] ** 2
+            nn = max(math.sqrt(nn), 1e-12)
+            for i in range(3):
+                tan[m, i] /= nn
+        for m in range(M):
+            P0, P1, P2 = Pc[m, 0], Pc[m, 1], Pc[m, 2]
+            t0, t1, t2 = tan[m, 0], tan[m, 1], tan[m, 2]
+            dot = P0 * t0 + P1 * t1 + P2 * t2
+            q0, q1, q2 = P0 - dot * t0, P1 - dot * t1, P2 - dot * t2
+            bb = max(math.sqrt(q0 * q0 + q1 * q1 + q2 * q2), 1e-9)
+            n0 = (t1 * P2 - t2 * P1) / bb
+            n1 = (t2 * P0 - t0 * P2) / bb
+            n2 = (t0 * P1 - t1 * P0) / bb
+            cc = min(radius / bb, 0.99)
+            f = radius * cc / bb
+            X0, X1, X2 = P0 - f * q0, P1 - f * q1, P2 - f * q2
+            sd_ = radius * math.sqrt(1.0 - cc * cc)
+            for sgn in range(2):
+                sg_ = 1.0 if sgn == 0 else -1.0
+                E0, E1, E2 = X0 + sg_ * sd_ * n0, X1 + sg_ * sd_ * n1, X2 + sg_ * sd_ * n2
+                z = max(E2, 1e-3)
+                xx, yy = E0 / z, E1 / z
+                r2 = xx * xx + yy * yy
+                rad = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+                xd = xx * rad + 2 * p1 * xx * yy + p2 * (r2 + 2 * xx * xx)
+                yd = yy * rad + p1 * (r2 + 2 * yy * yy) + 2 * p2 * xx * yy
+                u = K[0, 0] * xd + K[0, 2]
+                v = K[1, 1] * yd + K[1, 2]
+                idx = m + sgn * M
+                uv[idx, 0], uv[idx, 1] = u, v
+                zg[idx] = P2
+                ok[idx] = (
+                    (u > 1.0) and (u < W - 2.0) and (v > 1.0) and (v < H - 2.0) and (E2 > 0.5) and (bb > 1.05 * radius)
+                )
+        for m in range(M):
+            cen[m, 0] = 0.5 * (uv[m, 0] + uv[m + M, 0])
+            cen[m, 1] = 0.5 * (uv[m, 1] + uv[m + M, 1])
+            du, dv = uv[m, 0] - uv[m + M, 0], uv[m, 1] - uv[m + M, 1]
+            wid[m] = 0.5 * math.sqrt(du * du + dv * dv)
+        if occl:
+            for m in range(M - 1):
+                # a point inside the band's quadrilateral lies inside these bounds
+                i0, i1, i2, i3 = m, m + 1, m + 1 + M, m + M
+                box[m, 0] = min(min(uv[i0, 0], uv[i1, 0]), min(uv[i2, 0], uv[i3, 0]))
+                box[m, 1] = max(max(uv[i0, 0], uv[i1, 0]), max(uv[i2, 0], uv[i3, 0]))
+                box[m, 2] = min(min(uv[i0, 1], uv[i1, 1]), min(uv[i2, 1], uv[i3, 1]))
+                box[m, 3] = max(max(uv[i0, 1], uv[i1, 1]), max(uv[i2, 1], uv[i3, 1]))
+        acc = 0.0
+        for idx in range(2 * M):
+            if not ok[idx]:
+                continue
+            pu, pv = uv[idx, 0], uv[idx, 1]
+            gv = _bilinear(field, pu - ou, pv - ov)
+            if occl and gv > 0.0:
+                for m in range(M - 1):
+                    if (
+                        Pc[m + 1, 2] < zg[idx] - 2.0 * radius
+                        and box[m, 0] <= pu <= box[m, 1]
+                        and box[m, 2] <= pv <= box[m, 3]
+                        and _in_band(uv, m, M, pu, pv)
+                    ):
+                        gv = 0.0
+                        break
+            out[b, idx] = gv / sig_edge
+            if bounded:
+                acc += math.log1p((out[b, idx] / loss_c) ** 2)
+                if acc > top[n_keep - 1]:
+                    break
+        if bounded and acc > top[n_keep - 1]:
+            costs[b] = np.inf
+            continue
+        for kk in range(KC):
+            # min over samples of (distance - half-width), clipped at 0: stop at the first
+            # covering sample, start from last pose's nearest, compare squares before a sqrt
+            cu, cv = C[kk, 0], C[kk, 1]
+            m0 = last[kk]
+            best = 1e30
+            for jj in range(M):
+                m = m0 + jj
+                if m >= M:
+                    m -= M
+                du, dv = cu - cen[m, 0], cv - cen[m, 1]
+                d2 = du * du + dv * dv
+                lim = best + wid[m]
+                if lim <= 0.0 or d2 >= lim * lim:
+                    continue
+                best = math.sqrt(d2) - wid[m]
+                last[kk] = m
+                if best <= 0.0:
+                    break
+            out[b, 2 * M + kk] = max(best, 0.0) / sig_cover
+            if bounded:
+                acc += math.log1p((out[b, 2 * M + kk] / loss_c) ** 2)
+                if acc > top[n_keep - 1]:
+                    break
+        if bounded:
+            costs[b] = acc if acc <= top[n_keep - 1] else np.inf
+            if acc < top[n_keep - 1]:
+                j = n_keep - 1
+                while j > 0 and top[j - 1] > acc:
+                    top[j] = top[j - 1]
+                    j -= 1
+                top[j] = acc
+    return out, costs
+
+
+@njit(cache=True)
+def _robust(r, c):
+    s = 0.0
+    for i in range(r.shape[0]):
+        s += math.log1p((r[i] / c) ** 2)
+    return 0.5 * c * c * s
+
+
+@njit(cache=True)
+def _evaluate(X, h, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl):
+    """Residuals (S, R) and forward-difference Jacobians (S, R, p) of poses X (S, p)."""
+    S, p = X.shape
+    Xb = np.empty((S * (p + 1), p))
+    for s in range(S):
+        for i in range(p + 1):
+            for j in range(p):
+                Xb[s * (p + 1) + i, j] = X[s, j] + (h if i == j + 1 else 0.0)
+    rb = tube_residuals(Xb, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl)
+    NR = rb.shape[1]
+    r0 = np.empty((S, NR))
+    J = np.empty((S, NR, p))
+    for s in range(S):
+        base = s * (p + 1)
+        for q in range(NR):
+            r0[s, q] = rb[base, q]
+            for j in range(p):
+                J[s, q, j] = (rb[base + 1 + j, q] - rb[base, q]) / h
+    return r0, J
+
+
+@njit(cache=True)
+def lm_fit(
+    X0, lo, hi, stage_c, stage_it, n_multi, h, xtol,
+    lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl,
+):
+    """Levenberg-Marquardt of :func:`poseflex_classic.flex.skeleton.estimator.fit_pcc_to_mask`, compiled.
+
+    Same steps as the numpy loop there: Cauchy-weighted normal equations with Marquardt
+    damping, stages of decreasing loss scale ``stage_c`` with ``stage_it`` iterations each,
+    every start iterated until iteration ``n_multi``, then only the cheapest. Returns the
+    final poses ``(S, p)``, residuals ``(S, R)``, Jacobians ``(S, R, p)`` and the iteration
+    count.
+    """
+    X = X0.copy()
+    S, p = X.shape
+    r0, J = _evaluate(X, h, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl)
+    NR = r0.shape[1]
+    it = 0
+    for st in range(stage_c.shape[0]):
+        c = stage_c[st]
+        S = X.shape[0]
+        cost = np.empty(S)
+        for s in range(S):
+            cost[s] = _robust(r0[s], c)
+        lam = np.full(S, 1e-2)
+        for _ in range(stage_it[st]):
+            it += 1
+            if it == n_multi + 1 and S > 1:
+                kb = int(np.argmin(cost))
+                X, r0, J = X[kb : kb + 1].copy(), r0[kb : kb + 1].copy(), J[kb : kb + 1].copy()
+                cost, lam = cost[kb : kb + 1].copy(), lam[kb : kb + 1].copy()
+                S = 1
+            Xn = np.empty((S, p))
+            mxs = np.empty(S)
+            for s in range(S):
+                Hm = np.zeros((p, p))
+                g = np.zeros(p)
+                for q in range(NR):
+                    rq = r0[s, q]
+                    if rq == 0.0:
+                        skip = True
+                        for j in range(p):
+                            if J[s, q, j] != 0.0:
+                                skip = False
+                                break
+                        if skip:
+                            continue
+                    w = 1.0 / (1.0 + (rq / c) ** 2)
+                    for i in range(p):
+                        wi = w * J[s, q, i]
+                        g[i] += wi * rq
+                        for j in range(i, p):
+                            Hm[i, j] += wi * J[s, q, j]
+                for i in range(p):
+                    for j in range(i):
+                        Hm[i, j] = Hm[j, i]
+                A = Hm.copy()
+                for i in range(p):
+                    A[i, i] += lam[s] * (Hm[i, i] + 1e-6)
+                step = np.linalg.solve(A, -g)
+                mx = 0.0
+                for j in range(p):
+                    Xn[s, j] = min(max(X[s, j] + step[j], lo[j]), hi[j])
+                    mx = max(mx, abs(step[j]))
+                mxs[s] = mx
+            rn, Jn = _evaluate(Xn, h, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl)
+            for s in range(S):
+                cn = _robust(rn[s], c)
+                if cn < cost[s]:
+                    X[s] = Xn[s]
+                    r0[s] = rn[s]
+                    J[s] = Jn[s]
+                    cost[s] = cn
+                    lam[s] = max(lam[s] / 5.0, 1e-7)
+                else:
+                    lam[s] = lam[s] * 8.0
+            small = True
+            for s in range(S):
+                if not (mxs[s] < xtol or lam[s] > 1e6):
+                    small = False
+            if small:
+                break
+    return X, r0, J, it
