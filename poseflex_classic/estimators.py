@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import importlib
 
-from .flex.base import FlexEstimator, FlexFrame, FlexResult
+from .flex.base import FlexEstimator, FlexFrame, FlexResult, OptionError
 
 __all__ = [
     "FLEX_METHODS",
@@ -21,9 +21,11 @@ __all__ = [
     "FlexEstimator",
     "FlexFrame",
     "FlexResult",
+    "OptionError",
     "available",
     "get_flex",
     "get_markers",
+    "make_flex",
     "register",
 ]
 
@@ -70,6 +72,14 @@ def _resolve(kind: str, name: str):
 def get_flex(name: str):
     """The flexible-arm estimator class registered as ``name``."""
     return _resolve("flex", name)
+
+
+def make_flex(name: str, scene, **options):
+    """The flexible-arm estimator ``name`` built for ``scene``; an unknown option is an
+    :class:`~poseflex_classic.flex.base.OptionError` naming it."""
+    cls = get_flex(name)
+    cls.check_options(options)
+    return cls(scene, **options)
 
 
 def get_markers(name: str):

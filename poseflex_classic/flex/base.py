@@ -10,12 +10,58 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
 from .model.arm import PCCPose
 
-__all__ = ["FlexEstimator", "FlexFrame", "FlexResult"]
+__all__ = [
+    "EMPTY_MASK",
+    "NO_ARM",
+    "OK",
+    "POOR_FIT",
+    "PREDICTED",
+    "UNCERTAIN",
+    "FlexEstimator",
+    "FlexFrame",
+    "FlexResult",
+    "OptionError",
+    "bad_frame",
+    "observed_mask",
+    "solver_failed",
+]
+
+# The status vocabulary of SPEC section 5: the same problem has the same name in every method.
+OK = "ok"  #: every parameter is determined by the image
+UNCERTAIN = "uncertain"  #: some parameter is not; its value is a guess with a wide sigma
+POOR_FIT = "poor-fit"  #: the pose's own render disagrees with the mask beyond its noise model
+PREDICTED = "predicted"  #: a temporal method's prediction where no measurement was usable
+EMPTY_MASK = "empty-mask"  #: the mask (or the segmentation) has no robot pixel
+NO_ARM = "no-arm"  #: robot pixels, but too few or too short to be the arm
+
+
+def bad_frame(name: str, problem: str) -> str:
+    """The status of a frame that cannot be read or does not fit the scene.
+
+    >>> bad_frame("0007", "mask is 320x240, camera is 640x480")
+    'bad-frame: 0007: mask is 320x240, camera is 640x480'
+    """
+    return f"bad-frame: {name}: {problem}"
+
+
+def solver_failed(reason: str) -> str:
+    """The status of a frame whose solver found no pose, with its reason (one line, short).
+
+    >>> solver_failed("non-finite")
+    'solver: non-finite'
+    """
+    text = str(reason).strip().splitlines()
+    return f"solver: {text[0] if text else 'failed'}"[:80]
+
+
+class OptionError(ValueError):
+    """An estimator option that the method does not have, or a value it cannot take."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -69,16 +115,92 @@ class FlexResult:
         return cls(None, status=status, cost=cost, extras=extras)
 
 
+def observed_mask(frame: FlexFrame, camera, *, segment: bool = False, min_area_px: float = 0.0):
+    """The frame's robot mask checked against the camera, or the failed result that says why.
+
+    The one input check of every flexible-arm estimator (SPEC section 5 statuses).
+
+    Parameters
+    ----------
+    frame : FlexFrame
+    camera : Camera
+        The scene's camera; the mask must have its image size.
+    segment : bool
+        Segment ``frame.image`` when the frame has no mask.
+    min_area_px : float
+        Fewer robot pixels than this is ``no-arm``.
+
+    Returns
+    -------
+    (H, W) bool ndarray or FlexResult
+        The mask, or a failed result (``bad-frame: ...``, ``empty-mask``, ``no-arm``).
+    """
+    if frame.error:
+        return FlexResult.failed(frame.error)
+    if frame.mask is not None:
+        mask = np.asarray(frame.mask)
+    elif segment and frame.image is not None:
+        from .segment import segment_arm
+
+        mask = segment_arm(frame.image)
+    else:
+        return FlexResult.failed(bad_frame(frame.name, "no mask" + (" or image" if segment else "")))
+    if mask.shape[:2] != tuple(camera.shape):
+        h, w = mask.shape[:2]
+        return FlexResult.failed(
+            bad_frame(frame.name, f"mask is {w}x{h}, camera is {camera.shape[1]}x{camera.shape[0]}")
+        )
+    mask = mask.astype(bool, copy=False)
+    area = int(np.count_nonzero(mask))
+    if area == 0:
+        return FlexResult.failed(EMPTY_MASK)
+    if area < min_area_px:
+        return FlexResult.failed(NO_ARM)
+    return mask
+
+
 class FlexEstimator:
-    """Base class: holds the scene; subclasses implement :meth:`estimate`."""
+    """Base class: holds the scene and the checked options; subclasses implement :meth:`estimate`.
+
+    A subclass lists every option it takes, with its default, in ``DEFAULTS``; the constructor
+    rejects any other name (:class:`OptionError`, a ``ValueError``) and ``self.options`` holds the
+    defaults updated by the caller's values.
+    """
 
     name = "base"
     #: True for methods that need a sequence (a tracker); the benchmark runs them on sequences only.
     temporal = False
+    #: True for methods that take ``smooth=True`` (an offline smoothing pass over a sequence).
+    can_smooth = False
+    #: option name -> default value
+    DEFAULTS: ClassVar[dict] = {}
 
     def __init__(self, scene, **options) -> None:
+        self.check_options(options)
         self.scene = scene
-        self.options = options
+        self.options = {**self.DEFAULTS, **options}
+
+    @classmethod
+    def option_names(cls) -> frozenset[str]:
+        """Every option the method takes: ``DEFAULTS``' keys, or its constructor's keywords."""
+        if cls.DEFAULTS:
+            return frozenset(cls.DEFAULTS)
+        import inspect
+
+        params = inspect.signature(cls.__init__).parameters.values()
+        kinds = (inspect.Parameter.KEYWORD_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
+        return frozenset(p.name for p in params if p.kind in kinds) - {"self", "scene"}
+
+    @classmethod
+    def check_options(cls, options) -> None:
+        """Raise :class:`OptionError` naming any option the method does not take."""
+        known = cls.option_names()
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise OptionError(
+                f"method {cls.name!r} has no option {', '.join(map(repr, unknown))} "
+                f"(its options: {', '.join(sorted(known)) or 'none'})"
+            )
 
     def estimate(self, frame: FlexFrame) -> FlexResult:  # pragma: no cover - interface
         raise NotImplementedError
@@ -94,5 +216,4 @@ class FlexEstimator:
         try:
             return self.estimate(frame)
         except (ValueError, ArithmeticError, RuntimeError) as exc:  # a bad frame, not a bug
-            reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-            return FlexResult.failed(f"error: {reason}"[:80])
+            return FlexResult.failed(solver_failed(str(exc) or type(exc).__name__))

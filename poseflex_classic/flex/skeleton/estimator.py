@@ -38,6 +38,7 @@ network:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import cv2
 import numpy as np
@@ -1087,39 +1088,74 @@ class SkeletonEstimator(FlexEstimator):
 
     name = "skeleton"
 
+    DEFAULTS: ClassVar[dict] = {
+        "degree": 5,
+        "n_samples": 40,
+        "refine": True,
+        "min_length_px": 15.0,
+        "tip_offset": 1.0,
+        "tip_model_offset": 0.0,
+        "use_tip": False,
+        "n_outline": 60,
+        "curve_stride": 2,
+        "grid_stride": 6,
+        "grid_shape": (6, 7, 3, 12),
+        "n_model": 37,
+        "grid_model": 11,
+        "grid_occlusion": False,
+        "smooth_px": 0,
+        "min_piece_px": 400,
+        "partial_px": 3.0,
+        "max_bend_std": np.radians(3.0),
+        "grid_loss": 3.0,
+        "coarse_scale": 4.0,
+        "coarse_iter": 6,
+        "hop_coarse_iter": None,
+        "xtol": 1e-5,
+        "early_cost": 25.0,
+        "max_pixels": 30000,
+        "lift_start": True,
+        "n_grid": 3,
+        "max_iter": 12,
+        "hop_iter": None,
+        "hops": (0.4, 0.8),
+        "joint_hops": (),
+    }
+
     def __init__(self, scene, **options) -> None:
         super().__init__(scene, **options)
-        self.degree = int(options.get("degree", 5))
-        self.n_samples = int(options.get("n_samples", 40))
-        self.refine = bool(options.get("refine", True))
-        self.min_length_px = float(options.get("min_length_px", 15.0))
-        self.tip_offset = float(options.get("tip_offset", 1.0))  # in radii, see _tip
-        self.tip_model_offset = float(options.get("tip_model_offset", 0.0))  # radii before the end
-        self.use_tip = bool(options.get("use_tip", False))
-        self.n_outline = int(options.get("n_outline", 60))
-        self.curve_stride = int(options.get("curve_stride", 2))
-        self.grid_stride = int(options.get("grid_stride", 6))
-        self.grid_shape = tuple(int(v) for v in options.get("grid_shape", (6, 7, 3, 12)))
-        self.n_model = int(options.get("n_model", 37))
-        self.grid_model = int(options.get("grid_model", 11))
-        self.grid_occlusion = bool(options.get("grid_occlusion", False))
-        self.smooth_px = int(options.get("smooth_px", 0))
-        self.min_piece_px = int(options.get("min_piece_px", 400))
-        self.partial_px = float(options.get("partial_px", 3.0))
-        self.max_bend_std = float(options.get("max_bend_std", np.radians(3.0)))
-        self.grid_loss = float(options.get("grid_loss", 3.0))
-        self.coarse_scale = float(options.get("coarse_scale", 4.0))
-        self.coarse_iter = int(options.get("coarse_iter", 6))
-        self.hop_coarse_iter = int(options.get("hop_coarse_iter", self.coarse_iter))
-        self.xtol = float(options.get("xtol", 1e-5))
-        self.early_cost = float(options.get("early_cost", 25.0))
-        self.max_pixels = int(options.get("max_pixels", 30000))
-        self.use_lift_start = bool(options.get("lift_start", True))
-        self.n_grid = int(options.get("n_grid", 3))
-        self.max_iter = int(options.get("max_iter", 12))
-        self.hop_iter = int(options.get("hop_iter", self.max_iter))
-        self.hops = tuple(float(v) for v in options.get("hops", (0.4, 0.8)))
-        self.joint_hops = tuple(tuple(map(float, v)) for v in options.get("joint_hops", ()))
+        o = self.options
+        self.degree = int(o["degree"])
+        self.n_samples = int(o["n_samples"])
+        self.refine = bool(o["refine"])
+        self.min_length_px = float(o["min_length_px"])
+        self.tip_offset = float(o["tip_offset"])  # in radii, see _tip
+        self.tip_model_offset = float(o["tip_model_offset"])  # radii before the end
+        self.use_tip = bool(o["use_tip"])
+        self.n_outline = int(o["n_outline"])
+        self.curve_stride = int(o["curve_stride"])
+        self.grid_stride = int(o["grid_stride"])
+        self.grid_shape = tuple(int(v) for v in o["grid_shape"])
+        self.n_model = int(o["n_model"])
+        self.grid_model = int(o["grid_model"])
+        self.grid_occlusion = bool(o["grid_occlusion"])
+        self.smooth_px = int(o["smooth_px"])
+        self.min_piece_px = int(o["min_piece_px"])
+        self.partial_px = float(o["partial_px"])
+        self.max_bend_std = float(o["max_bend_std"])
+        self.grid_loss = float(o["grid_loss"])
+        self.coarse_scale = float(o["coarse_scale"])
+        self.coarse_iter = int(o["coarse_iter"])
+        self.hop_coarse_iter = int(o["hop_coarse_iter"]) if o["hop_coarse_iter"] is not None else self.coarse_iter
+        self.xtol = float(o["xtol"])
+        self.early_cost = float(o["early_cost"])
+        self.max_pixels = int(o["max_pixels"])
+        self.use_lift_start = bool(o["lift_start"])
+        self.n_grid = int(o["n_grid"])
+        self.max_iter = int(o["max_iter"])
+        self.hop_iter = int(o["hop_iter"]) if o["hop_iter"] is not None else self.max_iter
+        self.hops = tuple(float(v) for v in o["hops"])
+        self.joint_hops = tuple(tuple(map(float, v)) for v in o["joint_hops"])
         self.T_robot_cam = invert_transform(scene.T_cam_robot)
         # fixed arc lengths of the reported backbone (37) and of the distal-end check (the last 8 mm)
         L = scene.arm.length
