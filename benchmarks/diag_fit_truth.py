@@ -17,7 +17,8 @@ import numpy as np
 
 from poseflex_classic.estimators import FlexFrame
 from poseflex_classic.flex.eval.metrics import flex_errors_deg
-from poseflex_classic.flex.fit.estimator import SilhouetteFitEstimator, clean_mask, mask_signed_distance
+from poseflex_classic.flex.fit.estimator import SilhouetteFitEstimator
+from poseflex_classic.flex.mask import clean_mask, mask_signed_distance
 from poseflex_classic.flex.model.scene import default_scene
 from poseflex_classic.flex.sim.simulate import simulate_frames
 

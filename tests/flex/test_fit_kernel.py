@@ -188,7 +188,7 @@ def _sdf_ref(mask, pad=_PAD, border=3):
     m = np.ascontiguousarray(mask, dtype=np.uint8)[border:-border, border:-border]
     m = cv2.copyMakeBorder(m, pad + border, pad + border, pad + border, pad + border, cv2.BORDER_REPLICATE)
     # the fit's own transform (aligned output): OpenCV's rounding follows the output's alignment
-    from poseflex_classic.flex.fit.estimator import _distance
+    from poseflex_classic.flex.mask import _distance
 
     inside = _distance(m)
     outside = _distance(1 - m)

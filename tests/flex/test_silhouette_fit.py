@@ -187,7 +187,7 @@ def test_solver_failure_becomes_failed_result(est, monkeypatch):
 
 
 def test_lost_edge_pixels_draw_no_outline_through_the_root():
-    from poseflex_classic.flex.fit.estimator import clean_mask
+    from poseflex_classic.flex.mask import clean_mask
 
     m = np.zeros((40, 60), bool)
     m[15:, 20:40] = True  # the arm leaves the image at the bottom
@@ -238,7 +238,7 @@ def _clean_mask_reference(mask, min_blob_px=60, border=3, max_hole_px=80):
 @settings(max_examples=40, deadline=None)
 @given(st.integers(0, 2**32 - 1), st.integers(12, 40), st.integers(12, 40))
 def test_clean_mask_matches_whole_image_rule(seed, H, W):
-    from poseflex_classic.flex.fit.estimator import clean_mask
+    from poseflex_classic.flex.mask import clean_mask
 
     rng = np.random.default_rng(seed)
     m = np.zeros((H, W), bool)
@@ -255,7 +255,7 @@ def test_foreshortened_distal_edge_points_are_hidden(est):
     # the distal segment bends away and runs inside the silhouette of the nearer parts: its edge
     # points must count as hidden, or the true pose's outline residuals are several pixels
     q = np.array([0.32204357, -0.17990771, -0.20431051, 1.613976])
-    from poseflex_classic.flex.fit.estimator import clean_mask
+    from poseflex_classic.flex.mask import clean_mask
 
     sdf = mask_signed_distance(clean_mask(render_mask(SCENE, q)))
     M = est.model.n_samples

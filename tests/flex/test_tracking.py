@@ -202,7 +202,7 @@ def test_spawned_branch_takes_over_when_it_fits_better():
 
 
 def test_cropped_signed_distance_matches_the_full_one_near_the_mask():
-    from poseflex_classic.flex.fit.estimator import mask_signed_distance
+    from poseflex_classic.flex.mask import mask_signed_distance
 
     m = np.zeros((120, 160), bool)
     cv2.circle(m.view(np.uint8), (150, 60), 25, 1, -1)  # touches the right image border

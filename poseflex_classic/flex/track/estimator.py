@@ -49,7 +49,7 @@ from filterpy.kalman import update as kf_update
 from scipy.stats import chi2
 
 from ..base import FlexEstimator, FlexFrame, FlexResult
-from ..fit.estimator import signed_distance_crop  # re-exported: the tracker's distance image
+from ..mask import signed_distance_crop
 from ..model.arm import PCCPose, canonical_array, wrap_angle
 
 __all__ = [
