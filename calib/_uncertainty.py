@@ -227,19 +227,38 @@ def intrinsics_covariance(cal) -> IntrinsicsCovariance:
     return IntrinsicsCovariance(names, E, S, noise, cov, n, len(cal.views), bad)
 
 
-def _projection_jacobian(camera: Camera, uv_px: np.ndarray, basis: np.ndarray) -> np.ndarray:
-    """``(N, 2, P)``: how the pixel of the fixed ray behind each ``uv_px`` moves with theta."""
+def _projection_jacobian(
+    camera: Camera, uv_px: np.ndarray, basis: np.ndarray, *, clamp: bool = False
+) -> np.ndarray:
+    """``(N, 2, P)``: how the pixel of the fixed ray behind each ``uv_px`` moves with theta.
+
+    Where the lens model folds back it cannot map the pixel: no ray, rows of inf; with
+    ``clamp`` the ray at the edge of the model's valid radius in the pixel's direction stands
+    in (the next-view search must still aim at such parts of the image).
+    """
     from poseflex_classic.camera import undistort_points
 
+    uv_px = np.asarray(uv_px, float)
     xy = undistort_points(camera, uv_px)
-    p = np.hstack([xy, np.ones((xy.shape[0], 1))])
-    _, jac = _jacobian(camera, p, np.zeros(3), np.zeros(3))
-    G = jac[:, 6 : 10 + camera.dist.size] @ basis
-    return G.reshape(-1, 2, basis.shape[1])
+    r_valid = camera.max_valid_radius()
+    back, _ = _jacobian(camera, np.hstack([xy, np.ones((xy.shape[0], 1))]), np.zeros(3), np.zeros(3))
+    folded = (np.linalg.norm(back - uv_px, axis=1) > 1e-3) | (np.linalg.norm(xy, axis=1) > r_valid)
+    if clamp and folded.any():
+        d = (uv_px[folded] - [camera.cx, camera.cy]) / [camera.fx, camera.fy]
+        d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+        xy[folded] = 0.98 * r_valid * d
+    _, jac = _jacobian(camera, np.hstack([xy, np.ones((xy.shape[0], 1))]), np.zeros(3), np.zeros(3))
+    G = (jac[:, 6 : 10 + camera.dist.size] @ basis).reshape(-1, 2, basis.shape[1])
+    if not clamp:
+        G[folded] = np.inf
+    return G
 
 
 def projection_covariance(camera: Camera, cov: IntrinsicsCovariance, uv_px) -> np.ndarray:
     """The ``(N, 2, 2)`` covariance (px^2) of where the camera-frame ray behind each pixel lands.
+
+    Where the lens model folds back (the pixel is beyond the radius up to which the radial
+    distortion is monotonic, or does not round-trip), the pixel has no ray: inf.
 
     Examples
     --------
@@ -254,7 +273,11 @@ def projection_covariance(camera: Camera, cov: IntrinsicsCovariance, uv_px) -> n
     if uv.ndim != 2 or uv.shape[1] != 2:
         raise ValueError(f"uv_px must have shape (N, 2), got {uv.shape}")
     G = _projection_jacobian(camera, uv, cov.basis)
-    return np.einsum("nip,pq,njq->nij", G, cov.cov, G, optimize=True)
+    bad = ~np.all(np.isfinite(G), axis=(1, 2))
+    G[bad] = 0.0
+    C = np.einsum("nip,pq,njq->nij", G, cov.cov, G, optimize=True)
+    C[bad] = np.inf
+    return C
 
 
 def _largest_sigma(C: np.ndarray) -> np.ndarray:
@@ -515,8 +538,10 @@ class ViewSuggestion:
 
 
 def _max_sigma(G: np.ndarray, cov: np.ndarray) -> float:
+    """The largest sigma over the rows of ``G`` where the lens model maps (finite rows)."""
     if not np.all(np.isfinite(cov)):
         return float("inf")
+    G = G[np.all(np.isfinite(G), axis=(1, 2))]
     gu, gv = G[:, 0, :], G[:, 1, :]
     cu, cv = gu @ cov, gv @ cov
     C = np.empty((G.shape[0], 2, 2))
@@ -551,7 +576,9 @@ def predicted_max_sigma(
     camera = cal.camera
     xs, ys = image_grid(camera.size, grid)
     xx, yy = np.meshgrid(xs, ys)
-    G = _projection_jacobian(camera, np.stack([xx.ravel(), yy.ravel()], axis=1), cov.basis)
+    G = _projection_jacobian(
+        camera, np.stack([xx.ravel(), yy.ravel()], axis=1), cov.basis, clamp=True
+    )
     obj = cal.board.object_points()
     out = []
     for T in poses:
@@ -603,8 +630,9 @@ def suggest_next_view(
 
     Candidates: the board's centre aimed at each of ``positions = (cols, rows)`` pixels spread
     over the image, at each ``fill`` (board width over image width, which sets the distance),
-    tilted about x and y by each pair of ``tilts`` (radians); only poses that show the whole
-    board inside the image are kept. Each is scored by :func:`predicted_max_sigma`.
+    tilted about x and y by each pair of ``tilts`` (radians); only poses that keep the whole
+    board inside the image with a margin of three sigma of the current lens at its corners are
+    kept (all that fit at all, if none does). Each is scored by :func:`predicted_max_sigma`.
 
     Returns
     -------
@@ -621,9 +649,23 @@ def suggest_next_view(
     cands = _candidate_poses(camera, cal.board, fills, tilts, positions)
     if not cands:
         return None
+    # the board must stay inside the image even where the lens is off by 3 sigma: a chessboard
+    # that leaves the image is not detected
+    outline = _squares_outline(cal.board)
+    corners = np.concatenate([project_points(camera, outline, T) for T, *_ in cands])
+    reach = 3 * _largest_sigma(projection_covariance(camera, cov, corners))
+    w, h = camera.size
+    slack = np.minimum.reduce(
+        [corners[:, 0], corners[:, 1], w - 1 - corners[:, 0], h - 1 - corners[:, 1]]
+    ) - np.where(np.isfinite(reach), reach, np.inf)
+    safe = np.all(slack.reshape(len(cands), 4) > 2.0, axis=1)
+    if safe.any():
+        cands = [c for c, ok in zip(cands, safe, strict=True) if ok]
     xs, ys = image_grid(camera.size, grid)
     xx, yy = np.meshgrid(xs, ys)
-    G = _projection_jacobian(camera, np.stack([xx.ravel(), yy.ravel()], axis=1), cov.basis)
+    G = _projection_jacobian(
+        camera, np.stack([xx.ravel(), yy.ravel()], axis=1), cov.basis, clamp=True
+    )
     now = _max_sigma(G, cov.cov)
     obj = cal.board.object_points()
     scores = []

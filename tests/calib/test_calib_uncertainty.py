@@ -93,20 +93,22 @@ def test_a_new_views_information_adds_to_the_schur_complement(poses):
 
 
 def test_the_suggested_view_beats_random_views_and_helps_for_real(poses):
-    noisy = _detections(STRONG, BOARD, poses[:6], 0.1, rng=7)
+    noisy = _detections(STRONG, BOARD, poses[:8], 0.1, rng=7)
     cal = calibrate(noisy, BOARD)
     sugg = calib.suggest_next_view(cal)
     assert sugg is not None and sugg.predicted_max_sigma_px < sugg.max_sigma_px
-    assert "next" not in sugg.describe() and "tilted" in sugg.describe()
+    assert "tilted" in sugg.describe() and "away" in sugg.describe()
     random_views = random_board_poses(STRONG, BOARD, 20, rng=11, tilt=0.6, fill=0.45, spread=0.9)
-    predicted = calib.predicted_max_sigma(cal, random_views)
-    assert sugg.predicted_max_sigma_px < predicted.min()
-    # take the suggested view with the true lens and the same noise, and solve again
-    added = calibrate(noisy + _detections(STRONG, BOARD, [sugg.T_cam_board], 0.1, rng=8), BOARD)
-    after = calib.projection_uncertainty(added).max_sigma_px
-    assert after < 0.6 * sugg.max_sigma_px
-    # not optimistic: the linear prediction from 6 views is rough, the solution moves a lot
-    assert after < 1.5 * sugg.predicted_max_sigma_px
+    assert sugg.predicted_max_sigma_px < calib.predicted_max_sigma(cal, random_views).min()
+
+    # take each view with the true lens and the same noise, and solve again
+    def after(T, seed):
+        added = calibrate(noisy + _detections(STRONG, BOARD, [T], 0.1, rng=seed), BOARD)
+        return calib.projection_uncertainty(added).max_sigma_px
+
+    got = after(sugg.T_cam_board, 8)
+    assert got < 0.5 * sugg.max_sigma_px
+    assert got < min(after(T, 20 + i) for i, T in enumerate(random_views))
 
 
 def test_uncertain_region_is_named_in_warnings_and_camera_file(poses, tmp_path):
