@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from poseflex_classic.errors import InputError
+
 __all__ = ["Board", "parse_board"]
 
 _KINDS = ("chessboard", "charuco")
@@ -65,38 +67,38 @@ class Board:
 
     def __post_init__(self) -> None:
         if self.kind not in _KINDS:
-            raise ValueError(f"board kind must be one of {', '.join(_KINDS)}, got {self.kind!r}")
+            raise InputError(f"board kind must be one of {', '.join(_KINDS)}, got {self.kind!r}")
         minimum = 2 if self.kind == "chessboard" else 3
         if int(self.cols) < minimum or int(self.rows) < minimum:
             what = "inner corners" if self.kind == "chessboard" else "squares"
-            raise ValueError(
+            raise InputError(
                 f"board size must be at least {minimum}x{minimum} {what}, "
                 f"got {self.cols}x{self.rows}"
             )
         if not np.isfinite(self.square_mm) or self.square_mm <= 0:
-            raise ValueError(f"board square_mm must be positive, got {self.square_mm}")
+            raise InputError(f"board square_mm must be positive, got {self.square_mm}")
         if self.kind == "chessboard":
             if self.marker_mm is not None or self.dictionary is not None or self.legacy:
-                raise ValueError(
+                raise InputError(
                     "board: a chessboard has no marker size, dictionary or legacy flag"
                 )
         else:
             if self.marker_mm is None or not np.isfinite(self.marker_mm) or self.marker_mm <= 0:
-                raise ValueError(f"board marker_mm must be positive, got {self.marker_mm}")
+                raise InputError(f"board marker_mm must be positive, got {self.marker_mm}")
             if self.marker_mm >= self.square_mm:
-                raise ValueError(
+                raise InputError(
                     f"board marker_mm ({self.marker_mm:g}) must be smaller than square_mm "
                     f"({self.square_mm:g})"
                 )
             names = _dictionary_names()
             if self.dictionary not in names:
-                raise ValueError(
+                raise InputError(
                     f"board dictionary must be an OpenCV DICT_* name, got {self.dictionary!r}"
                 )
             n_markers = (int(self.cols) * int(self.rows)) // 2
             size = _dictionary_size(self.dictionary)
             if n_markers > size:
-                raise ValueError(
+                raise InputError(
                     f"board {self.cols}x{self.rows} needs {n_markers} markers but "
                     f"{self.dictionary} has only {size}"
                 )
@@ -154,7 +156,7 @@ class Board:
         import cv2
 
         if self.kind != "charuco":
-            raise ValueError("cv_board() is only defined for a charuco board")
+            raise InputError("cv_board() is only defined for a charuco board")
         d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
         b = cv2.aruco.CharucoBoard((self.cols, self.rows), self.square_mm, self.marker_mm, d)
         b.setLegacyPattern(bool(self.legacy))
@@ -218,11 +220,11 @@ def parse_board(spec: str) -> Board:
     'charuco:5x7:40:20:DICT_6X6_250'
     """
     if not isinstance(spec, str):
-        raise ValueError(f"board must be a spec string, got {type(spec).__name__}")
+        raise InputError(f"board must be a spec string, got {type(spec).__name__}")
     parts = [p.strip() for p in spec.split(":")]
     kind = parts[0].lower()
     if kind not in _KINDS:
-        raise ValueError(
+        raise InputError(
             f"board {spec!r}: kind must be 'chessboard' or 'charuco' "
             "(chessboard:COLSxROWS:SQUARE_MM or "
             "charuco:COLSxROWS:SQUARE_MM:MARKER_MM:DICT[:legacy])"
@@ -234,33 +236,33 @@ def parse_board(spec: str) -> Board:
             if kind == "chessboard"
             else "charuco:COLSxROWS:SQUARE_MM:MARKER_MM:DICT[:legacy]"
         )
-        raise ValueError(f"board {spec!r}: expected {form}")
+        raise InputError(f"board {spec!r}: expected {form}")
     m = _SIZE.match(parts[1])
     if not m:
-        raise ValueError(f"board {spec!r}: size must be COLSxROWS, got {parts[1]!r}")
+        raise InputError(f"board {spec!r}: size must be COLSxROWS, got {parts[1]!r}")
     cols, rows = int(m.group(1)), int(m.group(2))
     try:
         square = float(parts[2])
     except ValueError:
-        raise ValueError(f"board {spec!r}: SQUARE_MM must be a number, got {parts[2]!r}") from None
+        raise InputError(f"board {spec!r}: SQUARE_MM must be a number, got {parts[2]!r}") from None
     try:
         if kind == "chessboard":
             return Board("chessboard", cols, rows, square)
         try:
             marker = float(parts[3])
         except ValueError:
-            raise ValueError(f"MARKER_MM must be a number, got {parts[3]!r}") from None
+            raise InputError(f"MARKER_MM must be a number, got {parts[3]!r}") from None
         name = parts[4].upper()
         if not name.startswith("DICT_"):
             name = "DICT_" + name
         legacy = False
         if len(parts) == 6:
             if parts[5].lower() != "legacy":
-                raise ValueError(f"the optional last field must be 'legacy', got {parts[5]!r}")
+                raise InputError(f"the optional last field must be 'legacy', got {parts[5]!r}")
             legacy = True
         return Board("charuco", cols, rows, square, marker, name, legacy)
     except ValueError as exc:
         msg = str(exc)
         if msg.startswith("board "):
             msg = msg[len("board ") :]
-        raise ValueError(f"board {spec!r}: {msg}") from None
+        raise InputError(f"board {spec!r}: {msg}") from None

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from poseflex_classic.errors import InputError
+
 from ._board import Board
 
 __all__ = [
@@ -121,9 +123,9 @@ def detect_board(
     import cv2
 
     if detector not in DETECTORS:
-        raise ValueError(f"detector must be one of {', '.join(DETECTORS)}, got {detector!r}")
+        raise InputError(f"detector must be one of {', '.join(DETECTORS)}, got {detector!r}")
     if int(subpix_window) < 1:
-        raise ValueError(f"subpix_window must be >= 1, got {subpix_window}")
+        raise InputError(f"subpix_window must be >= 1, got {subpix_window}")
     gray = _gray(image)
     size = (int(gray.shape[1]), int(gray.shape[0]))
     if board.kind == "charuco":
@@ -172,7 +174,7 @@ def _expand(sources: Iterable[str | Path]) -> list[Path]:
                 f for f in p.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES + VIDEO_SUFFIXES
             )
             if not files:
-                raise ValueError(f"{p}: folder holds no images or videos")
+                raise InputError(f"{p}: folder holds no images or videos")
             out.extend(files)
         else:
             out.append(p)
@@ -189,7 +191,7 @@ def iter_frames(
     import cv2
 
     if int(every) < 1:
-        raise ValueError(f"every must be >= 1, got {every}")
+        raise InputError(f"every must be >= 1, got {every}")
     for path in _expand(sources):
         if path.suffix.lower() in VIDEO_SUFFIXES:
             cap = cv2.VideoCapture(str(path))

@@ -16,6 +16,7 @@ import numpy as np
 
 from poseflex_classic._version import __version__
 from poseflex_classic.camera import Camera, read_camera, write_camera
+from poseflex_classic.errors import InputError
 
 from ._solve import Calibration
 
@@ -77,14 +78,14 @@ def write_calibration(
         The command line that produced it.
     """
     if format not in FORMATS:
-        raise ValueError(f"format must be one of {', '.join(FORMATS)}, got {format!r}")
+        raise InputError(f"format must be one of {', '.join(FORMATS)}, got {format!r}")
     path = Path(path)
     if isinstance(cal, Calibration):
         camera, prov = cal.camera, calibration_provenance(cal, command)
     elif isinstance(cal, Camera):
         camera, prov = cal, ({"command": command} if command else {})
     else:
-        raise ValueError(f"cal must be a Calibration or a Camera, got {type(cal).__name__}")
+        raise InputError(f"cal must be a Calibration or a Camera, got {type(cal).__name__}")
     if format in ("ros", "opencv"):
         return write_camera(path, camera, format=format, provenance=prov)
     doc = {
@@ -119,16 +120,16 @@ def read_camera_file(path, *, image_size: tuple[int, int] | None = None) -> Came
     try:
         text = path.read_text()
     except OSError as exc:
-        raise ValueError(f"{path}: cannot read camera file ({exc.strerror or exc})") from exc
+        raise InputError(f"{path}: cannot read camera file ({exc.strerror or exc})") from exc
     if not text.lstrip().startswith("{"):
         return read_camera(path, image_size=image_size)
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc.msg}, line {exc.lineno})") from exc
+        raise InputError(f"{path}: not valid JSON ({exc.msg}, line {exc.lineno})") from exc
     for key in ("image_width", "image_height", "camera_matrix"):
         if key not in doc:
-            raise ValueError(f"{path}: missing key '{key}'")
+            raise InputError(f"{path}: missing key '{key}'")
     try:
         return Camera(
             np.asarray(doc["camera_matrix"], float),
@@ -138,4 +139,4 @@ def read_camera_file(path, *, image_size: tuple[int, int] | None = None) -> Came
             str(doc.get("camera_name", path.stem)),
         )
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"{path}: {exc}") from exc
+        raise InputError(f"{path}: {exc}") from exc

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from poseflex_classic.camera import Camera
+from poseflex_classic.errors import InputError
 
 from ._board import Board
 from ._detect import Detection
@@ -86,7 +87,7 @@ def parse_model(model: str | Sequence[str]) -> tuple[str, ...]:
     for t in items:
         t = "p" if t in ("p1", "p2", "p1p2", "tangential") else t
         if t not in TERMS:
-            raise ValueError(
+            raise InputError(
                 f"model: unknown distortion term {t!r} (use k1..k6, p for p1/p2, or opencv, "
                 "rational, none, auto)"
             )
@@ -340,12 +341,12 @@ def select_model(
     """
     n = len(obj)
     if n < 4:
-        raise ValueError(f"model selection needs at least 4 views, got {n}")
+        raise InputError(f"model selection needs at least 4 views, got {n}")
     if len(img) != n:
-        raise ValueError(f"obj and img must have the same length, got {n} and {len(img)}")
+        raise InputError(f"obj and img must have the same length, got {n} and {len(img)}")
     folds = min(int(folds), n)
     if folds < 2:
-        raise ValueError(f"folds must be >= 2, got {folds}")
+        raise InputError(f"folds must be >= 2, got {folds}")
     order = np.random.default_rng(rng).permutation(n)
     groups = [order[i::folds] for i in range(folds)]
     table = []
@@ -376,7 +377,7 @@ def select_model(
     scores = np.array([t[1] for t in table])
     best = float(np.min(scores))
     if not np.isfinite(best):
-        raise ValueError("model selection: no candidate model could be fitted")
+        raise InputError("model selection: no candidate model could be fitted")
     chosen = next(i for i, s in enumerate(scores) if s <= best * (1 + tolerance))
     return tuple(candidates[chosen]), table
 
@@ -553,28 +554,28 @@ def calibrate(
         image (likely a wrong board size), images of different sizes, a bad ``model``.
     """
     if board.kind == "charuco" and release_object:
-        raise ValueError("release_object: only for chessboards (every view must see every corner)")
+        raise InputError("release_object: only for chessboards (every view must see every corner)")
     if int(min_views) < 2:
-        raise ValueError(f"min_views must be >= 2, got {min_views}")
+        raise InputError(f"min_views must be >= 2, got {min_views}")
     if not uncertainty_threshold_px > 0:
-        raise ValueError(f"uncertainty_threshold_px must be > 0, got {uncertainty_threshold_px}")
+        raise InputError(f"uncertainty_threshold_px must be > 0, got {uncertainty_threshold_px}")
     dets = list(detections)
     if not dets:
-        raise ValueError("detections: no images given")
+        raise InputError("detections: no images given")
     usable = [d for d in dets if d.ok]
     rejected = [(d.source, d.reason) for d in dets if not d.ok]
     if not usable:
         readable = [d for d in dets if d.image_size is not None]
         if not readable:
-            raise ValueError(f"none of the {len(dets)} images could be read")
+            raise InputError(f"none of the {len(dets)} images could be read")
         hint = (
             f"; check the board size (chessboard sizes count inner corners: {board.spec})"
             if board.kind == "chessboard"
             else f"; check the board spec {board.spec}"
         )
-        raise ValueError(f"board not found in any of {len(readable)} readable images" + hint)
+        raise InputError(f"board not found in any of {len(readable)} readable images" + hint)
     if len(usable) < min_views:
-        raise ValueError(
+        raise InputError(
             f"too few usable views: {len(usable)} of {len(dets)} images (need at least {min_views})"
         )
     size = usable[0].image_size
@@ -582,7 +583,7 @@ def calibrate(
     terms = None if auto else parse_model(model)
     cv_scores: list = []
     if release_object and any(d.n != board.n_corners for d in usable):
-        raise ValueError("release_object: every view must see every corner")
+        raise InputError("release_object: every view must see every corner")
 
     def gather(views: list[Detection], point_mask: dict[str, np.ndarray] | None = None):
         obj, img, ids = [], [], []
@@ -626,7 +627,7 @@ def calibrate(
         bad_views = {o.source for o in outliers if o.kind == "view"}
         kept = [d for d in usable if d.source not in bad_views]
         if len(kept) < min_views:
-            raise ValueError(
+            raise InputError(
                 f"too few usable views after dropping {len(bad_views)} outliers: {len(kept)} "
                 f"(need at least {min_views})"
             )

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import yaml
 
+from .errors import InputError
+
 
 def load_yaml_mapping(path: Path, kind: str, required: tuple[str, ...] = ()) -> dict:
     """Parse a YAML file that must hold a mapping with ``required`` keys.
@@ -19,12 +21,12 @@ def load_yaml_mapping(path: Path, kind: str, required: tuple[str, ...] = ()) -> 
     try:
         doc = yaml.safe_load(Path(path).read_text())
     except OSError as exc:
-        raise ValueError(f"{path}: cannot read {kind} file ({exc.strerror or exc})") from exc
+        raise InputError(f"{path}: cannot read {kind} file ({exc.strerror or exc})") from exc
     except yaml.YAMLError as exc:
-        raise ValueError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from exc
+        raise InputError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from exc
     if not isinstance(doc, dict):
-        raise ValueError(f"{path}: expected a mapping with {', '.join(required) or 'keys'}")
+        raise InputError(f"{path}: expected a mapping with {', '.join(required) or 'keys'}")
     for key in required:
         if key not in doc:
-            raise ValueError(f"{path}: missing key '{key}'")
+            raise InputError(f"{path}: missing key '{key}'")
     return doc

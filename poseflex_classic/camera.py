@@ -20,6 +20,7 @@ import numpy as np
 import yaml
 
 from ._version import __version__
+from .errors import InputError
 
 __all__ = [
     "Camera",
@@ -73,16 +74,16 @@ class Camera:
     def __post_init__(self) -> None:
         K = np.asarray(self.K, dtype=float)
         if K.shape != (3, 3):
-            raise ValueError(f"K must have shape (3, 3), got {K.shape}")
+            raise InputError(f"K must have shape (3, 3), got {K.shape}")
         if not np.allclose(K[2], [0, 0, 1]) or K[0, 0] <= 0 or K[1, 1] <= 0 or K[1, 0] != 0:
-            raise ValueError(f"K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, got {K.tolist()}")
+            raise InputError(f"K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, got {K.tolist()}")
         dist = np.asarray(self.dist, dtype=float).ravel()
         if dist.size not in _DIST_LENGTHS:
-            raise ValueError(f"dist must have 4, 5, 8, 12 or 14 coefficients, got {dist.size}")
+            raise InputError(f"dist must have 4, 5, 8, 12 or 14 coefficients, got {dist.size}")
         if int(self.width) <= 0 or int(self.height) <= 0:
-            raise ValueError(f"width and height must be positive, got {self.width}x{self.height}")
+            raise InputError(f"width and height must be positive, got {self.width}x{self.height}")
         if not np.all(np.isfinite(K)) or not np.all(np.isfinite(dist)):
-            raise ValueError("K and dist must be finite")
+            raise InputError("K and dist must be finite")
         object.__setattr__(self, "K", _frozen(K))
         object.__setattr__(self, "dist", _frozen(dist))
         object.__setattr__(self, "width", int(self.width))
@@ -176,16 +177,16 @@ def as_transform(T, name: str = "T") -> np.ndarray:
     try:
         T = np.asarray(T, dtype=float)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} must be a 4x4 matrix of numbers") from exc
+        raise InputError(f"{name} must be a 4x4 matrix of numbers") from exc
     if T.shape != (4, 4):
-        raise ValueError(f"{name} must have shape (4, 4), got {T.shape}")
+        raise InputError(f"{name} must have shape (4, 4), got {T.shape}")
     if not np.all(np.isfinite(T)):
-        raise ValueError(f"{name} must be finite")
+        raise InputError(f"{name} must be finite")
     if not np.allclose(T[3], [0, 0, 0, 1]):
-        raise ValueError(f"{name} must have last row [0, 0, 0, 1], got {T[3].tolist()}")
+        raise InputError(f"{name} must have last row [0, 0, 0, 1], got {T[3].tolist()}")
     R = T[:3, :3]
     if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
-        raise ValueError(f"{name} must have a proper rotation in its top-left 3x3 block")
+        raise InputError(f"{name} must have a proper rotation in its top-left 3x3 block")
     return T
 
 
@@ -229,7 +230,7 @@ def project_points(camera: Camera, points, T_cam_points=None) -> np.ndarray:
     """
     p = np.asarray(points, dtype=float)
     if p.ndim != 2 or p.shape[1] != 3:
-        raise ValueError(f"points must have shape (N, 3), got {p.shape}")
+        raise InputError(f"points must have shape (N, 3), got {p.shape}")
     if T_cam_points is not None:
         p = transform_points(T_cam_points, p)
     if p.shape[0] == 0:
@@ -268,7 +269,7 @@ def undistort_points(camera: Camera, uv_px) -> np.ndarray:
     """Normalised image coordinates ``(x/z, y/z)`` of distorted pixels, shape ``(N, 2)``."""
     uv = np.asarray(uv_px, dtype=float)
     if uv.ndim != 2 or uv.shape[1] != 2:
-        raise ValueError(f"uv_px must have shape (N, 2), got {uv.shape}")
+        raise InputError(f"uv_px must have shape (N, 2), got {uv.shape}")
     if uv.shape[0] == 0:
         return np.zeros((0, 2))
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)
@@ -326,7 +327,7 @@ def write_camera(path, camera: Camera, *, format: str = "ros", provenance: dict 
     elif format == "opencv":
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
         if not fs.isOpened():
-            raise ValueError(f"{path}: cannot open for writing")
+            raise InputError(f"{path}: cannot open for writing")
         for line in _provenance_lines(provenance):
             fs.writeComment(line[2:])
         fs.write("image_width", camera.width)
@@ -336,24 +337,24 @@ def write_camera(path, camera: Camera, *, format: str = "ros", provenance: dict 
         fs.write("distortion_coefficients", camera.dist.reshape(1, -1))
         fs.release()
     else:
-        raise ValueError(f"format must be 'ros' or 'opencv', got {format!r}")
+        raise InputError(f"format must be 'ros' or 'opencv', got {format!r}")
     return path
 
 
 def _matrix_from_ros(doc: dict, key: str, path) -> np.ndarray:
     m = doc.get(key)
     if not isinstance(m, dict) or not {"rows", "cols", "data"} <= set(m):
-        raise ValueError(f"{path}: '{key}' must be a mapping with rows, cols and data")
+        raise InputError(f"{path}: '{key}' must be a mapping with rows, cols and data")
     data = np.asarray(m["data"], dtype=float)
     if data.size != int(m["rows"]) * int(m["cols"]):
-        raise ValueError(f"{path}: '{key}' has {data.size} values for {m['rows']}x{m['cols']}")
+        raise InputError(f"{path}: '{key}' has {data.size} values for {m['rows']}x{m['cols']}")
     return data.reshape(int(m["rows"]), int(m["cols"]))
 
 
 def _read_opencv_camera(path: Path, image_size) -> Camera:
     fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     if not fs.isOpened():
-        raise ValueError(f"{path}: not a readable OpenCV FileStorage file")
+        raise InputError(f"{path}: not a readable OpenCV FileStorage file")
     try:
         K = fs.getNode("camera_matrix").mat()
         dnode = fs.getNode("distortion_coefficients")
@@ -372,17 +373,17 @@ def _read_opencv_camera(path: Path, image_size) -> Camera:
     finally:
         fs.release()
     if K is None:
-        raise ValueError(f"{path}: no camera_matrix")
+        raise InputError(f"{path}: no camera_matrix")
     if dist is None:
         dist = np.zeros(5)
     if (not w or not h) and image_size is not None:
         w, h = image_size
     if not w or not h:
-        raise ValueError(f"{path}: image_width and image_height are required (or pass image_size)")
+        raise InputError(f"{path}: image_width and image_height are required (or pass image_size)")
     try:
         return Camera(K, np.asarray(dist).ravel(), int(w), int(h), name or path.stem)
     except ValueError as exc:
-        raise ValueError(f"{path}: {exc}") from exc
+        raise InputError(f"{path}: {exc}") from exc
 
 
 def read_camera(path, *, image_size: tuple[int, int] | None = None) -> Camera:
@@ -403,18 +404,18 @@ def read_camera(path, *, image_size: tuple[int, int] | None = None) -> Camera:
     try:
         text = path.read_text()
     except OSError as exc:
-        raise ValueError(f"{path}: cannot read camera file ({exc.strerror or exc})") from exc
+        raise InputError(f"{path}: cannot read camera file ({exc.strerror or exc})") from exc
     if text.lstrip().startswith("%YAML") or "!!opencv-matrix" in text:
         return _read_opencv_camera(path, image_size)
     try:
         doc = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise ValueError(f"{path}: not valid YAML ({exc})") from exc
+        raise InputError(f"{path}: not valid YAML ({exc})") from exc
     if not isinstance(doc, dict):
-        raise ValueError(f"{path}: expected a mapping of camera_info keys")
+        raise InputError(f"{path}: expected a mapping of camera_info keys")
     for key in ("image_width", "image_height", "camera_matrix"):
         if key not in doc:
-            raise ValueError(f"{path}: missing key '{key}'")
+            raise InputError(f"{path}: missing key '{key}'")
     K = _matrix_from_ros(doc, "camera_matrix", path)
     dist = (
         _matrix_from_ros(doc, "distortion_coefficients", path).ravel()
@@ -426,4 +427,4 @@ def read_camera(path, *, image_size: tuple[int, int] | None = None) -> Camera:
             K, dist, int(doc["image_width"]), int(doc["image_height"]), str(doc.get("camera_name", path.stem))
         )
     except ValueError as exc:
-        raise ValueError(f"{path}: {exc}") from exc
+        raise InputError(f"{path}: {exc}") from exc

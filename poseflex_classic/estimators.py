@@ -61,7 +61,7 @@ def _resolve(kind: str, name: str):
     table = _TABLES[kind]
     if name not in table:
         known = ", ".join(table) or "none registered"
-        raise ValueError(f"unknown {kind} method {name!r} (known: {known})")
+        raise OptionError(f"unknown {kind} method {name!r} (known: {known})")
     target = table[name]
     if isinstance(target, str):
         module, _, attr = target.partition(":")

@@ -117,3 +117,42 @@ def test_parsing_arguments_imports_nothing_heavy():
     code = "import sys; from poseflex_classic.cli import build_parser; build_parser(); print(sorted(m for m in ('cv2', 'numpy', 'scipy', 'casadi', 'torch') if m in sys.modules))"
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert r.stdout.strip() == "[]"
+
+
+def test_an_option_the_method_lacks_is_exit_2_naming_it(dataset, capsys):
+    code, out, err = _run(capsys, "estimate", "flex", str(dataset), "--method", "fit", "--option", "n_start=3")
+    assert code == 2 and out == ""
+    assert len(err.strip().splitlines()) == 1 and "'n_start'" in err and "n_starts" in err  # names the known ones
+
+
+def test_options_reach_the_estimator_and_the_meta_file(dataset, tmp_path, capsys):
+    pred = tmp_path / "p.csv"
+    argv = ["estimate", "flex", str(dataset), "--method", "skeleton", "--option", "degree=4", "--out", str(pred)]
+    code, _, _ = _run(capsys, *argv, "--no-progress")
+    assert code == 0
+    assert json.loads((tmp_path / "p.csv.meta.json").read_text())["degree"] == 4
+    code, _, err = _run(capsys, "estimate", "flex", str(dataset), "--option", "degree")
+    assert code == 2 and "KEY=VALUE" in err
+
+
+def test_smooth_with_a_method_that_cannot_smooth_is_exit_2(dataset, capsys):
+    code, _, err = _run(capsys, "estimate", "flex", str(dataset), "--method", "skeleton", "--smooth")
+    assert code == 2 and "--smooth" in err and "skeleton" in err
+
+
+def test_an_internal_error_is_one_line_exit_1_and_debug_shows_it(dataset, monkeypatch, capsys):
+    from poseflex_classic.flex.eval import pipeline
+
+    def broken(*args, **kwargs):
+        raise KeyError("a bug deep inside")
+
+    monkeypatch.setattr(pipeline, "estimate_dataset", broken)
+    code, _, err = _run(capsys, "estimate", "flex", str(dataset))
+    assert code == 1
+    assert len(err.strip().splitlines()) == 1 and "internal error" in err and "a bug deep inside" in err
+    with pytest.raises(KeyError):
+        main(["--debug", "estimate", "flex", str(dataset)])
+    # a ValueError from deep inside is a bug too, not bad usage
+    monkeypatch.setattr(pipeline, "estimate_dataset", lambda *a, **k: float("x"))
+    code, _, err = _run(capsys, "estimate", "flex", str(dataset))
+    assert code == 1 and "ValueError" in err

@@ -34,8 +34,10 @@ GROUPS = {
 }
 
 
-class UsageError(Exception):
-    """A caller's mistake found after parsing; reported as one line, exit status 2."""
+from ..errors import InputError, UsageError  # noqa: E402 (re-exported: commands raise these)
+
+#: what the command line reports as the caller's mistake: one line, exit status 2
+CALLER_ERRORS = (UsageError, InputError, FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -44,6 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Classical pose estimation of robot arms from images, and camera calibration.",
     )
     parser.add_argument("--version", action="version", version=f"poseflex-classic {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an internal error")
     top = parser.add_subparsers(dest="command", metavar="COMMAND")
     top.required = True
     groups = {}
@@ -72,7 +75,9 @@ def main(argv: list[str] | None = None) -> int:
     args.argv = list(sys.argv[1:] if argv is None else argv)
     try:
         return int(args.func(args) or 0)
-    except (UsageError, ValueError, FileNotFoundError, IsADirectoryError, PermissionError) as exc:
+    except CALLER_ERRORS as exc:
+        if args.debug:
+            raise
         print(f"poseflex: error: {error_line(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
@@ -80,6 +85,14 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except BrokenPipeError:
         return 0
+    except Exception as exc:  # a bug, not the caller's mistake: one line, exit 1
+        if args.debug:
+            raise
+        print(
+            f"poseflex: internal error: {type(exc).__name__}: {error_line(exc)} (run with --debug for the traceback)",
+            file=sys.stderr,
+        )
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -59,6 +59,14 @@ def register(top, groups) -> None:
         action="store_true",
         help="track only: Rauch-Tung-Striebel smoothing over the whole sequence (offline)",
     )
+    p.add_argument(
+        "--option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="an estimator option (repeatable; VALUE read as YAML: 3, 0.5, true, [1, 2]); "
+        "an option the method does not have is an error",
+    )
     p.add_argument("--out", default=None, help="output CSV (default: standard output)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=estimate_flex)
@@ -79,11 +87,12 @@ def simulate_flex(args) -> int:
     from ..flex.model.scene import default_scene, read_scene
     from ..flex.sim.corrupt import parse_corruptions, vary_arm
     from ..flex.sim.simulate import write_dataset
+    from . import UsageError
 
     if args.n < 1:
-        raise ValueError(f"--n must be >= 1, got {args.n}")
+        raise UsageError(f"--n must be >= 1, got {args.n}")
     if args.sequence is not None and args.sequence < 1:
-        raise ValueError(f"--sequence must be >= 1, got {args.sequence}")
+        raise UsageError(f"--sequence must be >= 1, got {args.sequence}")
     parse_corruptions(args.corrupt)
     scene = read_scene(args.scene) if args.scene else default_scene()
     if args.variant:
@@ -118,10 +127,34 @@ def simulate_flex(args) -> int:
     return 0
 
 
-def estimate_flex(args) -> int:
-    from ..flex.eval.pipeline import estimate_dataset, write_meta
+def parse_options(items) -> dict:
+    """``KEY=VALUE`` strings as a dict, each value read as YAML (a number, a bool, a list)."""
+    import yaml
 
-    options = {"smooth": True} if args.smooth else {}
+    from . import UsageError
+
+    options = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise UsageError(f"--option must be KEY=VALUE, got {item!r}")
+        try:
+            options[key.strip()] = yaml.safe_load(value)
+        except yaml.YAMLError:
+            raise UsageError(f"--option {key.strip()}: cannot read the value {value!r}") from None
+    return options
+
+
+def estimate_flex(args) -> int:
+    from ..estimators import get_flex
+    from ..flex.eval.pipeline import estimate_dataset, write_meta
+    from . import UsageError
+
+    options = parse_options(args.option)
+    if args.smooth:
+        if "smooth" not in get_flex(args.method).option_names():
+            raise UsageError(f"--smooth: method {args.method!r} cannot smooth (only a temporal method such as track)")
+        options["smooth"] = True
     text = estimate_dataset(
         args.dataset, args.method, out=args.out, progress=not args.no_progress, scene=args.scene, **options
     )

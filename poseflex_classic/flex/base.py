@@ -14,6 +14,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from ..errors import OptionError
 from .model.arm import PCCPose
 
 __all__ = [
@@ -60,8 +61,6 @@ def solver_failed(reason: str) -> str:
     return f"solver: {text[0] if text else 'failed'}"[:80]
 
 
-class OptionError(ValueError):
-    """An estimator option that the method does not have, or a value it cannot take."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -170,8 +169,6 @@ class FlexEstimator:
     name = "base"
     #: True for methods that need a sequence (a tracker); the benchmark runs them on sequences only.
     temporal = False
-    #: True for methods that take ``smooth=True`` (an offline smoothing pass over a sequence).
-    can_smooth = False
     #: option name -> default value
     DEFAULTS: ClassVar[dict] = {}
 

@@ -19,6 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..errors import InputError
 from .estimator import MarkerFrame, MarkerResult
 from .robot import Robot, default_robot, write_robot
 
@@ -51,9 +52,9 @@ def trajectory(experiment: str, n: int, *, rng=None, home_deg=HOME_DEG, ranges_d
     [10.0, 90.0, 10.0]
     """
     if experiment not in EXPERIMENTS:
-        raise ValueError(f"experiment must be one of {', '.join(EXPERIMENTS)}, got {experiment!r}")
+        raise InputError(f"experiment must be one of {', '.join(EXPERIMENTS)}, got {experiment!r}")
     if n < 1:
-        raise ValueError(f"n must be >= 1, got {n}")
+        raise InputError(f"n must be >= 1, got {n}")
     rng = np.random.default_rng(rng)
     lo, hi = np.deg2rad(np.array(ranges_deg)).T
     if experiment == "random":
@@ -86,17 +87,17 @@ def _read_csv(path) -> tuple[list[str], list[dict]]:
     try:
         text = path.read_text()
     except OSError as exc:
-        raise ValueError(f"{path}: cannot read ({exc.strerror or exc})") from exc
+        raise InputError(f"{path}: cannot read ({exc.strerror or exc})") from exc
     reader = csv.DictReader(io.StringIO(text))
     if not reader.fieldnames or reader.fieldnames[0] != "frame":
-        raise ValueError(f"{path}: expected a CSV whose first column is 'frame'")
+        raise InputError(f"{path}: expected a CSV whose first column is 'frame'")
     return list(reader.fieldnames), list(reader)
 
 
 def _joint_columns(path, header) -> list[str]:
     cols = [c for c in header if c.startswith("q_") and c[2:].isdigit()]
     if not cols or cols != [f"q_{j + 1}" for j in range(len(cols))]:
-        raise ValueError(f"{path}: expected columns q_1..q_n")
+        raise InputError(f"{path}: expected columns q_1..q_n")
     return cols
 
 
@@ -107,7 +108,7 @@ def read_joints_csv(path) -> tuple[list[str], np.ndarray]:
     try:
         q = np.array([[float(r[c]) for c in cols] for r in rows]).reshape(len(rows), len(cols))
     except ValueError as exc:
-        raise ValueError(f"{path}: a joint value is not a number ({exc})") from exc
+        raise InputError(f"{path}: a joint value is not a number ({exc})") from exc
     return [r["frame"] for r in rows], q
 
 
@@ -132,7 +133,7 @@ def read_estimate_csv(path) -> dict:
     cols = _joint_columns(path, header)
     for c in ("ee_x", "ee_y", "ee_z", "markers", "status"):
         if c not in header:
-            raise ValueError(f"{path}: missing column '{c}'")
+            raise InputError(f"{path}: missing column '{c}'")
 
     def num(s):
         return float(s) if s not in ("", None) else np.nan
@@ -142,7 +143,7 @@ def read_estimate_csv(path) -> dict:
         ee = np.array([[num(r[c]) for c in ("ee_x", "ee_y", "ee_z")] for r in rows]).reshape(-1, 3)
         markers = np.array([int(r["markers"] or 0) for r in rows])
     except ValueError as exc:
-        raise ValueError(f"{path}: a value is not a number ({exc})") from exc
+        raise InputError(f"{path}: a value is not a number ({exc})") from exc
     return {
         "frame": [r["frame"] for r in rows],
         "q": q,
@@ -157,7 +158,7 @@ def iter_frames(dataset) -> tuple[list[str], Iterator[MarkerFrame]]:
     root = Path(dataset)
     images = root / "images"
     if not images.is_dir():
-        raise ValueError(f"{root}: no images/ folder")
+        raise InputError(f"{root}: no images/ folder")
     paths = sorted(p for p in images.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
     names = [p.stem for p in paths]
 
@@ -218,7 +219,7 @@ def simulate_dataset(
     q = trajectory(experiment, n, rng=rng)
     q = np.clip(q, robot.q_min, robot.q_max)
     if not 0.0 <= markers_fraction <= 1.0:
-        raise ValueError(f"markers_fraction must be in [0, 1], got {markers_fraction}")
+        raise InputError(f"markers_fraction must be in [0, 1], got {markers_fraction}")
     show = np.ones(n, bool) if markers_fraction >= 1.0 else rng.random(n) < markers_fraction
     out = Path(out)
     (out / "images").mkdir(parents=True, exist_ok=True)

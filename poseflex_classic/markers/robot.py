@@ -26,6 +26,7 @@ import numpy as np
 
 from .._yamlio import load_yaml_mapping
 from ..camera import Camera, as_transform, read_camera, write_camera
+from ..errors import InputError
 from .dh import check_dh, fkine, fkine_links
 
 __all__ = [
@@ -55,7 +56,7 @@ def marker_corners(size: float) -> np.ndarray:
 
 def _dictionary_size(name: str) -> int:
     if not name.startswith("DICT_") or not hasattr(cv2.aruco, name):
-        raise ValueError(f"unknown ArUco dictionary {name!r}")
+        raise InputError(f"unknown ArUco dictionary {name!r}")
     d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
     return int(d.bytesList.shape[0])
 
@@ -86,7 +87,7 @@ class MarkerSpec:
         T.setflags(write=False)
         object.__setattr__(self, "T_link_marker", T)
         if not float(self.size) > 0:
-            raise ValueError(f"marker {self.id}: size must be > 0 mm, got {self.size}")
+            raise InputError(f"marker {self.id}: size must be > 0 mm, got {self.size}")
         object.__setattr__(self, "size", float(self.size))
 
     @property
@@ -140,10 +141,10 @@ class Robot:
         lo = np.full(n, -np.pi) if self.q_min is None else np.asarray(self.q_min, dtype=float)
         hi = np.full(n, np.pi) if self.q_max is None else np.asarray(self.q_max, dtype=float)
         if lo.shape != (n,) or hi.shape != (n,):
-            raise ValueError(f"q_min and q_max must have shape ({n},)")
+            raise InputError(f"q_min and q_max must have shape ({n},)")
         if np.any(lo >= hi):
             j = int(np.argmax(lo >= hi)) + 1
-            raise ValueError(f"joint {j}: q_min {lo[j - 1]} is not below q_max {hi[j - 1]}")
+            raise InputError(f"joint {j}: q_min {lo[j - 1]} is not below q_max {hi[j - 1]}")
         for a in (lo, hi):
             a.setflags(write=False)
         object.__setattr__(self, "q_min", lo)
@@ -155,19 +156,19 @@ class Robot:
             if not isinstance(m, MarkerSpec):
                 raise TypeError("markers must be MarkerSpec objects")
             if m.id in seen:
-                raise ValueError(f"marker id {m.id} is listed twice")
+                raise InputError(f"marker id {m.id} is listed twice")
             seen.add(m.id)
             if not 0 <= m.id < size:
-                raise ValueError(
+                raise InputError(
                     f"marker id {m.id} is not in {self.dictionary} (ids 0..{size - 1})"
                 )
             if not 0 <= m.link <= n:
-                raise ValueError(
+                raise InputError(
                     f"marker {m.id}: link {m.link} does not exist (0..{n} for {n} joints)"
                 )
         object.__setattr__(self, "markers", markers)
         if self.T_cam_base is None and not any(m.link == 0 for m in markers):
-            raise ValueError("T_cam_base is not given and no marker is on the base (link 0)")
+            raise InputError("T_cam_base is not given and no marker is on the base (link 0)")
 
     @property
     def n_joints(self) -> int:
@@ -208,7 +209,7 @@ def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
     z /= np.linalg.norm(z)
     y = -up + (up @ z) * z
     if np.linalg.norm(y) < 1e-9:
-        raise ValueError("up must not be parallel to the viewing direction")
+        raise InputError("up must not be parallel to the viewing direction")
     y /= np.linalg.norm(y)
     x = np.cross(y, z)
     R_world_cam = np.column_stack([x, y, z])
@@ -362,20 +363,20 @@ def read_robot(path) -> Robot:
     doc = load_yaml_mapping(path, "robot", ("camera", "dh", "markers"))
     unknown = set(doc) - {"camera", "T_cam_base", "dh", "tool", "dictionary", "markers"}
     if unknown:
-        raise ValueError(f"{path}: unknown key(s): {', '.join(sorted(unknown))}")
+        raise InputError(f"{path}: unknown key(s): {', '.join(sorted(unknown))}")
     camera = read_camera(path.parent / str(doc["camera"]))
     try:
         rows = doc["dh"]
         if not isinstance(rows, list) or not rows:
-            raise ValueError("dh must be a non-empty list of {a, alpha, d, theta_offset}")
+            raise InputError("dh must be a non-empty list of {a, alpha, d, theta_offset}")
         dh, lo, hi = [], [], []
         for i, row in enumerate(rows, 1):
             if not isinstance(row, dict):
-                raise ValueError(f"dh row {i} must be a mapping")
+                raise InputError(f"dh row {i} must be a mapping")
             missing = [k for k in ("a", "alpha", "d") if k not in row]
             extra = set(row) - set(_DH_KEYS) - {"q_min", "q_max"}
             if missing or extra:
-                raise ValueError(f"dh row {i}: missing {missing} / unknown {sorted(extra)}")
+                raise InputError(f"dh row {i}: missing {missing} / unknown {sorted(extra)}")
             dh.append(
                 [
                     float(row["a"]),
@@ -388,10 +389,10 @@ def read_robot(path) -> Robot:
             hi.append(float(row.get("q_max", np.pi)))
         markers = []
         if not isinstance(doc["markers"], list):
-            raise ValueError("markers must be a list of {id, link, size, T_link_marker}")
+            raise InputError("markers must be a list of {id, link, size, T_link_marker}")
         for j, m in enumerate(doc["markers"], 1):
             if not isinstance(m, dict) or not {"id", "link", "size", "T_link_marker"} <= set(m):
-                raise ValueError(f"marker entry {j} needs id, link, size and T_link_marker")
+                raise InputError(f"marker entry {j} needs id, link, size and T_link_marker")
             markers.append(
                 MarkerSpec(int(m["id"]), int(m["link"]), float(m["size"]), m["T_link_marker"])
             )
@@ -406,4 +407,4 @@ def read_robot(path) -> Robot:
             np.array(hi),
         )
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"{path}: {exc}") from exc
+        raise InputError(f"{path}: {exc}") from exc

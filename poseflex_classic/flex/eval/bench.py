@@ -10,7 +10,7 @@ means on its real data for reference (not the same data: ours are exact syntheti
 
 from __future__ import annotations
 
-from ...estimators import available, get_flex
+from ...estimators import available, make_flex
 from ..model.scene import default_scene
 from ..sim.sequence import simulate_sequence
 from ..sim.simulate import simulate_frames
@@ -59,7 +59,7 @@ def run_flex_bench(*, n: int = 30, seed: int = 0, methods=None, conditions=CONDI
     """Run methods on each condition; returns ``{condition: {method: (stats, ms_per_frame)}}``."""
     scene = default_scene()
     methods = list(methods) if methods is not None else available("flex")
-    estimators = {m: get_flex(m)(scene) for m in methods}  # built once, reused on every condition
+    estimators = {m: make_flex(m, scene) for m in methods}  # built once, reused on every condition
     out = {}
     for k, (label, group, corrupt) in enumerate(conditions):
         if group == "sequence":

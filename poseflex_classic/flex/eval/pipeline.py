@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from ..._version import __version__
-from ...estimators import get_flex
+from ...errors import InputError
+from ...estimators import get_flex, make_flex
 from ..base import FlexFrame, FlexResult
 from ..io.dataset import FlexDataset, read_pose_csv, write_pose_csv
 from .metrics import format_flex_table, stats_to_json, summarize_flex
@@ -64,21 +65,17 @@ def estimate_dataset(dataset, method: str, *, out=None, progress: bool = False, 
     from ..io.video import VideoSource, is_video
     from ..model.scene import Scene, read_scene
 
-    cls = get_flex(method)
+    get_flex(method)  # an unknown method fails before any file is read
     if scene is not None and not isinstance(scene, Scene):
         scene = read_scene(scene)
     if not isinstance(dataset, FlexDataset) and is_video(dataset):
         if scene is None:
-            raise ValueError(f"{dataset}: a video needs --scene (the camera and arm)")
+            raise InputError(f"{dataset}: a video needs --scene (the camera and arm)")
         source = VideoSource(dataset, scene)
     else:
         source = dataset if isinstance(dataset, FlexDataset) else FlexDataset(dataset)
         scene = scene or source.scene
-    try:
-        est = cls(scene, **options)
-    except TypeError as exc:
-        bad = ", ".join(sorted(options)) or "options"
-        raise ValueError(f"method {method!r} does not take {bad} ({exc})") from None
+    est = make_flex(method, scene, **options)
     frames = source.iter_frames() if isinstance(source, FlexDataset) else source
     results, _ = run_estimator(est, frames, progress=progress, total=len(source) or None, desc=method)
     names = source.frames if isinstance(source, FlexDataset) else source.names

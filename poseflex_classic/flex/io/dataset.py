@@ -21,6 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ...errors import InputError
 from ..base import FlexFrame, FlexResult
 from ..model.arm import PCCPose
 from ..model.scene import Scene, read_scene
@@ -49,21 +50,21 @@ def load_mask(path, camera=None) -> np.ndarray:
     path = Path(path)
     m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if m is None:
-        raise ValueError(f"{path}: cannot read image")
+        raise InputError(f"{path}: cannot read image")
     if m.dtype != np.uint8:
-        raise ValueError(f"{path}: mask must be 8-bit, got {m.dtype}")
+        raise InputError(f"{path}: mask must be 8-bit, got {m.dtype}")
     if m.ndim == 3:
         if m.shape[2] == 1 or np.all(m == m[..., :1]):
             m = m[..., 0]
         else:
-            raise ValueError(f"{path}: mask must be single channel")
+            raise InputError(f"{path}: mask must be single channel")
     if camera is not None and m.shape != camera.shape:
-        raise ValueError(
+        raise InputError(
             f"{path}: mask is {m.shape[1]}x{m.shape[0]}, the camera is {camera.width}x{camera.height}"
         )
     values = np.unique(m)
     if not set(values.tolist()) <= {0, 255}:
-        raise ValueError(f"{path}: mask is not binary (values other than 0 and 255)")
+        raise InputError(f"{path}: mask is not binary (values other than 0 and 255)")
     return m == 255
 
 
@@ -72,9 +73,9 @@ def load_image_file(path, camera=None) -> np.ndarray:
     path = Path(path)
     im = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if im is None:
-        raise ValueError(f"{path}: cannot read image")
+        raise InputError(f"{path}: cannot read image")
     if camera is not None and im.shape[:2] != camera.shape:
-        raise ValueError(
+        raise InputError(
             f"{path}: image is {im.shape[1]}x{im.shape[0]}, the camera is {camera.width}x{camera.height}"
         )
     return im[..., ::-1].copy()
@@ -110,7 +111,7 @@ def write_pose_csv(
     text : str
     """
     if len(frames) != len(poses):
-        raise ValueError(f"frames and poses differ in length ({len(frames)} vs {len(poses)})")
+        raise InputError(f"frames and poses differ in length ({len(frames)} vs {len(poses)})")
     if estimate is None:
         estimate = any(isinstance(p, FlexResult) for p in poses)
     if n_segments is None:
@@ -120,7 +121,7 @@ def write_pose_csv(
                 n_segments = pose.n_segments
                 break
     if n_segments is None:
-        raise ValueError("n_segments is needed when no row has a pose")
+        raise InputError("n_segments is needed when no row has a pose")
     names = PCCPose.names(n_segments)
     header = ["frame", *names]
     if estimate:
@@ -184,19 +185,19 @@ def read_pose_csv(path) -> PoseTable:
     try:
         text = path.read_text()
     except OSError as exc:
-        raise ValueError(f"{path}: cannot read pose file ({exc.strerror or exc})") from exc
+        raise InputError(f"{path}: cannot read pose file ({exc.strerror or exc})") from exc
     rows = list(csv.reader(io.StringIO(text)))
     if not rows:
-        raise ValueError(f"{path}: empty pose file")
+        raise InputError(f"{path}: empty pose file")
     header = [h.strip() for h in rows[0]]
     if not header or header[0] != "frame":
-        raise ValueError(f"{path}: first column must be 'frame'")
+        raise InputError(f"{path}: first column must be 'frame'")
     bends = [h for h in header if h.startswith("bend_") and not h.endswith("_std")]
     n = len(bends)
     names = PCCPose.names(n)
     missing = [c for c in names if c not in header]
     if n == 0 or missing:
-        raise ValueError(f"{path}: missing column(s) {', '.join(missing or ['bend_1'])}")
+        raise InputError(f"{path}: missing column(s) {', '.join(missing or ['bend_1'])}")
     col = {h: i for i, h in enumerate(header)}
     has_std = all(f"{c}_std" in col for c in names)
 
@@ -208,7 +209,7 @@ def read_pose_csv(path) -> PoseTable:
         try:
             return float(v)
         except ValueError:
-            raise ValueError(f"{path}: line {line}: '{key}' is not a number: {v!r}") from None
+            raise InputError(f"{path}: line {line}: '{key}' is not a number: {v!r}") from None
 
     frames, q, std, cost, status = [], [], [], [], []
     for line, row in enumerate(rows[1:], start=2):
@@ -249,7 +250,7 @@ class FlexDataset:
     def __init__(self, root) -> None:
         self.root = Path(root)
         if not self.root.is_dir():
-            raise ValueError(f"{self.root}: not a dataset folder")
+            raise InputError(f"{self.root}: not a dataset folder")
         self.scene: Scene = read_scene(self.root / "scene.yaml")
         names = set()
         for sub in ("masks", "images"):
@@ -257,7 +258,7 @@ class FlexDataset:
             if d.is_dir():
                 names |= {p.stem for p in d.iterdir() if p.suffix.lower() in _IMAGE_EXT}
         if not names:
-            raise ValueError(f"{self.root}: no frames in masks/ or images/")
+            raise InputError(f"{self.root}: no frames in masks/ or images/")
         self.frames: list[str] = sorted(names)
 
     def __len__(self) -> int:
@@ -304,7 +305,7 @@ class FlexDataset:
         """The uncorrupted mask (``masks_clean/``, or ``masks/`` when the data is clean)."""
         p = self._find("masks_clean", name) or self._find("masks", name)
         if p is None:
-            raise ValueError(f"{self.root}: no mask for frame {name}")
+            raise InputError(f"{self.root}: no mask for frame {name}")
         return load_mask(p, self.scene.camera)
 
 

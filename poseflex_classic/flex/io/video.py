@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ...errors import InputError
 from ..base import FlexFrame
 
 __all__ = ["VIDEO_EXT", "VideoSource", "is_video"]
@@ -51,14 +52,14 @@ class VideoSource:
 
         self.path = Path(path)
         if not self.path.is_file():
-            raise ValueError(f"{self.path}: no such video file")
+            raise InputError(f"{self.path}: no such video file")
         cap = cv2.VideoCapture(str(self.path))
         ok = cap.isOpened()
         n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if ok else 0
         self.fps = float(cap.get(cv2.CAP_PROP_FPS)) if ok else 0.0
         cap.release()
         if not ok:
-            raise ValueError(f"{self.path}: cannot open as a video")
+            raise InputError(f"{self.path}: cannot open as a video")
         self.scene = scene
         self.n_frames = max(n, 0)
         self.max_bad = int(max_bad)

@@ -15,6 +15,7 @@ import numpy as np
 
 from ..._yamlio import load_yaml_mapping
 from ...camera import Camera, as_transform, read_camera, write_camera
+from ...errors import InputError
 from .arm import ArmConfig
 
 __all__ = ["Scene", "default_scene", "read_scene", "write_scene"]
@@ -112,23 +113,23 @@ def read_scene(path) -> Scene:
     doc = load_yaml_mapping(path, "scene", ("camera", "T_cam_robot", "arm"))
     arm_doc = doc["arm"]
     if not isinstance(arm_doc, dict):
-        raise ValueError(f"{path}: 'arm' must be a mapping")
+        raise InputError(f"{path}: 'arm' must be a mapping")
     for key in ("segment_lengths", "radius"):
         if key not in arm_doc:
-            raise ValueError(f"{path}: missing key 'arm.{key}'")
+            raise InputError(f"{path}: missing key 'arm.{key}'")
     unknown = set(arm_doc) - set(_ARM_KEYS) - {"bend_limit", "yaw_limit"}
     if unknown:
-        raise ValueError(f"{path}: unknown key(s) in arm: {', '.join(sorted(unknown))}")
+        raise InputError(f"{path}: unknown key(s) in arm: {', '.join(sorted(unknown))}")
     camera = read_camera(path.parent / str(doc["camera"]))
     try:
         T = as_transform(doc["T_cam_robot"], "T_cam_robot")
     except ValueError as exc:
-        raise ValueError(f"{path}: {exc}") from exc
+        raise InputError(f"{path}: {exc}") from exc
     try:
         kwargs = {k: arm_doc[k] for k in arm_doc}
         if not isinstance(kwargs["segment_lengths"], list):
-            raise ValueError("segment_lengths must be a list of lengths")
+            raise InputError("segment_lengths must be a list of lengths")
         arm = ArmConfig(**kwargs)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"{path}: arm: {exc}") from exc
+        raise InputError(f"{path}: arm: {exc}") from exc
     return Scene(camera, T, arm)

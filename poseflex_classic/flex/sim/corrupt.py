@@ -17,6 +17,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from ...errors import InputError
 from ..model.arm import ArmConfig
 
 __all__ = ["CORRUPTIONS", "VARIANTS", "corrupt_frame", "parse_corruptions", "vary_arm"]
@@ -42,13 +43,13 @@ def parse_corruptions(text: str | None) -> list[tuple[str, float]]:
             continue
         kind, _, strength = item.partition(":")
         if kind not in CORRUPTIONS:
-            raise ValueError(f"unknown corruption {kind!r} (known: {', '.join(CORRUPTIONS)})")
+            raise InputError(f"unknown corruption {kind!r} (known: {', '.join(CORRUPTIONS)})")
         try:
             s = float(strength) if strength else 0.5
         except ValueError as exc:
-            raise ValueError(f"corruption strength must be a number in [0, 1], got {strength!r}") from exc
+            raise InputError(f"corruption strength must be a number in [0, 1], got {strength!r}") from exc
         if not 0.0 <= s <= 1.0:
-            raise ValueError(f"corruption strength must be in [0, 1], got {s}")
+            raise InputError(f"corruption strength must be in [0, 1], got {s}")
         out.append((kind, s))
     return out
 
@@ -173,7 +174,7 @@ def corrupt_frame(frame, corruptions, rng=None, *, camera=None):
         elif kind == "mask-noise":
             mask = _mask_noise(mask, s, rng)
         else:
-            raise ValueError(f"unknown corruption {kind!r} (known: {', '.join(CORRUPTIONS)})")
+            raise InputError(f"unknown corruption {kind!r} (known: {', '.join(CORRUPTIONS)})")
     return image, mask
 
 
@@ -199,4 +200,4 @@ def vary_arm(arm: ArmConfig, variant: str) -> ArmConfig:
         )
     if variant == "three-segment":
         return arm.replace(segment_lengths=(*arm.segment_lengths, 0.75 * arm.segment_lengths[-1]))
-    raise ValueError(f"unknown arm variant {variant!r} (known: {', '.join(VARIANTS)})")
+    raise InputError(f"unknown arm variant {variant!r} (known: {', '.join(VARIANTS)})")
