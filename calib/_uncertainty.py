@@ -212,9 +212,7 @@ def intrinsics_covariance(cal) -> IntrinsicsCovariance:
     P = len(names)
     S = np.zeros((P, P))
     rss, n = 0.0, 0
-    board_points = (
-        cal.object_points_mm if cal.object_points_mm is not None else cal.board.object_points()
-    )
+    board_points = cal.object_points_mm if cal.object_points_mm is not None else cal.board.object_points()
     for v in cal.views:
         S += _view_information(camera, board_points[v.ids], v.rvec, v.tvec, E)
         rss += float(np.sum(v.residual_px**2))
@@ -227,9 +225,7 @@ def intrinsics_covariance(cal) -> IntrinsicsCovariance:
     return IntrinsicsCovariance(names, E, S, noise, cov, n, len(cal.views), bad)
 
 
-def _projection_jacobian(
-    camera: Camera, uv_px: np.ndarray, basis: np.ndarray, *, clamp: bool = False
-) -> np.ndarray:
+def _projection_jacobian(camera: Camera, uv_px: np.ndarray, basis: np.ndarray, *, clamp: bool = False) -> np.ndarray:
     """``(N, 2, P)``: how the pixel of the fixed ray behind each ``uv_px`` moves with theta.
 
     Where the lens model folds back it cannot map the pixel: no ray, rows of inf; with
@@ -576,9 +572,7 @@ def predicted_max_sigma(
     camera = cal.camera
     xs, ys = image_grid(camera.size, grid)
     xx, yy = np.meshgrid(xs, ys)
-    G = _projection_jacobian(
-        camera, np.stack([xx.ravel(), yy.ravel()], axis=1), cov.basis, clamp=True
-    )
+    G = _projection_jacobian(camera, np.stack([xx.ravel(), yy.ravel()], axis=1), cov.basis, clamp=True)
     obj = cal.board.object_points()
     out = []
     for T in poses:
@@ -609,9 +603,7 @@ def _candidate_poses(
         for tx in tilts:
             for ty in tilts:
                 for c, ray in zip(uv, rays, strict=True):
-                    T = board_pose_towards(
-                        camera, board, c, fill=fill, angles=(tx, ty, 0.0), ray_xy=ray
-                    )
+                    T = board_pose_towards(camera, board, c, fill=fill, angles=(tx, ty, 0.0), ray_xy=ray)
                     if board_inside(camera, board, T, margin_px=4.0, r_valid=r_valid):
                         out.append((T, fill, tx, ty))
     return out
@@ -655,17 +647,15 @@ def suggest_next_view(
     corners = np.concatenate([project_points(camera, outline, T) for T, *_ in cands])
     reach = 3 * _largest_sigma(projection_covariance(camera, cov, corners))
     w, h = camera.size
-    slack = np.minimum.reduce(
-        [corners[:, 0], corners[:, 1], w - 1 - corners[:, 0], h - 1 - corners[:, 1]]
-    ) - np.where(np.isfinite(reach), reach, np.inf)
+    slack = np.minimum.reduce([corners[:, 0], corners[:, 1], w - 1 - corners[:, 0], h - 1 - corners[:, 1]]) - np.where(
+        np.isfinite(reach), reach, np.inf
+    )
     safe = np.all(slack.reshape(len(cands), 4) > 2.0, axis=1)
     if safe.any():
         cands = [c for c, ok in zip(cands, safe, strict=True) if ok]
     xs, ys = image_grid(camera.size, grid)
     xx, yy = np.meshgrid(xs, ys)
-    G = _projection_jacobian(
-        camera, np.stack([xx.ravel(), yy.ravel()], axis=1), cov.basis, clamp=True
-    )
+    G = _projection_jacobian(camera, np.stack([xx.ravel(), yy.ravel()], axis=1), cov.basis, clamp=True)
     now = _max_sigma(G, cov.cov)
     obj = cal.board.object_points()
     scores = []

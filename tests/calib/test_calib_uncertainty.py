@@ -53,9 +53,7 @@ def test_covariance_diagonal_is_opencvs_and_scales_with_the_noise(poses):
 def test_fixed_aspect_ratio_frees_one_focal_length(poses):
     import cv2
 
-    cal = calibrate(
-        _detections(STRONG, BOARD, poses, 0.1, rng=1), BOARD, extra_flags=cv2.CALIB_FIX_ASPECT_RATIO
-    )
+    cal = calibrate(_detections(STRONG, BOARD, poses, 0.1, rng=1), BOARD, extra_flags=cv2.CALIB_FIX_ASPECT_RATIO)
     assert cal.covariance.names[0] == "f" and "fy" not in cal.covariance.names
     # OpenCV solves for fy with fx tied to it (and reports fx's sigma as 0); fx/fy is 1 here
     assert abs(cal.covariance.std["f"] / cal.std["fy"] - 1) < 2e-3
@@ -85,9 +83,7 @@ def test_a_new_views_information_adds_to_the_schur_complement(poses):
     few = calibrate(exact[:7], BOARD)
     more = calibrate(exact[:8], BOARD)
     v = more.views[7]
-    extra = _view_information(
-        few.camera, BOARD.object_points(), v.rvec, v.tvec, few.covariance.basis
-    )
+    extra = _view_information(few.camera, BOARD.object_points(), v.rvec, v.tvec, few.covariance.basis)
     S = few.covariance.information + extra
     assert np.allclose(S, more.covariance.information, rtol=1e-5, atol=1e-9 * np.abs(S).max())
 
