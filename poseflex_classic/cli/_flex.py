@@ -51,7 +51,12 @@ def register(top, groups) -> None:
         description="Run a registered estimator on every frame of a dataset (sorted by frame) and "
         "write the SPEC pose CSV. A frame that fails keeps its row with its status.",
     )
-    p.add_argument("dataset", metavar="DATASET", help="dataset folder (scene.yaml, masks/ or images/) or a video file")
+    p.add_argument(
+        "dataset",
+        nargs="+",
+        metavar="INPUT",
+        help="dataset folder (scene.yaml, masks/ or images/) or a video file; several with --out-dir",
+    )
     p.add_argument("--method", default="skeleton", help="estimator name: skeleton, fit, track, ...")
     p.add_argument("--scene", default=None, help="scene.yaml (required for a video; overrides the folder's)")
     p.add_argument(
@@ -67,7 +72,8 @@ def register(top, groups) -> None:
         help="an estimator option (repeatable; VALUE read as YAML: 3, 0.5, true, [1, 2]); "
         "an option the method does not have is an error",
     )
-    p.add_argument("--out", default=None, help="output CSV (default: standard output)")
+    p.add_argument("--out", default=None, help="output CSV of one input (default: standard output)")
+    add_batch_arguments(p)
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=estimate_flex)
 
@@ -127,6 +133,62 @@ def simulate_flex(args) -> int:
     return 0
 
 
+def add_batch_arguments(p) -> None:
+    """``--out-dir``, ``--workers``, ``--scheduler``: many inputs, here or on a Dask cluster."""
+    p.add_argument(
+        "--out-dir", default=None, metavar="DIR", help="write DIR/<input name>.csv (and .meta.json) per input"
+    )
+    where = p.add_mutually_exclusive_group()
+    where.add_argument(
+        "--workers", type=int, default=None, metavar="N", help="with --out-dir: a local Dask cluster of N processes"
+    )
+    where.add_argument(
+        "--scheduler", default=None, metavar="ADDRESS", help="with --out-dir: a running dask scheduler (tcp://HOST:PORT)"
+    )
+
+
+def run_batch_command(args, kind: str, options: dict) -> int:
+    """The ``--out-dir`` form of ``estimate flex|markers``: every input, exit 2 if any failed."""
+    from ..batch import Job, run_batch
+    from . import UsageError
+
+    if args.out is not None:
+        raise UsageError("--out and --out-dir exclude each other (--out is for one input)")
+    if args.workers is not None and args.workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {args.workers}")
+    scene = getattr(args, "scene", None)
+    jobs = [Job(kind, str(path), args.method, dict(options), scene) for path in args.dataset]
+    command = "poseflex " + " ".join(args.argv)
+    client = cluster = None
+    try:
+        if args.workers is not None or args.scheduler is not None:
+            try:
+                from distributed import Client, LocalCluster
+            except ImportError:
+                raise UsageError("--workers/--scheduler need Dask: pip install 'dask[distributed]'") from None
+            if args.scheduler is not None:
+                client = Client(args.scheduler, timeout="20s")
+            else:
+                cluster = LocalCluster(
+                    n_workers=args.workers, threads_per_worker=1, processes=True, dashboard_address=None
+                )
+                client = Client(cluster)
+        report = run_batch(jobs, args.out_dir, client=client, progress=not args.no_progress, command=command)
+    finally:
+        if client is not None:
+            client.close()
+        if cluster is not None:
+            cluster.close()
+    n = len(jobs)
+    print(f"{n - len(report.failed)} of {n} inputs written to {args.out_dir} ({report.frames} frames)", file=sys.stderr)
+    if report.failed:
+        for path, reason in report.failed.items():
+            print(f"poseflex: failed: {path}: {reason}", file=sys.stderr)
+        print(f"poseflex: error: {len(report.failed)} of {n} inputs failed", file=sys.stderr)
+        return 2
+    return 0
+
+
 def parse_options(items) -> dict:
     """``KEY=VALUE`` strings as a dict, each value read as YAML (a number, a bool, a list)."""
     import yaml
@@ -155,8 +217,14 @@ def estimate_flex(args) -> int:
         if "smooth" not in get_flex(args.method).option_names():
             raise UsageError(f"--smooth: method {args.method!r} cannot smooth (only a temporal method such as track)")
         options["smooth"] = True
+    if args.out_dir is not None:
+        return run_batch_command(args, "flex", options)
+    if len(args.dataset) > 1:
+        raise UsageError(f"{len(args.dataset)} inputs need --out-dir DIR (one CSV per input)")
+    if args.workers is not None or args.scheduler is not None:
+        raise UsageError("--workers and --scheduler need --out-dir DIR")
     text = estimate_dataset(
-        args.dataset, args.method, out=args.out, progress=not args.no_progress, scene=args.scene, **options
+        args.dataset[0], args.method, out=args.out, progress=not args.no_progress, scene=args.scene, **options
     )
     if args.out is None:
         sys.stdout.write(text)

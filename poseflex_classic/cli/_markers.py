@@ -52,7 +52,7 @@ def register(top, groups) -> None:
         description="Detect the ArUco markers of each image and estimate the joint angles; writes "
         "frame,q_1..q_n,ee_x,ee_y,ee_z,markers,status (failed frames keep their row).",
     )
-    p.add_argument("dataset", help="folder with robot.yaml and images/")
+    p.add_argument("dataset", nargs="+", metavar="DATASET", help="folder with robot.yaml and images/; several with --out-dir")
     p.add_argument(
         "--method", default="chain", help="chain (default), per-marker, or cnn (needs --weights)"
     )
@@ -74,6 +74,9 @@ def register(top, groups) -> None:
         help="where robot.yaml lacks T_cam_base, measure it in every frame (a moving camera) "
         "instead of once for the sequence (default: a fixed camera)",
     )
+    from ._flex import add_batch_arguments
+
+    add_batch_arguments(p)
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=run_estimate)
 
@@ -160,6 +163,15 @@ def run_estimate(args) -> int:
         options["weights"] = args.weights
     elif args.weights is not None:
         raise UsageError(f"--weights is not used by --method {args.method}")
+    if args.out_dir is not None:
+        from ._flex import run_batch_command
+
+        return run_batch_command(args, "markers", options)
+    if len(args.dataset) > 1:
+        raise UsageError(f"{len(args.dataset)} inputs need --out-dir DIR (one CSV per input)")
+    if args.workers is not None or args.scheduler is not None:
+        raise UsageError("--workers and --scheduler need --out-dir DIR")
+    args.dataset = args.dataset[0]
     robot = read_robot(Path(args.dataset))
     names, frames = iter_frames(args.dataset)
     try:

@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 
 from ...errors import InputError
-from ..base import FlexFrame, FlexResult
+from ..base import FlexFrame, FlexResult, bad_frame
 from ..model.arm import PCCPose
 from ..model.scene import Scene, read_scene
 
@@ -111,7 +111,7 @@ def write_pose_csv(
     text : str
     """
     if len(frames) != len(poses):
-        raise InputError(f"frames and poses differ in length ({len(frames)} vs {len(poses)})")
+        raise ValueError(f"frames and poses differ in length ({len(frames)} vs {len(poses)})")
     if estimate is None:
         estimate = any(isinstance(p, FlexResult) for p in poses)
     if n_segments is None:
@@ -121,7 +121,7 @@ def write_pose_csv(
                 n_segments = pose.n_segments
                 break
     if n_segments is None:
-        raise InputError("n_segments is needed when no row has a pose")
+        raise ValueError("n_segments is needed when no row has a pose")
     names = PCCPose.names(n_segments)
     header = ["frame", *names]
     if estimate:
@@ -285,7 +285,7 @@ class FlexDataset:
         except ValueError as exc:
             return FlexFrame(name, error=_short_reason(str(exc), self.root))
         if mask is None and image is None:
-            return FlexFrame(name, error="missing-frame")
+            return FlexFrame(name, error=bad_frame(name, "no mask or image file"))
         return FlexFrame(name, mask=mask, image=image)
 
     def __iter__(self) -> Iterator[FlexFrame]:

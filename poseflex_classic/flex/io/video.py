@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ...errors import InputError
-from ..base import FlexFrame
+from ..base import FlexFrame, bad_frame
 
 __all__ = ["VIDEO_EXT", "VideoSource", "is_video"]
 
@@ -73,39 +73,55 @@ class VideoSource:
         from ..segment import segment_arm
 
         if bgr is None or bgr.ndim != 3 or bgr.shape[2] != 3:
-            return FlexFrame(name, error="bad-frame: undecodable")
+            return FlexFrame(name, error=bad_frame(f"{self.path.name}#{name}", "undecodable"))
         if bgr.shape[:2] != self.scene.camera.shape:
-            return FlexFrame(name, error=f"bad-frame: size {bgr.shape[1]}x{bgr.shape[0]}")
+            H, W = self.scene.camera.shape
+            size = f"frame is {bgr.shape[1]}x{bgr.shape[0]}, camera is {W}x{H}"
+            return FlexFrame(name, error=bad_frame(f"{self.path.name}#{name}", size))
         rgb = np.ascontiguousarray(bgr[..., ::-1])
         try:
             mask = segment_arm(rgb, **self.segment_options)
         except ValueError as exc:
-            return FlexFrame(name, image=rgb, error=f"segment-failed: {str(exc)[:60]}")
+            return FlexFrame(name, image=rgb, error=bad_frame(f"{self.path.name}#{name}", f"segmentation: {str(exc)[:60]}"))
         return FlexFrame(name, mask=np.asarray(mask, dtype=bool), image=rgb)
 
     def __iter__(self) -> Iterator[FlexFrame]:
+        return self.frames()
+
+    def frames(self, start: int = 0, stop: int | None = None) -> Iterator[FlexFrame]:
+        """Frames ``start`` to ``stop`` (end exclusive; None: to the end), read in order.
+
+        The frames before ``start`` are grabbed, not decoded into images, so a range yields
+        exactly the frames (names, errors, masks) that a read from the start would.
+        """
         import cv2
 
         cap = cv2.VideoCapture(str(self.path))
         self.names = []
         i = bad = 0
         try:
-            while self.n_frames <= 0 or i < self.n_frames:
+            while (self.n_frames <= 0 or i < self.n_frames) and (stop is None or i < stop):
                 name = f"{i:05d}"
-                ok, bgr = cap.read()
+                skip = i < start
+                if skip:
+                    ok, bgr = cap.grab(), None
+                else:
+                    ok, bgr = cap.read()
                 if not ok:
                     if self.n_frames <= 0:  # unknown length: the end of the stream
                         break
                     bad += 1
                     if bad > self.max_bad:
                         break
-                    self.names.append(name)
-                    yield FlexFrame(name, error="bad-frame: undecodable")
+                    if not skip:
+                        self.names.append(name)
+                        yield FlexFrame(name, error=bad_frame(f"{self.path.name}#{name}", "undecodable"))
                     i += 1
                     continue
                 bad = 0
-                self.names.append(name)
-                yield self._frame(name, bgr)
+                if not skip:
+                    self.names.append(name)
+                    yield self._frame(name, bgr)
                 i += 1
         finally:
             cap.release()

@@ -1,0 +1,391 @@
+"""Many inputs at once: ``estimate flex|markers INPUT [INPUT ...] --out-dir DIR`` (SPEC section 6).
+
+Each input (a dataset folder or a video) gives ``DIR/<name>.csv`` with its ``.meta.json``, with
+exactly the values a one-by-one run gives. The work is cut into tasks that keep that true:
+
+- a per-frame flexible-arm method gets chunks of frames (a video by frame ranges, read on the
+  worker from the file, never shipped as pixels);
+- a temporal method (``track``) and every serial-arm method (each frame starts from the previous
+  one, and the static base is fitted to the whole sequence) get one whole input per task.
+
+Tasks run here, one after the other (no scheduler), or on a Dask cluster: a local one of
+``workers`` processes, or a running ``dask scheduler`` at ``scheduler``. Dask re-runs the tasks
+of a worker that is lost, and the tasks are pure functions of their input, so a lost worker
+loses no frame and changes no value. Each worker builds an estimator once per (method, scene,
+options) and reuses it (:func:`_estimator`). The client keeps at most a window of tasks in
+flight and writes each input's rows in order as they arrive, so its memory does not grow with
+the number of frames.
+
+An input that cannot be read becomes its own failed output (a CSV with the header only and the
+reason in its ``.meta.json``); the batch goes on.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import io
+import json
+import pickle
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+from ._version import __version__
+from .errors import InputError, UsageError
+
+__all__ = ["BatchReport", "Job", "plan_job", "run_batch", "run_task"]
+
+#: frames per task of a per-frame method (a task of a cold fit lasts about a second)
+CHUNK_FRAMES = 25
+
+
+@dataclass(frozen=True)
+class Job:
+    """One input of a batch.
+
+    Parameters
+    ----------
+    kind : {"flex", "markers"}
+    path : str
+        A dataset folder, or (flexible arm) a video file.
+    method : str
+        A registered estimator of that kind.
+    options : dict
+        The estimator's options.
+    scene : str, optional
+        ``scene.yaml`` to use (flexible arm; needed for a video).
+    """
+
+    kind: str
+    path: str
+    method: str
+    options: dict = field(default_factory=dict)
+    scene: str | None = None
+
+    @property
+    def name(self) -> str:
+        """The output's stem: a folder's name or a video's stem."""
+        p = Path(self.path.rstrip("/"))
+        return p.stem if p.is_file() else p.name
+
+
+@dataclass(frozen=True)
+class Task:
+    """Frames ``start`` to ``stop`` (end exclusive) of input ``job``; ``stop`` None: to the end."""
+
+    job: int
+    start: int
+    stop: int | None
+    n_frames: int  # for progress; 0 when unknown
+
+
+@dataclass
+class BatchReport:
+    """What a batch did: the outputs written and the inputs that failed, with reasons."""
+
+    outputs: list[Path] = field(default_factory=list)
+    failed: dict[str, str] = field(default_factory=dict)
+    frames: int = 0
+
+
+# --------------------------------------------------------------------------- the work
+
+
+def _is_temporal(job: Job) -> bool:
+    if job.kind == "markers":
+        return True
+    from .estimators import get_flex
+
+    return bool(get_flex(job.method).temporal)
+
+
+def _flex_source(job: Job):
+    from .flex.io.dataset import FlexDataset
+    from .flex.io.video import VideoSource, is_video
+    from .flex.model.scene import read_scene
+
+    scene = read_scene(job.scene) if job.scene else None
+    if is_video(job.path):
+        if scene is None:
+            raise InputError(f"{job.path}: a video needs --scene (the camera and arm)")
+        return VideoSource(job.path, scene), scene
+    ds = FlexDataset(job.path)
+    return ds, scene or ds.scene
+
+
+def plan_job(index: int, job: Job, *, chunk: int = CHUNK_FRAMES) -> list[Task]:
+    """The tasks of one input (reads only its frame list, not its frames).
+
+    Raises
+    ------
+    InputError
+        If the input cannot be read (its own failed output, not the batch's end).
+    """
+    from .estimators import get_flex, get_markers
+
+    (get_markers if job.kind == "markers" else get_flex)(job.method)  # an unknown method: usage
+    if job.kind == "markers":
+        from .markers.dataset import iter_frames
+
+        names, _ = iter_frames(job.path)
+        return [Task(index, 0, None, len(names))]
+    source, _ = _flex_source(job)
+    n = len(source)
+    if _is_temporal(job) or n <= 0:
+        return [Task(index, 0, None, max(n, 0))]
+    return [Task(index, a, min(a + chunk, n), min(a + chunk, n) - a) for a in range(0, n, chunk)]
+
+
+def _scene_key(scene) -> str:
+    return hashlib.sha256(pickle.dumps(scene)).hexdigest()
+
+
+_SCENES: dict[str, object] = {}
+
+
+@lru_cache(maxsize=4)
+def _estimator(kind: str, method: str, options_json: str, key: str):
+    """One estimator per (method, options, scene) in this process, built on first use."""
+    from .estimators import get_markers, make_flex
+
+    options = json.loads(options_json)
+    scene = _SCENES[key]
+    if kind == "markers":
+        return get_markers(method)(scene, **options)
+    return make_flex(method, scene, **options)
+
+
+def _build(job: Job, scene):
+    key = _scene_key(scene)
+    _SCENES[key] = scene
+    return _estimator(job.kind, job.method, json.dumps(job.options, sort_keys=True), key)
+
+
+def run_task(job: Job, task: Task) -> tuple[str, str]:
+    """Estimate one task's frames; returns ``(header, rows)`` of the SPEC CSV (text).
+
+    Runs on a worker. A frame that fails is a row with its status; only an input that cannot be
+    read raises (:class:`~poseflex_classic.errors.InputError`).
+    """
+    if job.kind == "markers":
+        from .markers.dataset import iter_frames, write_estimate_csv
+        from .markers.robot import read_robot
+
+        robot = read_robot(Path(job.path))
+        names, frames = iter_frames(job.path)
+        est = _estimator("markers", job.method, json.dumps(job.options, sort_keys=True), _register(robot))
+        results = list(est.estimate_sequence(frames))
+        buf = io.StringIO()
+        write_estimate_csv(buf, names, results, robot.n_joints)
+        return _split(buf.getvalue())
+    from .flex.io.dataset import FlexDataset, write_pose_csv
+
+    source, scene = _flex_source(job)
+    est = _build(job, scene)
+    if isinstance(source, FlexDataset):
+        names = source.frames[task.start : task.stop]
+        frames = (source.frame(n) for n in names)
+    else:
+        frames = source.frames(task.start, task.stop)
+    results = list(est.estimate_sequence(frames))
+    if not isinstance(source, FlexDataset):
+        names = source.names
+    if len(results) != len(names):  # an estimator must never drop a frame
+        raise RuntimeError(f"{job.method} returned {len(results)} results for {len(names)} frames")
+    return _split(write_pose_csv(None, names, results, n_segments=scene.arm.n_segments, estimate=True))
+
+
+def _register(obj) -> str:
+    key = _scene_key(obj)
+    _SCENES[key] = obj
+    return key
+
+
+def _reason(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
+
+
+def _split(text: str) -> tuple[str, str]:
+    header, _, rows = text.partition("\n")
+    return header + "\n", rows
+
+
+# --------------------------------------------------------------------------- the client
+
+
+class _Writer:
+    """Writes one input's chunks in order as they arrive; holds only the chunks that are early."""
+
+    def __init__(self, path: Path, n_tasks: int, meta: dict) -> None:
+        self.path, self.n_tasks, self.meta = path, n_tasks, meta
+        self.next = 0
+        self.pending: dict[int, tuple[str, str]] = {}
+        self.fh = None
+
+    def add(self, k: int, header: str, rows: str) -> bool:
+        """Chunk ``k``; True once every chunk is written."""
+        self.pending[k] = (header, rows)
+        while self.next in self.pending:
+            header, rows = self.pending.pop(self.next)
+            if self.fh is None:
+                self.fh = open(self.path, "w", newline="")
+                self.fh.write(header)
+            self.fh.write(rows)
+            self.next += 1
+        if self.next == self.n_tasks:
+            self.close()
+            return True
+        return False
+
+    def close(self, error: str | None = None) -> None:
+        if self.fh is not None:
+            self.fh.close()
+            self.fh = None
+        meta = dict(self.meta)
+        if error is not None:
+            meta["error"] = error
+            if not self.path.exists():
+                self.path.write_text("")
+        Path(str(self.path) + ".meta.json").write_text(json.dumps(meta, indent=2) + "\n")
+
+
+def _meta(job: Job, command: str | None) -> dict:
+    return {
+        "tool": f"poseflex-classic {__version__}",
+        "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "command": command,
+        **{k: v for k, v in asdict(job).items() if k != "options"},
+        **job.options,
+    }
+
+
+def run_batch(
+    jobs: Sequence[Job],
+    out_dir,
+    *,
+    client=None,
+    chunk: int = CHUNK_FRAMES,
+    window: int | None = None,
+    progress: bool = False,
+    command: str | None = None,
+    on_result: Callable[[int], None] | None = None,
+) -> BatchReport:
+    """Estimate every input; ``DIR/<name>.csv`` and ``.meta.json`` per input.
+
+    Parameters
+    ----------
+    jobs : sequence of Job
+        Inputs; their names (:attr:`Job.name`) must differ.
+    out_dir : str or Path
+    client : dask.distributed.Client, optional
+        Where to run the tasks; None runs them here, one after the other.
+    chunk : int
+        Frames per task of a per-frame method.
+    window : int, optional
+        Tasks in flight at once (default: 4 per worker thread).
+    on_result : callable, optional
+        Called with the number of tasks done after each one (tests use it to kill a worker).
+
+    Returns
+    -------
+    BatchReport
+    """
+    from tqdm import tqdm
+
+    names = [j.name for j in jobs]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise UsageError(f"inputs share an output name: {', '.join(dup)} (rename a folder or video)")
+    if chunk < 1:
+        raise UsageError(f"chunk must be >= 1, got {chunk}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    report = BatchReport()
+    writers: dict[int, _Writer] = {}
+    tasks: list[tuple[int, Task]] = []
+    for i, job in enumerate(jobs):
+        path = out / f"{job.name}.csv"
+        try:
+            plan = plan_job(i, job, chunk=chunk)
+        except (InputError, FileNotFoundError, NotADirectoryError, PermissionError) as exc:
+            report.failed[job.path] = _reason(exc)
+            _Writer(path, 0, _meta(job, command)).close(error=report.failed[job.path])
+            continue
+        writers[i] = _Writer(path, len(plan), _meta(job, command))
+        tasks += [(k, t) for k, t in enumerate(plan)]
+    total = sum(t.n_frames for _, t in tasks)
+    bar = tqdm(total=total, desc="estimate", unit="frame", disable=not progress)
+    done = 0
+
+    def finish(k: int, task: Task, value=None, error: str | None = None) -> None:
+        nonlocal done
+        w = writers.get(task.job)
+        if w is None:  # the input failed already
+            pass
+        elif error is not None:
+            report.failed[jobs[task.job].path] = error
+            w.close(error=error)
+            del writers[task.job]
+        elif w.add(k, *value):
+            del writers[task.job]
+        bar.update(task.n_frames)
+        report.frames += task.n_frames
+        done += 1
+        if on_result is not None:
+            on_result(done)
+
+    try:
+        if client is None:
+            for k, task in tasks:
+                try:
+                    value = run_task(jobs[task.job], task)
+                except Exception as exc:  # this input's failure, not the batch's end
+                    finish(k, task, error=_reason(exc))
+                    continue
+                finish(k, task, value)
+        else:
+            _run_on(client, jobs, tasks, finish, window)
+    finally:
+        bar.close()
+        for w in writers.values():
+            w.close(error="interrupted")
+    report.outputs = [out / f"{j.name}.csv" for j in jobs]
+    return report
+
+
+def _run_on(client, jobs, tasks, finish, window) -> None:
+    """Submit the tasks to a Dask client, at most ``window`` in flight, in input order."""
+    from distributed import as_completed
+
+    if window is None:
+        threads = sum(client.nthreads().values()) or 1
+        window = 4 * threads
+    it = iter(tasks)
+    meta = {}
+
+    def submit():
+        item = next(it, None)
+        if item is None:
+            return None
+        k, task = item
+        fut = client.submit(run_task, jobs[task.job], task, pure=False)
+        meta[fut.key] = (k, task)
+        return fut
+
+    first = [f for f in (submit() for _ in range(window)) if f is not None]
+    queue = as_completed(first)
+    for fut in queue:
+        k, task = meta.pop(fut.key)
+        try:
+            value = fut.result()
+        except Exception as exc:  # this input's failure (or a task that killed every worker it met)
+            finish(k, task, error=_reason(exc))
+        else:
+            finish(k, task, value)
+        fut.release()
+        nxt = submit()
+        if nxt is not None:
+            queue.add(nxt)

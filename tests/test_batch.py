@@ -1,0 +1,145 @@
+"""Many inputs at once (``poseflex_classic.batch``): the same values as one-by-one runs, here and
+on a real Dask cluster of processes, through a lost worker and among bad inputs."""
+
+from __future__ import annotations
+
+import os
+import signal
+
+import cv2
+import numpy as np
+import pytest
+
+from poseflex_classic.batch import Job, plan_job, run_batch
+from poseflex_classic.cli import main
+from poseflex_classic.flex.eval.pipeline import estimate_dataset
+
+distributed = pytest.importorskip("distributed")
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory):
+    """Two small datasets and a video of the first one's colour images."""
+    root = tmp_path_factory.mktemp("batch")
+    for k, n in ((1, 7), (2, 5)):
+        assert main(["simulate", "flex", "--out", str(root / f"ds{k}"), "--n", str(n), "--seed", str(k), "--no-progress"]) == 0
+    frames = sorted((root / "ds1" / "images").glob("*.png"))
+    first = cv2.imread(str(frames[0]))
+    video = root / "clip.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (first.shape[1], first.shape[0]))
+    for p in frames:
+        writer.write(cv2.imread(str(p)))
+    writer.release()
+    return root
+
+
+@pytest.fixture(scope="module")
+def client():
+    cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None)
+    c = distributed.Client(cluster)
+    yield c
+    c.close()
+    cluster.close()
+
+
+def _jobs(root, method="skeleton"):
+    scene = str(root / "ds1" / "scene.yaml")
+    return [
+        Job("flex", str(root / "ds1"), method),
+        Job("flex", str(root / "ds2"), method),
+        Job("flex", str(root / "clip.avi"), method, scene=scene),
+    ]
+
+
+def _one_by_one(root, method="skeleton"):
+    scene = root / "ds1" / "scene.yaml"
+    return {
+        "ds1": estimate_dataset(root / "ds1", method),
+        "ds2": estimate_dataset(root / "ds2", method),
+        "clip": estimate_dataset(root / "clip.avi", method, scene=scene),
+    }
+
+
+@pytest.fixture(scope="module")
+def expected(inputs):
+    return _one_by_one(inputs)
+
+
+def test_chunks_cover_every_frame_and_a_temporal_method_gets_whole_inputs(inputs):
+    tasks = plan_job(0, Job("flex", str(inputs / "ds1"), "skeleton"), chunk=3)
+    assert [(t.start, t.stop) for t in tasks] == [(0, 3), (3, 6), (6, 7)]
+    assert sum(t.n_frames for t in tasks) == 7
+    (whole,) = plan_job(0, Job("flex", str(inputs / "ds1"), "track"), chunk=3)
+    assert (whole.start, whole.stop, whole.n_frames) == (0, None, 7)
+
+
+def test_serial_batch_equals_one_by_one(inputs, expected, tmp_path):
+    report = run_batch(_jobs(inputs), tmp_path, chunk=2)
+    assert not report.failed and report.frames == 7 + 5 + 7
+    for name, text in expected.items():
+        assert (tmp_path / f"{name}.csv").read_text() == text
+        assert (tmp_path / f"{name}.csv.meta.json").exists()
+
+
+@pytest.mark.slow
+def test_cluster_batch_equals_one_by_one(inputs, expected, client, tmp_path):
+    report = run_batch(_jobs(inputs), tmp_path, client=client, chunk=2, window=3)
+    assert not report.failed
+    for name, text in expected.items():
+        assert (tmp_path / f"{name}.csv").read_text() == text
+
+
+@pytest.mark.slow
+def test_a_worker_killed_mid_run_loses_no_frame_and_changes_no_value(inputs, expected, client, tmp_path):
+    pids = client.run(os.getpid)
+    killed = []
+
+    def kill_one(done):
+        if done == 1 and not killed:
+            pid = next(iter(pids.values()))
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+
+    report = run_batch(_jobs(inputs), tmp_path, client=client, chunk=1, window=4, on_result=kill_one)
+    assert killed and not report.failed
+    assert killed[0] not in client.run(os.getpid).values()  # that process is gone
+    for name, text in expected.items():
+        assert (tmp_path / f"{name}.csv").read_text() == text
+
+
+def test_bad_inputs_are_their_own_failed_outputs(inputs, expected, tmp_path):
+    bad = tmp_path / "broken"
+    bad.mkdir()
+    (bad / "scene.yaml").write_text("camera: [not, a, file]\n")
+    jobs = [Job("flex", str(tmp_path / "missing"), "skeleton"), Job("flex", str(bad), "skeleton"), *_jobs(inputs)[:2]]
+    out = tmp_path / "out"
+    report = run_batch(jobs, out, chunk=3)
+    assert set(report.failed) == {str(tmp_path / "missing"), str(bad)}
+    assert "not a dataset folder" in report.failed[str(tmp_path / "missing")]
+    assert (out / "broken.csv").read_text() == "" and "error" in (out / "broken.csv.meta.json").read_text()
+    assert (out / "ds1.csv").read_text() == expected["ds1"]
+    assert (out / "ds2.csv").read_text() == expected["ds2"]
+
+
+def test_cli_exit_status_says_how_many_inputs_failed(inputs, tmp_path, capsys):
+    code = main(["estimate", "flex", str(inputs / "ds2"), str(tmp_path / "nope"), "--out-dir", str(tmp_path), "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2 and "1 of 2 inputs failed" in err
+    assert np.count_nonzero(np.array([len(line) for line in (tmp_path / "ds2.csv").read_text().splitlines()])) == 6
+    code = main(["estimate", "flex", str(inputs / "ds1"), str(inputs / "ds2"), "--no-progress"])
+    assert code == 2 and "--out-dir" in capsys.readouterr().err
+
+
+def test_same_output_name_twice_is_bad_usage(inputs, tmp_path):
+    with pytest.raises(ValueError, match="share an output name"):
+        run_batch([Job("flex", str(inputs / "ds1"), "skeleton")] * 2, tmp_path)
+
+
+def test_markers_inputs_in_a_batch(tmp_path, capsys):
+    ds = tmp_path / "m"
+    assert main(["simulate", "markers", "--out", str(ds), "--n", "3", "--experiment", "j1", "--no-progress"]) == 0
+    one = tmp_path / "one.csv"
+    assert main(["estimate", "markers", str(ds), "--out", str(one), "--no-progress"]) == 0
+    assert main(["estimate", "markers", str(ds), "--out-dir", str(tmp_path / "many"), "--no-progress"]) == 0
+    capsys.readouterr()
+    assert (tmp_path / "many" / "m.csv").read_text() == one.read_text()
