@@ -24,7 +24,8 @@ from poseflex_classic.flex.eval.metrics import flex_errors_deg
 from poseflex_classic.flex.fit.estimator import SilhouetteFitEstimator
 from poseflex_classic.flex.model.scene import default_scene
 from poseflex_classic.flex.sim.sequence import plan_sequence, simulate_sequence
-from poseflex_classic.flex.track.estimator import TrackingEstimator, align_measurement
+from poseflex_classic.flex.track.estimator import TrackingEstimator
+from poseflex_classic.flex.track.kalman import align_measurement
 
 NAMES = ("alpha", "beta", "gamma", "delta")
 

@@ -23,9 +23,9 @@ from poseflex_classic.flex.model.scene import default_scene
 from poseflex_classic.flex.sim.simulate import simulate_frames
 
 
-def group_rms(est, res, act):
+def group_rms(solver, res, act):
     """RMS (px) of the centre, left, right and cap residuals over the active points."""
-    M = est.model.n_samples
+    M = solver.model.n_samples
     a = act.astype(bool)
     out = []
     for sl in (slice(0, M), slice(M, 2 * M), slice(2 * M, 3 * M), slice(3 * M, None)):
@@ -48,15 +48,16 @@ def main():
         qt = f.pose.as_array()
         err = flex_errors_deg(qt[None], r.pose.as_array()[None])[0]
         sdf = mask_signed_distance(clean_mask(f.mask))
-        res_t, _, act_t, _, _ = est._residuals(qt, sdf)
-        res_e, _, act_e, _, _ = est._residuals(r.pose.as_array(), sdf)
-        c_t, c_e = est._cost(res_t, act_t), est._cost(res_e, act_e)
+        solver = est.solver
+        rt, re = solver.residuals(qt, sdf), solver.residuals(r.pose.as_array(), sdf)
+        res_t, act_t, res_e, act_e = rt.values, rt.active, re.values, re.active
+        c_t, c_e = solver.cost(res_t, act_t), solver.cost(res_e, act_e)
         kind = "ok" if np.nanmax(err) <= 5 else ("mismatch" if c_t >= c_e else "search")
         counts[kind] += 1
         print(
             f"{i:3d} q={np.round(qt, 2)} err_deg={np.round(err, 1)} cost truth {c_t:6.1f} "
-            f"est {c_e:6.1f} | rms c/l/r/cap truth {np.round(group_rms(est, res_t, act_t), 2)} "
-            f"est {np.round(group_rms(est, res_e, act_e), 2)} {kind if kind != 'ok' else ''}"
+            f"est {c_e:6.1f} | rms c/l/r/cap truth {np.round(group_rms(solver, res_t, act_t), 2)} "
+            f"est {np.round(group_rms(solver, res_e, act_e), 2)} {kind if kind != 'ok' else ''}"
         )
     print("frames:", counts)
 

@@ -6,13 +6,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from poseflex_classic.flex.fit import _kernel as K
-from poseflex_classic.flex.fit.estimator import (
-    _HULL_TOL_PX,
-    _PAD,
-    SilhouetteFitEstimator,
-    clean_mask,
-    mask_signed_distance,
-)
+from poseflex_classic.flex.fit.solver import HULL_TOL_PX, SilhouetteSolver
+from poseflex_classic.flex.mask import PAD_PX, clean_mask, mask_signed_distance
 from poseflex_classic.flex.model.scene import default_scene
 from poseflex_classic.flex.sim.render import render_mask, render_mask_coarse
 
@@ -26,7 +21,8 @@ pose_st = st.tuples(st.floats(-1.6, 1.6), st.floats(-1.6, 1.6), st.floats(-0.6, 
 
 @pytest.fixture(scope="module")
 def est():
-    return SilhouetteFitEstimator(SCENE, use_skeleton=False)
+    """The fit's solver (the kernels' caller)."""
+    return SilhouetteSolver(SCENE)
 
 
 # ---------------------------------------------------------------- numpy references
@@ -42,6 +38,31 @@ def _bilinear_ref(img, u, v):
     f10, f11 = img[v0 + 1, u0], img[v0 + 1, u0 + 1]
     val = (1 - b) * ((1 - a) * f00 + a * f01) + b * ((1 - a) * f10 + a * f11)
     return val, (1 - b) * (f01 - f00) + b * (f11 - f10), (1 - a) * (f10 - f00) + a * (f11 - f01)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(3, 40), st.integers(3, 40))
+def test_bilinear_equals_scipy_map_coordinates_inside_the_clamp(seed, h, w):
+    # the kernel's lookup against scipy's linear interpolation (value) and central differences
+    # of it (gradient: the interpolant is linear along u and v inside a cell)
+    from scipy.ndimage import map_coordinates
+
+    rng = np.random.default_rng(seed)
+    img = rng.normal(0.0, 10.0, (h, w)).astype(np.float32)
+    u = rng.uniform(0.0, w - 1.001, 50)
+    v = rng.uniform(0.0, h - 1.001, 50)
+    # away from cell edges by more than the difference step, so both sides share the cell
+    u = np.clip(np.floor(u) + np.clip(u - np.floor(u), 0.01, 0.99), 0.0, w - 1.001)
+    v = np.clip(np.floor(v) + np.clip(v - np.floor(v), 0.01, 0.99), 0.0, h - 1.001)
+    got = np.array([K._bilinear(img, a, b) for a, b in zip(u, v, strict=True)])
+
+    def ref(uu, vv):
+        return map_coordinates(img.astype(float), [vv, uu], order=1, mode="nearest")
+
+    np.testing.assert_allclose(got[:, 0], ref(u, v), rtol=0, atol=1e-9)
+    e = 1e-6
+    np.testing.assert_allclose(got[:, 1], (ref(u + e, v) - ref(u - e, v)) / (2 * e), rtol=1e-6, atol=1e-4)
+    np.testing.assert_allclose(got[:, 2], (ref(u, v + e) - ref(u, v - e)) / (2 * e), rtol=1e-6, atol=1e-4)
 
 
 def _huber_ref(r, c):
@@ -67,8 +88,8 @@ def _capsule_ref(est, uv, half):
 
 
 def _residuals_ref(est, q, sdf, covered):
-    uv, Juv, half, J_half, r2, z = est.model.unpack(est._evaluate(q))
-    val, du, dv = _bilinear_ref(sdf, uv[0] + _PAD, uv[1] + _PAD)
+    uv, Juv, half, J_half, r2, z = est.model.unpack(est.evaluate(q))
+    val, du, dv = _bilinear_ref(sdf, uv[0] + PAD_PX, uv[1] + PAD_PX)
     M = est.model.n_samples
     res = val.astype(float)
     J = du[:, None] * Juv[0::2] + dv[:, None] * Juv[1::2]
@@ -81,9 +102,9 @@ def _residuals_ref(est, q, sdf, covered):
     hinge = one & (res < 0)
     res[hinge] = 0.0
     J[hinge] = 0.0
-    e = 0.5 * _PAD
+    e = 0.5 * PAD_PX
     near = (uv[0] >= -e) & (uv[0] <= W - 1 + e) & (uv[1] >= -e) & (uv[1] <= H - 1 + e)
-    ok = (z > 0.5) & (r2 < est._r2max) & near
+    ok = (z > 0.5) & (r2 < est.r2_max) & near
     act = ok.copy()
     act[:M] = ok[:M] & ok[M : 2 * M] & ok[2 * M : 3 * M]
     return res, J, act.astype(float)
@@ -96,16 +117,17 @@ def _residuals_ref(est, q, sdf, covered):
 @given(q=pose_st, obs=pose_st)
 def test_residuals_and_lm_pieces_match_numpy(est, q, obs):
     sdf = mask_signed_distance(render_mask_coarse(SCENE, obs))
-    x = est._evaluate(q)
-    covered = est._covered_exact(q, x)
-    res, J, act, _, _ = est._residuals(q, sdf, covered)
+    covered = est.covered(q)
+    r = est.residuals(q, sdf, covered=covered)
+    res, J, act = r.values, r.jacobian, r.active
+    np.testing.assert_array_equal(r.covered, covered)
     res_r, J_r, act_r = _residuals_ref(est, q, sdf, covered)
     np.testing.assert_allclose(res, res_r, atol=1e-9)
     np.testing.assert_allclose(J, J_r, atol=1e-7)
     np.testing.assert_array_equal(act, act_r)
-    c, w = est.huber_px, est._w
+    c, w = est.huber_px, est.weights
     cost_r = np.sum(w * act_r * _huber_ref(res_r, c)) + np.sum(w * (1 - act_r)) * 0.5 * c * c
-    assert est._cost(res, act) == pytest.approx(cost_r, rel=1e-12, abs=1e-9)
+    assert est.cost(res, act) == pytest.approx(cost_r, rel=1e-12, abs=1e-9)
     a = np.abs(res_r)
     wr = w * act_r * np.where(a <= c, 1.0, c / np.maximum(a, 1e-12))
     A, g = K.normal_equations(J, res, act, w, c)
@@ -121,24 +143,23 @@ def test_residuals_and_lm_pieces_match_numpy(est, q, obs):
 @settings(max_examples=25, deadline=None)
 @given(q=pose_st)
 def test_capsule_cover_matches_numpy(est, q):
-    x = est._evaluate(q)
-    uv = est.model.unpack(x)[0]
-    np.testing.assert_array_equal(est._covered(x), _capsule_ref(est, uv, est._half(x)))
+    uv, _, half, _, _, _ = est.model.unpack(est.evaluate(q))
+    np.testing.assert_array_equal(est.covered(q, exact=False), _capsule_ref(est, uv, half))
 
 
 def _batch_ref(est, Q, sdf):
     """The grid's costs: capsule cover for every point, only the image's margin gating."""
-    M, c, w = est.model.n_samples, est.huber_px, est._w
+    M, c, w = est.model.n_samples, est.huber_px, est.weights
     out = []
     for q in Q:
-        uv, _, half, _, _, _ = est.model.unpack(est._evaluate(q))
-        val = _bilinear_ref(sdf, uv[0] + _PAD, uv[1] + _PAD)[0]
+        uv, _, half, _, _, _ = est.model.unpack(est.evaluate(q))
+        val = _bilinear_ref(sdf, uv[0] + PAD_PX, uv[1] + PAD_PX)[0]
         inside = (uv[0] >= 0) & (uv[0] <= W - 1) & (uv[1] >= 0) & (uv[1] <= H - 1)
         one = _capsule_ref(est, uv, half) | ~inside
         one[:M] |= ~inside[M : 2 * M] | ~inside[2 * M : 3 * M]
         val[:M] += np.where(one[:M], 0.0, half)
         val[one & (val < 0)] = 0.0
-        e = 0.5 * _PAD
+        e = 0.5 * PAD_PX
         near = (uv[0] >= -e) & (uv[0] <= W - 1 + e) & (uv[1] >= -e) & (uv[1] <= H - 1 + e)
         near[:M] &= near[M : 2 * M] & near[2 * M : 3 * M]
         out.append(np.sum(w * near * _huber_ref(val, c)) + np.sum(w * ~near) * 0.5 * c * c)
@@ -153,7 +174,7 @@ def test_batch_costs_match_numpy(est):
         [rng.uniform(-1.5, 1.5, 40), rng.uniform(-1.5, 1.5, 40), rng.uniform(-0.5, 0.5, 40), rng.uniform(-3, 3, 40)]
     )
     Q[0] = obs
-    costs = est._score_batch(Q, sdf)
+    costs = est.score_poses(Q, sdf)
     np.testing.assert_allclose(costs, _batch_ref(est, Q, sdf), rtol=1e-6)
     assert np.argmin(costs) == 0
 
@@ -162,14 +183,13 @@ def test_hull_cover_agrees_with_the_rendered_mask(est):
     # the ring test of each edge point on the mask render_mask_coarse draws, against the hulls
     rng = np.random.default_rng(11)
     M = est.model.n_samples
-    ring = np.column_stack([est._ring_u, est._ring_v])
+    ring = est.cover_ring
     differ = total = hidden = 0
     for _ in range(60):
         q = np.array([rng.uniform(-1.6, 1.6), rng.uniform(-1.6, 1.6), rng.uniform(-0.6, 0.6), rng.uniform(-3.2, 3.2)])
-        x = est._evaluate(q)
-        fast = est._covered_exact(q, x)[M:]
-        uv = est.model.unpack(x)[0][:, M:]
-        m = render_mask_coarse(SCENE, q, n_rim=16, step_mm=1.0, grow_px=_HULL_TOL_PX)
+        fast = est.covered(q, exact=True)[M:]
+        uv = est.model.unpack(est.evaluate(q))[0][:, M:]
+        m = render_mask_coarse(SCENE, q, n_rim=16, step_mm=1.0, grow_px=HULL_TOL_PX)
         u = np.rint(uv[0, :, None] + ring[:, 0]).astype(int)
         v = np.rint(uv[1, :, None] + ring[:, 1]).astype(int)
         ok = (u >= 0) & (u < W) & (v >= 0) & (v < H)
@@ -181,7 +201,7 @@ def test_hull_cover_agrees_with_the_rendered_mask(est):
     assert differ <= 0.005 * total, (differ, total)
 
 
-def _sdf_ref(mask, pad=_PAD, border=3):
+def _sdf_ref(mask, pad=PAD_PX, border=3):
     """Both distance transforms on the whole padded image."""
     import cv2
 
@@ -217,6 +237,7 @@ def test_fit_does_not_depend_on_what_ran_before():
     import cv2
 
     from poseflex_classic.estimators import FlexFrame
+    from poseflex_classic.flex.fit.estimator import SilhouetteFitEstimator
     from poseflex_classic.flex.sim.simulate import simulate_frames
 
     frames = list(simulate_frames(SCENE, group="G3", n=2, seed=100))

@@ -9,17 +9,14 @@ from poseflex_classic.camera import project_points
 from poseflex_classic.estimators import FlexFrame, available, get_flex
 from poseflex_classic.flex.eval.metrics import flex_errors_deg
 from poseflex_classic.flex.fit.casadi_model import build_silhouette_model
-from poseflex_classic.flex.fit.estimator import (
-    SilhouetteFitEstimator,
-    clean_mask,
-    mask_signed_distance,
-    smooth_distance,
-)
+from poseflex_classic.flex.fit.estimator import SilhouetteFitEstimator
+from poseflex_classic.flex.mask import clean_mask, mask_signed_distance, smooth_distance
 from poseflex_classic.flex.model.arm import PCCPose, arm_frames
 from poseflex_classic.flex.model.scene import default_scene
 from poseflex_classic.flex.sim.render import render_mask
 
 SCENE = default_scene()
+H, W = SCENE.camera.shape
 # well-conditioned poses of G3's range (moderate bends, the bend plane not edge-on)
 POSES = [
     PCCPose((0.78, -0.35), -0.24, -0.76),
@@ -121,9 +118,9 @@ def test_solves_from_nearby_starts_meet_on_the_smoothed_distance_image(est, pose
     # (the spread of six solves from starts within 0.03 rad was 0.8-4.3 degrees in beta); on
     # the smoothed one they meet
     q = pose.as_array()
-    sdf = smooth_distance(mask_signed_distance(clean_mask(render_mask(SCENE, q))), est.sdf_smooth_px)
+    sdf = smooth_distance(mask_signed_distance(clean_mask(render_mask(SCENE, q))), est.solver.sdf_smooth_px)
     rng = np.random.default_rng(0)
-    sols = np.array([est._solve(q + rng.normal(0.0, 0.03, q.size), sdf)[0] for _ in range(6)])
+    sols = np.array([est.solver.solve(q + rng.normal(0.0, 0.03, q.size), sdf).q for _ in range(6)])
     spread = np.degrees(np.ptp(sols, axis=0))
     assert np.all(spread < 0.2), spread
 
@@ -157,10 +154,10 @@ def test_a_hidden_distal_bend_comes_out_straight_from_a_cold_start(est):
 
 
 def test_solver_built_once(est):
-    fn = est.model.silhouette
+    solver, fn = est.solver, est.solver.model.silhouette
     for pose in POSES[:2]:
         est.estimate(FlexFrame("x", mask=render_mask(SCENE, pose)))
-    assert est.model.silhouette is fn
+    assert est.solver is solver and est.solver.model.silhouette is fn
 
 
 def test_empty_and_tiny_masks_fail_cleanly(est):
@@ -170,20 +167,20 @@ def test_empty_and_tiny_masks_fail_cleanly(est):
     m = np.zeros((H, W), bool)
     m[100:105, 100:105] = True
     r = est.estimate(FlexFrame("t", mask=m))
-    assert not r.ok and r.status == "tiny-mask"
+    assert not r.ok and r.status == "no-arm"
     r = est.estimate(FlexFrame("w", mask=np.ones((10, 10), bool)))
-    assert not r.ok and r.status.startswith("mask-shape")
+    assert not r.ok and r.status == f"bad-frame: w: mask is 10x10, camera is {W}x{H}"
     r = est.estimate(FlexFrame("n"))
-    assert not r.ok and r.status == "no-mask"
+    assert not r.ok and r.status == "bad-frame: n: no mask"
 
 
 def test_solver_failure_becomes_failed_result(est, monkeypatch):
     def boom(*a, **k):
         raise np.linalg.LinAlgError("singular matrix")
 
-    monkeypatch.setattr(est, "_solve", boom)
+    monkeypatch.setattr(est.solver, "solve", boom)
     r = est.estimate(FlexFrame("x", mask=render_mask(SCENE, POSES[0])))
-    assert not r.ok and r.status.startswith("solver-failed")
+    assert not r.ok and r.status == "solver: singular matrix"
 
 
 def test_lost_edge_pixels_draw_no_outline_through_the_root():
@@ -202,14 +199,14 @@ def test_lost_edge_pixels_draw_no_outline_through_the_root():
     assert clean_mask(lost)[-5, 29]  # the hole that touched the lost strip is filled
 
 
-def test_sigma_scale_is_per_parameter():
+def test_sigma_scale_is_per_parameter(est):
     plain = SilhouetteFitEstimator(SCENE, sigma_scale=1.0)
-    default = SilhouetteFitEstimator(SCENE)
-    assert plain.sigma_scale.shape == (4,) and np.all(plain.sigma_scale == 1.0)
+    default = est
+    assert plain.solver.sigma_scale.shape == (4,) and np.all(plain.solver.sigma_scale == 1.0)
     mask = render_mask(SCENE, POSES[0])
     a = plain.estimate(FlexFrame("x", mask=mask))
     b = default.estimate(FlexFrame("x", mask=mask))
-    np.testing.assert_allclose(b.std / a.std, default.sigma_scale, rtol=1e-6)
+    np.testing.assert_allclose(b.std / a.std, default.solver.sigma_scale, rtol=1e-6)
 
 
 def _clean_mask_reference(mask, min_blob_px=60, border=3, max_hole_px=80):
@@ -258,22 +255,22 @@ def test_foreshortened_distal_edge_points_are_hidden(est):
     from poseflex_classic.flex.mask import clean_mask
 
     sdf = mask_signed_distance(clean_mask(render_mask(SCENE, q)))
-    M = est.model.n_samples
+    solver = est.solver
+    M = solver.model.n_samples
     edge = slice(M, 3 * M)
-    assert est.exact_cover
-    res, _, act, _, _ = est._residuals(q, sdf)
-    seen = res[edge][act[edge] > 0]
+    assert solver.exact_cover
+    r = solver.residuals(q, sdf)
+    seen = r.values[edge][r.active[edge] > 0]
     assert np.sqrt(np.mean(seen**2)) < 0.6 and np.abs(seen).max() < 2.0
-    res_c, _, act_c, _, _ = est._residuals(q, sdf, covered=est._covered(est._evaluate(q)))
-    assert np.abs(res_c[edge][act_c[edge] > 0]).max() > 4.0  # the capsule test alone misses them
+    rc = solver.residuals(q, sdf, covered=solver.covered(q, exact=False))
+    assert np.abs(rc.values[edge][rc.active[edge] > 0]).max() > 4.0  # the capsule test alone misses them
 
 
-def test_pixel_misfit_tells_apart_basins_the_outline_does_not():
+def test_pixel_misfit_tells_apart_basins_the_outline_does_not(est):
     truth = np.array([0.59, -0.79, 0.0, 1.58])
     other = np.array([0.61, 0.90, 0.0, 1.58])  # distal bend mirrored: outline costs nearly equal
-    est = SilhouetteFitEstimator(SCENE, use_skeleton=False)
     obs = render_mask(SCENE, truth)
-    assert est.pixel_misfit(truth, obs) + 50 < est.pixel_misfit(other, obs)
+    assert est.solver.pixel_misfit(truth, obs) + 50 < est.solver.pixel_misfit(other, obs)
 
 
 @pytest.mark.parametrize("q", [POSES[0].as_array(), np.array([0.6, -0.8, 0.2, 1.6]), np.array([0.2, 0.1, 0.0, 0.0])])
@@ -284,7 +281,7 @@ def test_pixel_misfit_on_the_box_is_the_whole_image_sum(est, q):
     obs = render_mask(SCENE, np.array([0.59, -0.79, 0.0, 1.58]))
     obs[:40, :40] = True  # observed pixels far from the arm count too
     whole = float(np.abs(render_coverage(SCENE, q, supersample=2, n_rim=24, step_mm=0.5) - obs).sum())
-    assert est.pixel_misfit(q, obs) == pytest.approx(whole, rel=1e-5)
+    assert est.solver.pixel_misfit(q, obs) == pytest.approx(whole, rel=1e-5)
 
 
 @pytest.mark.parametrize(
@@ -304,15 +301,15 @@ def test_escalation_recovers_a_roll_every_start_missed(est, q):
     assert np.all(err < 2.0), err
 
 
-def test_skeleton_runs_only_when_the_grid_fits_poorly(monkeypatch):
+def test_skeleton_runs_only_when_the_grid_fits_poorly(est, monkeypatch):
     calls = []
-    est = SilhouetteFitEstimator(SCENE)
-    orig = est._skeleton_starts
-    monkeypatch.setattr(est, "_skeleton_starts", lambda frame: calls.append(1) or orig(frame))
+    orig = est.skeleton_starts
+    monkeypatch.setattr(est, "skeleton_starts", lambda frame: calls.append(1) or orig(frame))
     mask = render_mask(SCENE, POSES[0])
     r = est.estimate(FlexFrame("x", mask=mask))
     assert r.ok and r.extras["rms_px"] < 1.2 and not calls  # clean: the grid's fit is good
-    est.skip_skeleton_px = 0.0  # every grid fit counts as poor: the skeleton's starts compete
+    # every grid fit counts as poor: the skeleton's starts compete
+    monkeypatch.setattr(est.solver, "skip_skeleton_px", 0.0)
     r2 = est.estimate(FlexFrame("x", mask=mask))
     assert r2.ok and calls
     err = flex_errors_deg(POSES[0].as_array()[None], r2.pose.as_array()[None])[0]

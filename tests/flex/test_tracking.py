@@ -8,18 +8,17 @@ import pytest
 
 from poseflex_classic.estimators import FlexFrame, FlexResult, available, get_flex
 from poseflex_classic.flex.eval.metrics import flex_errors_deg
+from poseflex_classic.flex.mask import signed_distance_crop
 from poseflex_classic.flex.model.arm import PCCPose, canonical_array
 from poseflex_classic.flex.model.scene import default_scene
 from poseflex_classic.flex.sim.render import render_mask
 from poseflex_classic.flex.sim.sequence import plan_sequence, sample_trajectory, simulate_sequence
-from poseflex_classic.flex.track.estimator import (
-    BranchTracker,
-    Measurement,
+from poseflex_classic.flex.track.branches import BranchTracker, Measurement
+from poseflex_classic.flex.track.estimator import TrackingEstimator
+from poseflex_classic.flex.track.kalman import (
     PoseTracker,
-    TrackingEstimator,
     align_measurement,
     filter_measurements,
-    signed_distance_crop,
     smooth_states,
 )
 
@@ -284,9 +283,9 @@ def test_a_bend_the_masks_do_not_show_keeps_its_uncertainty(scene, tracker):
 
 def test_a_parameter_without_a_sigma_is_measured_loosely_and_an_unresolved_one_not_at_all(tracker):
     pose = PCCPose.from_array([0.5, 0.2, 0.0, 1.0])
-    unreported = tracker._measurement(FlexResult(pose, "ok", 1.0, None, {"rms_px": 0.5}))
+    unreported = tracker.as_measurement(FlexResult(pose, "ok", 1.0, None, {"rms_px": 0.5}))
     np.testing.assert_allclose(np.sqrt(np.diag(unreported.R)), tracker.unresolved_sigma)
-    unresolved = tracker._measurement(FlexResult(pose, "ok", 1.0, np.radians([1, np.inf, 1, 1]), {"rms_px": 0.5}))
+    unresolved = tracker.as_measurement(FlexResult(pose, "ok", 1.0, np.radians([1, np.inf, 1, 1]), {"rms_px": 0.5}))
     sd = np.sqrt(np.diag(unresolved.R))
     assert sd[1] > 10.0 and np.all(sd[[0, 2, 3]] < np.radians(2.0)), sd
 
@@ -333,7 +332,7 @@ def test_cli_sequence_same_bytes_and_track_smooth(tmp_path, capsys):
     assert len(table.frames) == 5 and np.all(np.isfinite(table.q)) and np.all(np.isfinite(table.std))
     assert set(table.status) <= {"ok", "predicted"} and "predicted" in table.status
     assert main(["estimate", "flex", str(a), "--method", "fit", "--smooth", "--no-progress"]) == 2
-    assert "does not take smooth" in capsys.readouterr().err
+    assert "cannot smooth" in capsys.readouterr().err
     # a video of the same frames, through the CLI
     scene_yaml = a / "scene.yaml"
     video = tmp_path / "clip.avi"

@@ -408,7 +408,7 @@ def damped_step(A, g, lam, q, lower, upper):
 
 @njit(cache=True)
 def exact_cover(x, rims, P, M, nq, own, n_disc, margin, ring_u, ring_v, W, H, tol, near_mm, r2_rims):
-    """The covered flags of :meth:`SilhouetteFitEstimator._covered_exact` in one call.
+    """The covered flags of :meth:`poseflex_classic.flex.fit.solver.SilhouetteSolver.covered` in one call.
 
     ``x`` is the silhouette model's packed output (``2 P`` pixel coordinates, their Jacobian,
     then the ``M`` half-widths), ``rims`` the rim model's (``u``, ``v``, ``r^2`` and ``z`` of

@@ -36,7 +36,14 @@ import numpy as np
 
 from ..model.scene import Scene
 
-__all__ = ["SilhouetteModel", "build_rim_model", "build_silhouette_model", "ca_sinc"]
+__all__ = [
+    "SilhouetteModel",
+    "arm_points_symbolic",
+    "build_rim_model",
+    "build_silhouette_model",
+    "ca_sinc",
+    "project_symbolic",
+]
 
 _SINC_SWITCH = 1e-3
 
@@ -104,7 +111,7 @@ def arm_points_symbolic(arm, q, s):
     return pts, tans
 
 
-def _distort(camera, X):
+def project_symbolic(camera, X):
     """Pixel of camera-frame point ``X`` (3, 1) through OpenCV's model; also r^2 and z."""
     k = np.zeros(8)
     d = camera.dist
@@ -272,8 +279,8 @@ def build_silhouette_model(
     # tip cap: the end-disc rim point farthest along the arm's image direction
     c_tip = centres[-1]
     t_tip = Rc @ tans[-1]
-    uv_tip, _, _ = _distort(cam, c_tip)
-    uv_back, _, _ = _distort(cam, c_tip - 1.0 * t_tip)
+    uv_tip, _, _ = project_symbolic(cam, c_tip)
+    uv_back, _, _ = project_symbolic(cam, c_tip - 1.0 * t_tip)
     tau = uv_tip - uv_back
     tau = tau / _safe_norm(tau)
     zt = ca.fmax(c_tip[2], 1e-3)
@@ -283,7 +290,7 @@ def build_silhouette_model(
     points3 = [*centres, *lefts, *rights, cap]
     uv, r2, z = [], [], []
     for X in points3:
-        a, b, c_ = _distort(cam, X)
+        a, b, c_ = project_symbolic(cam, X)
         uv.append(a)
         r2.append(b)
         z.append(c_)
@@ -344,7 +351,7 @@ def build_rim_model(scene: Scene, *, n_rim: int = 16, step_mm: float = 1.0, comp
         c = Rc @ p + tc
         normal = ca.cross(binormal, Rc @ t)
         for ak in a:
-            uv, r2, z = _distort(cam, c + rr * (float(np.cos(ak)) * normal + float(np.sin(ak)) * binormal))
+            uv, r2, z = project_symbolic(cam, c + rr * (float(np.cos(ak)) * normal + float(np.sin(ak)) * binormal))
             us.append(uv[0])
             vs.append(uv[1])
             r2s.append(r2)

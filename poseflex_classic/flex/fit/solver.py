@@ -1,0 +1,801 @@
+"""The silhouette fit's solver: the compiled model of one scene and everything that fits it to a mask.
+
+:class:`SilhouetteSolver` is built once per scene (the CasADi model and its kernels are compiled
+in its constructor) and then fits poses to distance images of masks (:mod:`poseflex_classic.flex.mask`,
+outside > 0, in pixels). Its results are :class:`FitSolution` objects. The public steps are the
+ones an estimator or a tracker composes:
+
+- :meth:`~SilhouetteSolver.distance_image` (the whole padded image, raw: what the cold search
+  scores) and :meth:`~SilhouetteSolver.local_distance_image` (cropped to the mask and smoothed:
+  what warm solves use);
+- :meth:`~SilhouetteSolver.solve`: bounded Levenberg-Marquardt from one start (a warm solve);
+  :meth:`~SilhouetteSolver.refine`: a full solve from a short run's end, kept when it is better;
+- :meth:`~SilhouetteSolver.grid_starts` (the best distinct poses of the coarse grid, scored in one
+  batched call by :meth:`~SilhouetteSolver.score_poses`) and
+  :meth:`~SilhouetteSolver.refine_distinct` (the best distinct short runs, refined);
+- :meth:`~SilhouetteSolver.cold_search`: the whole cold search (grid, optional extra starts such
+  as the skeleton's, bend rescans, escalation, choice by rendered mask, final polish);
+- :meth:`~SilhouetteSolver.sigma` (the one-sigma per parameter) and
+  :meth:`~SilhouetteSolver.pixel_misfit` (pixels where the rendered and observed masks differ).
+
+The residuals, costs and the cover tests are in :mod:`poseflex_classic.flex.fit.estimator`'s module
+docstring; the compiled kernels in :mod:`poseflex_classic.flex.fit._kernel`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from typing import ClassVar
+
+import cv2
+import numpy as np
+
+from ..base import OK, solver_failed
+from ..mask import PAD_PX, _mask_box, mask_signed_distance, signed_distance_crop, smooth_distance
+from ..model.arm import PCCPose
+from ..sim.render import _NEAR_MM, render_coverage_box
+from . import _kernel as _k
+from .casadi_model import build_rim_model, build_silhouette_model
+
+__all__ = ["HULL_TOL_PX", "SHORT_ITER", "FitSolution", "Residuals", "SilhouetteSolver", "poses_close"]
+
+_PAD = PAD_PX
+_TWO_PI = 2.0 * math.pi
+#: The self-occlusion test counts a pixel as inside the model's silhouette within this distance of
+#: it: half a pixel (0.0, the exact silhouette, cost 10 points of beta Acc5 on G3 seed 100;
+#: 0.5 is what OpenCV's fill drew before the renderer took out its overfill).
+HULL_TOL_PX = 0.5
+#: Levenberg-Marquardt iterations of a short run (a start's first look at its basin).
+SHORT_ITER = 6
+
+
+@dataclass(frozen=True, eq=False)
+class FitSolution:
+    """One solve's result.
+
+    Attributes
+    ----------
+    q : (n + 2,) ndarray
+        The pose as solved (bends, yaw, roll; not canonical, roll not wrapped).
+    cost : float
+        Huber cost of the residuals (plus the bends' prior when the solve carried it).
+    rms_px : float
+        Weighted RMS residual over the active points (px; NaN when none is active).
+    iterations : int
+        Levenberg-Marquardt iterations.
+    residuals : (R,) ndarray
+        The data's residuals at ``q`` (px), see :class:`Residuals`.
+    jacobian : (R, n + 2) ndarray
+    active : (R,) ndarray
+        1.0 where a residual counts, 0.0 where its point is gated out.
+    status : str
+        ``"ok"``, or ``solver: non-finite`` when the solve left the finite numbers.
+    sigma : (n + 2,) ndarray, optional
+        One-sigma per parameter (rad), set by :meth:`SilhouetteSolver.with_sigma`.
+    misfit : float, optional
+        Pixels where the rendered and observed masks differ, where the search computed it.
+    """
+
+    q: np.ndarray
+    cost: float
+    rms_px: float
+    iterations: int
+    residuals: np.ndarray
+    jacobian: np.ndarray
+    active: np.ndarray
+    status: str = OK
+    sigma: np.ndarray | None = None
+    misfit: float | None = None
+
+    @property
+    def ok(self) -> bool:
+        """True when the pose and the cost are finite."""
+        return self.status == OK
+
+    @property
+    def pose(self) -> PCCPose:
+        """:attr:`q` as a pose (canonical form: ``pose.canonical()``)."""
+        return PCCPose.from_array(self.q)
+
+    @property
+    def n_active(self) -> int:
+        """Number of active residuals."""
+        return int(self.active.sum())
+
+
+@dataclass(frozen=True, eq=False)
+class Residuals:
+    """The residuals of a pose against a distance image (:meth:`SilhouetteSolver.residuals`).
+
+    Rows: ``M`` backbone centres, ``M`` left and ``M`` right edge points, the tip cap.
+
+    Attributes
+    ----------
+    values : (3 M + 1,) ndarray
+        Residuals (px).
+    jacobian : (3 M + 1, n + 2) ndarray
+    active : (3 M + 1,) ndarray
+        1.0 where a residual counts.
+    covered : (3 M + 1,) bool ndarray
+        Points the model's own tube hides (one-sided residuals).
+    packed : ndarray
+        The model's output at the pose (:meth:`SilhouetteModel.unpack` splits it).
+    """
+
+    values: np.ndarray
+    jacobian: np.ndarray
+    active: np.ndarray
+    covered: np.ndarray
+    packed: np.ndarray
+
+
+def poses_close(a, b, tol: float = 0.5) -> bool:
+    """Whether poses ``a`` and ``b`` differ by less than ``tol`` in every parameter (the roll,
+    last, wrapped as :func:`poseflex_classic.flex.model.arm.wrap_angle` does). In plain Python: it runs
+    thousands of times per frame on four numbers.
+
+    >>> poses_close(np.array([0.1, 0.0, 0.0, 3.1]), np.array([0.2, 0.0, 0.0, -3.1]))
+    True
+    """
+    a, b = a.tolist(), b.tolist()
+    for x, y in zip(a[:-1], b[:-1], strict=True):
+        if not abs(x - y) < tol:
+            return False
+    return abs(math.pi - (math.pi - (a[-1] - b[-1])) % _TWO_PI) < tol
+
+
+_close = poses_close
+
+
+class SilhouetteSolver:
+    """The silhouette fit's model of one scene and its solver (built once, reused per frame).
+
+    Parameters
+    ----------
+    scene : Scene
+    n_samples : int
+        Backbone samples of the model (the symbolic model is built once, here).
+    huber_px : float
+        Huber threshold of the residuals (px).
+    max_iter : int
+        Levenberg-Marquardt iterations per start.
+    n_starts : int
+        Cold-start candidates refined (from the coarse grid).
+    n_finish : int
+        Distinct candidates (best after the short runs) that are refined to convergence.
+    sigma_scale : float or (n + 2,) array_like
+        Factor on the Gauss-Newton one-sigma per parameter (see
+        :mod:`poseflex_classic.flex.fit.estimator`). The default was fitted for the default scene's
+        two-segment arm on boundary-noise masks from held-out seeds
+        (``benchmarks/calibrate_sigma.py``: the 68th percentile of ``|error| / sigma``); for
+        another number of segments its median is used.
+    cover_margin_px : float
+        A point counts as hidden by the model's own tube this far inside its silhouette.
+    centre_weight, cap_weight : float
+        Weights of the backbone-centre residuals and of the tip cap's (the edge points weigh 1).
+    rescan_bends : tuple of float
+        Values the distal bends restart from, around the best cold solution (empty: none).
+    skip_grid_px : float
+        Without ``grid_first``: when the fit from the extra (skeleton) starts has an RMS residual
+        below this, the coarse grid of starts is skipped (0: never).
+    exact_cover : bool
+        Decide which edge points the model's own tube hides from the model's silhouette
+        (:meth:`covered`) rather than from capsules around the backbone.
+    select_ratio : float
+        Distinct basins whose cost is within this factor of the lowest are told apart by their
+        rendered masks (:meth:`pixel_misfit`).
+    n_escalate, escalate_misfit : float
+        When the cold pick's rendered mask differs from the observed one in more than
+        ``escalate_misfit`` times the mask's area, ``n_escalate`` further grid starts are tried.
+    step_tol, cost_rtol : float
+        A solve stops when the largest parameter step (rad) falls below ``step_tol`` or a step
+        lowers the cost by less than ``cost_rtol`` times the cost.
+    grid_first : bool
+        Start the cold search from the coarse grid and try the extra starts only when that fits
+        worse than ``skip_skeleton_px`` (the default); otherwise the extra starts come first.
+    skip_skeleton_px : float
+        With ``grid_first``: the RMS residual (px) below which the extra starts are not tried.
+    sdf_smooth_px : float
+        Gaussian blur (px) of the mask's distance image for warm solves and the cold search's
+        final polish (:func:`~poseflex_classic.flex.mask.smooth_distance`).
+    bend_prior : float
+        Weight (px^2 per rad^2 of cost) of the prior pulling the bends toward straight, in solves
+        with ``prior=True`` (0 turns it off).
+    """
+
+    #: option name -> default (what :class:`SilhouetteFitEstimator` passes on)
+    DEFAULTS: ClassVar[dict] = {
+        "n_samples": 32,
+        "huber_px": 1.5,
+        "max_iter": 25,
+        "n_starts": 4,
+        "n_finish": 2,
+        "sigma_scale": (5.35, 5.55, 3.18, 3.92),
+        "cover_margin_px": 1.0,
+        "centre_weight": 0.5,
+        "cap_weight": 3.0,
+        "rescan_bends": (-0.7, 0.7),
+        "skip_grid_px": 0.6,
+        "exact_cover": True,
+        "select_ratio": 1.6,
+        "n_escalate": 8,
+        "escalate_misfit": 0.08,
+        "step_tol": 1e-4,
+        "cost_rtol": 0.0,
+        "grid_first": True,
+        "skip_skeleton_px": 1.2,
+        "sdf_smooth_px": 0.7,
+        "bend_prior": 0.01,
+    }
+
+    def __init__(self, scene, **settings) -> None:
+        unknown = sorted(set(settings) - set(self.DEFAULTS))
+        if unknown:
+            raise TypeError(f"SilhouetteSolver has no setting {', '.join(map(repr, unknown))}")
+        o = {**self.DEFAULTS, **settings}
+        self.scene = scene
+        self.n = scene.arm.n_segments
+        self._nq = self.n + 2
+        self._set_search(o)
+        self._build_model(o)
+        self._build_cover_tests()
+
+    # ------------------------------------------------------------------ set-up
+
+    def _set_search(self, o) -> None:
+        """Check and store the settings of the solves and of the cold search."""
+        if o["n_samples"] < 4:
+            raise ValueError(f"n_samples must be >= 4, got {o['n_samples']}")
+        if o["huber_px"] <= 0:
+            raise ValueError(f"huber_px must be > 0, got {o['huber_px']}")
+        if o["sdf_smooth_px"] < 0:
+            raise ValueError(f"sdf_smooth_px must be >= 0, got {o['sdf_smooth_px']}")
+        if o["bend_prior"] < 0:
+            raise ValueError(f"bend_prior must be >= 0, got {o['bend_prior']}")
+        self.huber_px = float(o["huber_px"])
+        self.max_iter = int(o["max_iter"])
+        self.n_starts = int(o["n_starts"])
+        self.n_finish = int(o["n_finish"])
+        scale = np.asarray(o["sigma_scale"], dtype=float)
+        if scale.ndim == 1 and scale.size != self._nq:
+            scale = np.full(self._nq, float(np.median(scale)))
+        self.sigma_scale = np.broadcast_to(scale, (self._nq,)).copy()
+        self.cover_margin_px = float(o["cover_margin_px"])
+        self.rescan_bends = tuple(float(b) for b in o["rescan_bends"])
+        self.skip_grid_px = float(o["skip_grid_px"])
+        self.exact_cover = bool(o["exact_cover"])
+        self.select_ratio = float(o["select_ratio"])
+        self.n_escalate = int(o["n_escalate"])
+        self.escalate_misfit = float(o["escalate_misfit"])
+        self.step_tol = float(o["step_tol"])
+        self.cost_rtol = float(o["cost_rtol"])
+        self.grid_first = bool(o["grid_first"])
+        self.skip_skeleton_px = float(o["skip_skeleton_px"])
+        self.sdf_smooth_px = float(o["sdf_smooth_px"])
+        self.bend_prior = float(o["bend_prior"])
+        arm = self.scene.arm
+        self.lower = np.array([-arm.bend_limit] * self.n + [-arm.yaw_limit, -np.inf])
+        self.upper = np.array([arm.bend_limit] * self.n + [arm.yaw_limit, np.inf])
+        #: (G, n + 2) the coarse grid of cold starts
+        self.grid = self._start_grid()
+
+    def _build_model(self, o) -> None:
+        """Compile the silhouette model (one pose and the grid's batch) and its evaluators."""
+        self.model = build_silhouette_model(self.scene, n_samples=o["n_samples"], n_batch=len(self.grid))
+        M = self.model.n_samples
+        #: (3 M + 1,) weights of the residuals: centres, left and right edges, the tip cap
+        self.weights = np.concatenate([np.full(M, o["centre_weight"]), np.ones(2 * M), [o["cap_weight"]]])
+        self._w = self.weights
+        self._buffers = []
+        self._evaluate = self._make_evaluator(self.model.silhouette)
+        self._evaluate_batch = self._make_batch_evaluator()
+        H, W = self.scene.camera.shape
+        self._W, self._H = W, H
+        #: points whose normalised squared radius exceeds this are gated out (the lens model ends)
+        self.r2_max = 0.95 * self.scene.camera.max_valid_radius() ** 2
+
+    def _build_cover_tests(self) -> None:
+        """The disc rims of the exact self-occlusion test and the ring each point is tested on."""
+        M = self.model.n_samples
+        # the backbone sample of each point (its neighbouring capsules do not hide it)
+        self._own = np.concatenate([np.arange(M)] * 3 + [[M - 1]]).astype(np.int64)
+        a = np.linspace(0.0, 2.0 * np.pi, 8, endpoint=False)
+        self._ring_u = np.cos(a) * (self.cover_margin_px + 1.0)
+        self._ring_v = np.sin(a) * (self.cover_margin_px + 1.0)
+        rims, self._n_disc = build_rim_model(self.scene, n_rim=16, step_mm=1.0)
+        self._evaluate_rims = self._make_evaluator(rims)
+        self._r2_rims = (0.98 * self.scene.camera.max_valid_radius()) ** 2
+
+    @property
+    def cover_ring(self) -> np.ndarray:
+        """(8, 2) offsets (px) of the ring of pixel centres an edge point is tested on."""
+        return np.column_stack([self._ring_u, self._ring_v])
+
+    def _make_evaluator(self, fn):
+        """Evaluate ``fn`` (one input, one output) through CasADi's zero-copy buffer, dense."""
+        try:
+            buf, ev = fn.buffer()
+        except (AttributeError, RuntimeError, NotImplementedError):
+            return lambda q: np.asarray(fn(q), dtype=float).ravel()
+        q_in = np.zeros(fn.nnz_in(0))
+        out = np.zeros(fn.nnz_out(0))
+        buf.set_arg(0, memoryview(q_in))
+        buf.set_res(0, memoryview(out))
+        sp = fn.sparsity_out(0)
+        rows = np.asarray(sp.row(), dtype=np.int64)
+        size = sp.size1()
+        self._buffers.append((buf, q_in, out))  # keep the memory the buffer points into alive
+
+        def evaluate(q):
+            q_in[:] = q
+            ev()
+            return _k.scatter(out, rows, size)
+
+        return evaluate
+
+    def _make_batch_evaluator(self):
+        """``Q (B, n + 2) -> (uv (2 P, B), half (M, B))`` of the batched model, through its buffer.
+
+        The arrays returned are overwritten by the next call.
+        """
+        fn = self.model.silhouette_batch
+        B = self.model.n_batch
+        try:
+            buf, ev = fn.buffer()
+            if not (fn.sparsity_out(0).is_dense() and fn.sparsity_out(1).is_dense()):
+                raise NotImplementedError
+        except (AttributeError, RuntimeError, NotImplementedError):
+            return lambda Q: tuple(np.asarray(x, dtype=float) for x in fn(np.asarray(Q).T))
+        q_in = np.zeros(fn.nnz_in(0))
+        uv, half = np.zeros(fn.nnz_out(0)), np.zeros(fn.nnz_out(1))
+        buf.set_arg(0, memoryview(q_in))
+        buf.set_res(0, memoryview(uv))
+        buf.set_res(1, memoryview(half))
+        self._buffers.append((buf, q_in, uv, half))
+
+        def evaluate(Q):
+            q_in[:] = np.asarray(Q, dtype=float).ravel()  # (B, n + 2) row-major is (n + 2, B) column-major
+            ev()
+            return uv.reshape(B, -1).T, half.reshape(B, -1).T
+
+        return evaluate
+
+    def _start_grid(self) -> np.ndarray:
+        n = self.n
+        rolls = np.linspace(-np.pi, np.pi, 16, endpoint=False)
+        b1 = (0.35, 0.85)
+        b2 = (-0.6, 0.0, 0.6) if n > 1 else (None,)
+        rows = []
+        for d in rolls:
+            for a in b1:
+                for b in b2:
+                    bends = [a] + ([b] * (n - 1) if b is not None else [])
+                    rows.append([*bends, 0.0, d])
+        return np.array(rows)
+
+    # ------------------------------------------------------------------ residuals
+
+    def _covered_capsules(self, x):
+        """Points the model's own tube hides by the capsule test, from the packed output ``x``.
+
+        A point is hidden when it falls inside a capsule of another part of the projected tube
+        (radius: the half-width less ``cover_margin_px``; the capsules next to its own sample do
+        not count).
+        """
+        M, P = self.model.n_samples, self.model.n_points
+        u, v = x[0 : 2 * P : 2], x[1 : 2 * P : 2]
+        cu, cv = u[:M].copy(), v[:M].copy()
+        return _k.capsule_cover(u.copy(), v.copy(), self._own, cu, cv, self._half(x), self.cover_margin_px)
+
+    def _half(self, x):
+        P, M = self.model.n_points, self.model.n_samples
+        o = 2 * P + 2 * P * self._nq
+        return x[o : o + M].copy()
+
+    def _covered_exact(self, q, x):
+        """Points hidden by the model's own silhouette, without drawing it.
+
+        The capsule test of :meth:`_covered_capsules` is kept for the backbone centres (whose residual
+        needs the half-width along the axis). For the edge points and the tip cap it misses
+        where the tube is foreshortened (the arm bending away from or toward the camera): the
+        distal edge points then lie well inside the silhouette of nearer parts and must only be
+        inside the mask. Here an edge point is hidden when every pixel centre on a ring of
+        radius ``cover_margin_px + 1`` around it lies in the model's silhouette at the pose: the
+        union of the convex hulls of consecutive disc rims (1 mm apart, 16 points each, the
+        pieces :func:`poseflex_classic.flex.sim.render.render_mask_coarse` fills), tested in
+        :func:`poseflex_classic.flex.fit._kernel.hull_cover` (about 0.15 ms with the rims), grown by
+        ``HULL_TOL_PX``. It agrees with the ring test on that mask rendered with the same growth
+        for 99.9 % of the points of random poses.
+        """
+        return _k.exact_cover(
+            x,
+            self._evaluate_rims(q),
+            self.model.n_points,
+            self.model.n_samples,
+            self._nq,
+            self._own,
+            self._n_disc,
+            self.cover_margin_px,
+            self._ring_u,
+            self._ring_v,
+            self._W,
+            self._H,
+            HULL_TOL_PX,
+            _NEAR_MM,
+            self._r2_rims,
+        )
+
+    def _residuals(self, q, sdf, covered=None, x=None):
+        """Residuals, Jacobian, active flags, the covered flags used and the model's output ``x``
+        at ``q`` (evaluated unless given)."""
+        if x is None:
+            x = self._evaluate(q)
+        if covered is None:
+            covered = self._covered_exact(q, x) if self.exact_cover else self._covered_capsules(x)
+        res, J, act = _k.residuals(
+            x, self._nq, self.model.n_samples, sdf, covered, self._W, self._H, float(_PAD), self.r2_max
+        )
+        return res, J, act, covered, x
+
+    def _cost(self, res, act):
+        """Huber cost over the active points, plus a fixed charge per inactive point."""
+        return _k.huber_cost(res, act, self._w, self.huber_px)
+
+    def score_poses(self, Q, sdf) -> np.ndarray:
+        """Costs of many poses ``Q (N, n + 2)`` on ``sdf`` in batched calls, without solving.
+
+        Cheaper than the residuals: capsule cover for every point, only the image's margin gating.
+        """
+        B = self.model.n_batch
+        costs = np.empty(len(Q))
+        for k in range(0, len(Q), B):
+            chunk = Q[k : k + B]
+            m = len(chunk)
+            if m < B:
+                chunk = np.vstack([chunk, np.repeat(chunk[-1:], B - m, axis=0)])
+            uvf, half = self._evaluate_batch(chunk)
+            cost = _k.batch_costs(
+                uvf, half, sdf, self._w, self.huber_px, self._W, self._H, float(_PAD), self.cover_margin_px
+            )
+            costs[k : k + m] = cost[:m]
+        return costs
+
+    # ------------------------------------------------------------------ solver
+
+    def _prior(self, q):
+        """The bends' prior term toward straight: its cost and gradient (bends only)."""
+        d = q[: self.n]
+        return 0.5 * self.bend_prior * float(d @ d), self.bend_prior * d
+
+    def solve(self, q0, sdf, *, max_iter: int | None = None, prior: bool = False) -> FitSolution:
+        """Bounded Levenberg-Marquardt on the Huber cost from the start ``q0`` (a warm solve).
+
+        Parameters
+        ----------
+        q0 : (n + 2,) array_like
+            The start (clipped to the pose limits).
+        sdf : (H + 2 PAD_PX, W + 2 PAD_PX) float32 ndarray
+            A distance image (:meth:`distance_image`, :meth:`local_distance_image`).
+        max_iter : int, optional
+            Iterations per pass (``max_iter`` of the solver; :data:`SHORT_ITER` for a short run).
+        prior : bool
+            Include the bends' prior (below).
+
+        Returns
+        -------
+        FitSolution
+            Without ``sigma`` (:meth:`with_sigma` adds it).
+
+        Notes
+        -----
+        With ``prior`` (and ``bend_prior > 0``), the cost includes the bends' prior
+        ``bend_prior / 2 |bends|^2`` (rad): a bend the mask does not show then goes straight
+        instead of staying where the solve started. The residuals and the Jacobian are the
+        data's alone.
+        """
+        max_iter = self.max_iter if max_iter is None else max_iter
+        c = self.huber_px
+        w = self._w
+        prior = prior and self.bend_prior > 0
+        n = self.n
+        q = np.clip(np.asarray(q0, dtype=float), self.lower, self.upper)
+        res, J, act, cov, x = self._residuals(q, sdf)
+        pc, pg = self._prior(q) if prior else (0.0, None)
+        cost = self._cost(res, act) + pc
+        lam = 1e-2
+        it = 0
+        for _outer in range(3):
+            for _ in range(max_iter):
+                it += 1
+                A, g = _k.normal_equations(J, res, act, w, c)
+                if prior:
+                    A[range(n), range(n)] += self.bend_prior
+                    g[:n] += pg
+                improved = False
+                for _try in range(6):
+                    try:
+                        q_new = _k.damped_step(A, g, lam, q, self.lower, self.upper)
+                    except np.linalg.LinAlgError:
+                        lam *= 10
+                        continue
+                    res_n, J_n, _, _, x_n = self._residuals(q_new, sdf, cov)
+                    pc_n, pg_n = self._prior(q_new) if prior else (0.0, None)
+                    cost_n = self._cost(res_n, act) + pc_n
+                    if cost_n < cost:
+                        step = float(np.abs(q_new - q).max())
+                        gain = cost - cost_n
+                        q, res, J, cost, pg, x = q_new, res_n, J_n, cost_n, pg_n, x_n
+                        lam = max(lam / 3, 1e-6)
+                        improved = True
+                        break
+                    lam *= 4
+                if not improved or step < self.step_tol or gain < self.cost_rtol * cost:
+                    break
+            # re-gate: the set of points in the image may change with the pose
+            res_g, J_g, act_new, cov_new, _ = self._residuals(q, sdf, x=x)
+            if np.array_equal(act_new, act) and np.array_equal(cov_new, cov):
+                break
+            res, J, act, cov = res_g, J_g, act_new, cov_new
+            pc, pg = self._prior(q) if prior else (0.0, None)
+            cost = self._cost(res, act) + pc
+        return self._solution(q, cost, res, J, act, it)
+
+
+    def _solution(self, q, cost, res, J, act, iterations) -> FitSolution:
+        """A :class:`FitSolution` of a solve's end state (its RMS residual computed here)."""
+        with np.errstate(invalid="ignore", divide="ignore"):  # nothing active: a NaN RMS
+            rms = float(np.sqrt(np.sum(act * self._w * res**2) / np.sum(act * self._w)))
+        status = OK if np.all(np.isfinite(q)) and np.isfinite(cost) else solver_failed("non-finite")
+        return FitSolution(q, cost, rms, iterations, res, J, act, status)
+
+    # ------------------------------------------------------------------ public
+
+    def evaluate(self, q) -> np.ndarray:
+        """The compiled model's packed output at pose ``q`` (:meth:`SilhouetteModel.unpack` splits it).
+
+        The array is the solver's own buffer's copy; it stays valid after the next call.
+        """
+        return self._evaluate(np.asarray(q, dtype=float))
+
+    def covered(self, q, *, exact: bool | None = None) -> np.ndarray:
+        """``(3 M + 1,)`` flags of the points the model's own tube hides at pose ``q``.
+
+        ``exact`` (default: the solver's ``exact_cover``) tests the edge points and the tip cap
+        against the model's silhouette; otherwise every point is tested against capsules.
+        """
+        q = np.asarray(q, dtype=float)
+        x = self._evaluate(q)
+        exact = self.exact_cover if exact is None else exact
+        return self._covered_exact(q, x) if exact else self._covered_capsules(x)
+
+    def residuals(self, q, sdf, *, covered=None) -> Residuals:
+        """The residuals of pose ``q`` on the distance image ``sdf`` (``covered`` decided at ``q``
+        unless given)."""
+        res, J, act, cov, x = self._residuals(np.asarray(q, dtype=float), sdf, covered)
+        return Residuals(res, J, act, cov, x)
+
+    def cost(self, res, act) -> float:
+        """Huber cost of residuals ``res`` over the active ones ``act``, plus a fixed charge
+        ``huber_px^2 / 2`` (weighted) per inactive point."""
+        return self._cost(res, act)
+
+    def distance_image(self, obs) -> np.ndarray:
+        """The whole padded distance image of the cleaned mask ``obs``, unsmoothed: what the
+        cold search scores (poses far from the mask too)."""
+        return mask_signed_distance(obs)
+
+    def local_distance_image(self, obs) -> np.ndarray:
+        """The distance image of ``obs`` cropped to the mask and smoothed (``sdf_smooth_px``):
+        exact near the mask, where a warm solve stays."""
+        return signed_distance_crop(obs, pad=_PAD, smooth_px=self.sdf_smooth_px)
+
+    def refine(self, sol: FitSolution, sdf) -> FitSolution:
+        """A full solve from the end of ``sol`` (a short run), or ``sol`` when that is not cheaper."""
+        fin = self.solve(sol.q, sdf)
+        return fin if fin.cost <= sol.cost else sol
+
+    def short_runs(self, starts: Iterable, sdf) -> list[FitSolution]:
+        """A short run (:data:`SHORT_ITER` iterations) from every start."""
+        return [self.solve(s, sdf, max_iter=SHORT_ITER) for s in starts]
+
+    def grid_starts(self, sdf, k: int, *, avoid: Sequence = ()) -> list[np.ndarray]:
+        """The ``k`` best distinct poses of the coarse grid on ``sdf``, best first, none within
+        0.5 rad (every parameter) of another or of a pose of ``avoid``."""
+        costs = self.score_poses(self.grid, sdf)
+        picked = []
+        for j in np.argsort(costs):
+            g = self.grid[j]
+            if any(_close(g, p) for p in (*picked, *avoid)):
+                continue
+            picked.append(g)
+            if len(picked) >= k:
+                break
+        return picked
+
+    def refine_distinct(self, runs: Iterable[FitSolution], sdf, n: int | None = None) -> list[FitSolution]:
+        """The ``n`` (default ``n_finish``) best distinct short runs, each refined fully.
+
+        All are compared by the same cost afterwards: a start that is best after a short run
+        can stall in a flat valley short of the minimum.
+        """
+        n = self.n_finish if n is None else n
+        finished = []
+        for r in sorted(runs, key=lambda r: r.cost):
+            if any(_close(r.q, f.q, 0.05) for f in finished):
+                continue
+            finished.append(self.refine(r, sdf))
+            if len(finished) >= n:
+                break
+        return finished
+
+    def cold_search(self, obs, *, extra_starts: Callable[[], list] | None = None) -> FitSolution:
+        """The cold search on the mask's distance image, its pick polished on the smoothed one.
+
+        Parameters
+        ----------
+        obs : (H, W) bool ndarray
+            The cleaned observed mask (:func:`~poseflex_classic.flex.mask.clean_mask`).
+        extra_starts : callable, optional
+            Returns further starts (``(n + 2,)`` arrays; the skeleton estimator's, say); called
+            only when the search needs them (see ``grid_first``).
+
+        Returns
+        -------
+        FitSolution
+            The pick; ``misfit`` is set when the rendered masks decided it.
+
+        The search (grid, extra starts, rescans, escalation) was tuned on the unsmoothed image,
+        and smoothing changes which basins its short runs reach; the final solve from its pick
+        on the smoothed image (:func:`~poseflex_classic.flex.mask.smooth_distance`, the mask's box
+        grown by ``PAD_PX``) takes the pose to the bottom of its valley. That solve also carries
+        the bends' prior (``bend_prior``); with neither smoothing nor prior the pick is returned
+        as it is.
+        """
+        sdf = self.distance_image(obs)
+        pick = self._cold(sdf, obs, extra_starts or list)
+        found = _mask_box(obs, 0)
+        if found is None or (self.sdf_smooth_px <= 0 and self.bend_prior <= 0):
+            return pick
+        _, (r0, r1, c0, c1) = found
+        box = (r0, r1 + 1 + 2 * _PAD, c0, c1 + 1 + 2 * _PAD)  # in the padded image
+        fin = self.solve(pick.q, smooth_distance(sdf, self.sdf_smooth_px, box), prior=True)
+        return fin if np.isfinite(fin.cost) else pick
+
+    def _cold(self, sdf, obs, extra_starts) -> FitSolution:
+        """Best solution from the coarse grid, the extra starts and the bend rescan.
+
+        The distinct basins whose outline costs are close are told apart by their rendered
+        masks against ``obs``. When the pick's rendered mask still misses more than
+        ``escalate_misfit`` of the mask's area (every start fell into a wrong basin, usually a
+        roll a quarter turn off), the next ``n_escalate`` grid starts are tried as well.
+        """
+        starts = None
+        if self.grid_first:
+            # the grid's starts first: when their best fits well, the extra starts are not needed
+            starts = self.grid_starts(sdf, self.n_starts + self.n_escalate)
+            finished = self.refine_distinct(self.short_runs(starts[: self.n_starts], sdf), sdf)
+            if min(finished, key=lambda r: r.cost).rms_px >= self.skip_skeleton_px:
+                finished += self.refine_distinct(self.short_runs(extra_starts(), sdf), sdf)
+        else:
+            # the extra starts first: when their best fits well, the grid is not needed
+            sk_runs = self.short_runs(extra_starts(), sdf)
+            finished = []
+            if sk_runs:
+                fin = self.refine(min(sk_runs, key=lambda r: r.cost), sdf)
+                if fin.rms_px < self.skip_grid_px:
+                    finished = [fin]
+            if not finished:
+                starts = self.grid_starts(sdf, self.n_starts + self.n_escalate)
+                finished = self.refine_distinct(sk_runs + self.short_runs(starts[: self.n_starts], sdf), sdf)
+        best = min(finished, key=lambda r: r.cost)
+        pick = self._select(finished + self._rescan_bends(best, sdf), obs)
+        if self.n_escalate <= 0:
+            return pick
+        misfit = self.pixel_misfit(pick.q, obs) if pick.misfit is None else pick.misfit
+        if misfit <= self.escalate_misfit * obs.sum():
+            return pick
+        more = starts[self.n_starts :] if starts is not None else self.grid_starts(sdf, self.n_starts + self.n_escalate)
+        runs = self.short_runs(more, sdf)
+        extra = self.refine_distinct([r for r in runs if not _close(r.q, pick.q, 0.05)], sdf)
+        if not extra:
+            return pick
+        best = min(extra, key=lambda r: r.cost)
+        return self._select([pick, *extra, *self._rescan_bends(best, sdf)], obs)
+
+    def _rescan_bends(self, best: FitSolution, sdf) -> list[FitSolution]:
+        """Solutions with the distal bends restarted from a few values across their range.
+
+        Along a distal bend the cost has separate basins (the bend toward or away from the
+        camera, and folds where part of the arm hides behind the root): from the best
+        solution, short runs start at ``rescan_bends`` (and at the bend's negative), the rest
+        kept; the ``n_finish`` best distinct ones whose cost is within ``select_ratio`` of the
+        best are finished and returned (see :meth:`_select`).
+        """
+        if self.n < 2 or not self.rescan_bends:
+            return []
+        starts = []
+        for j in range(1, self.n):
+            for b0 in (*self.rescan_bends, -best.q[j]):
+                if abs(b0 - best.q[j]) < 0.2:
+                    continue
+                q = best.q.copy()
+                q[j] = b0
+                starts.append(q)
+        runs = sorted(self.short_runs(starts, sdf), key=lambda r: r.cost)
+        out = []
+        for r in runs:
+            if r.cost > self.select_ratio * best.cost or len(out) >= self.n_finish:
+                break
+            if _close(r.q, best.q, 0.05) or any(_close(r.q, f.q, 0.05) for f in out):
+                continue
+            out.append(self.refine(r, sdf))
+        return out
+
+    def _select(self, cands: list[FitSolution], obs) -> FitSolution:
+        """The candidate whose rendered mask matches ``obs`` best, among those whose outline cost
+        is within ``select_ratio`` of the lowest, with its ``misfit`` (None when there was no
+        choice).
+
+        The outline residuals leave distinct basins with near-equal costs (a distal bend toward
+        or away from the camera changes the outline by a pixel or two); the rendered mask tells
+        them apart, since it also counts the area the outline points do not sample.
+        """
+        c0 = min(c.cost for c in cands)
+        near = [c for c in cands if c.cost <= self.select_ratio * c0]
+        distinct = []
+        for c in sorted(near, key=lambda r: r.cost):
+            if not any(_close(c.q, d.q, 0.02) for d in distinct):
+                distinct.append(c)
+        if len(distinct) == 1 or obs is None:
+            return dataclasses.replace(distinct[0], misfit=None)
+        scores = [self.pixel_misfit(c.q, obs) for c in distinct]
+        k = int(np.argmin(scores))
+        return dataclasses.replace(distinct[k], misfit=scores[k])
+
+    def pixel_misfit(self, q, obs) -> float:
+        """Pixels where the mask rendered at ``q`` and the observed mask ``obs`` disagree.
+
+        The coverage is rendered at 2x sampling with 24-point rims on 0.5 mm discs (about 2 ms;
+        a coarser discretisation than :mod:`poseflex_classic.flex.sim.simulate` uses, so simulated data
+        does not compare against its own renderer), and ``sum |coverage - obs|`` is returned,
+        summed exactly on the rendered arm's box (in 1/255 steps) plus the observed pixels
+        outside it.
+        """
+        obs = np.asarray(obs, dtype=bool)
+        small, (v0, v1, u0, u1) = render_coverage_box(self.scene, q, supersample=2, n_rim=24, step_mm=0.5)
+        if small is None:
+            return float(np.count_nonzero(obs))
+        inside = np.ascontiguousarray(obs[v0:v1, u0:u1]).view(np.uint8)
+        diff = cv2.sumElems(cv2.absdiff(small, inside * np.uint8(255)))[0]
+        return diff / 255.0 + float(np.count_nonzero(obs) - np.count_nonzero(inside))
+
+    def sigma(self, sol: FitSolution) -> np.ndarray:
+        """One-sigma per parameter (rad) from the Gauss-Newton curvature at the solution, times
+        ``sigma_scale``.
+
+        A parameter the residuals do not constrain (a distal bend whose segment is hidden
+        whichever way it bends: its Jacobian column is zero) gets ``inf``; the others come from
+        the curvature on the directions that are constrained, so they stay finite.
+        """
+        res, J, act = sol.residuals, sol.jacobian, sol.active
+        c = self.huber_px
+        a = np.abs(res)
+        wr = self._w * act * np.where(a <= c, 1.0, c / np.maximum(a, 1e-12))
+        A = (J * wr[:, None]).T @ J
+        dof = max(act.sum() - len(J[0]), 1.0)
+        s2 = float(np.sum(wr * res**2) / dof)
+        if not np.all(np.isfinite(A)):
+            return np.full(J.shape[1], np.inf)
+        lam, V = np.linalg.eigh(A)
+        seen = lam > 1e-9 * max(lam[-1], 1e-300)
+        d = s2 * np.einsum("ij,j,ij->i", V[:, seen], 1.0 / lam[seen], V[:, seen])
+        loose = np.any(np.abs(V[:, ~seen]) > 0.1, axis=1)  # a share in an unconstrained direction
+        d[loose] = np.inf
+        return self.sigma_scale * np.sqrt(np.where(d > 0, d, np.inf))
+
+    def with_sigma(self, sol: FitSolution) -> FitSolution:
+        """``sol`` with its :attr:`~FitSolution.sigma` (:meth:`sigma`)."""
+        return dataclasses.replace(sol, sigma=self.sigma(sol))

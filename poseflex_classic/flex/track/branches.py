@@ -1,0 +1,237 @@
+"""Competing Kalman tracks on the branches a silhouette cannot tell apart (:class:`BranchTracker`).
+
+Each hypothesis is a :class:`~poseflex_classic.flex.track.kalman.PoseTracker` with its history; the
+bank scores them by the fit cost of their own measurements (:class:`Measurement`) and keeps the
+cheapest. It knows nothing of how measurements are made (see
+:mod:`~poseflex_classic.flex.track.estimator`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..base import FlexResult
+from .kalman import PoseTracker, TrackStep, align_measurement
+
+__all__ = ["BranchTracker", "Measurement"]
+
+
+@dataclass(frozen=True, eq=False)
+class Measurement:
+    """What one fit says about a frame, for :class:`BranchTracker`.
+
+    ``z`` (``(d,)``, any form) and ``R`` (``(d, d)``) are None when the fit is not usable as a
+    measurement (``reason`` says why); ``cost`` is the fit's cost on this frame's mask (NaN when
+    there was none): the costs of competing hypotheses on the same frame are comparable.
+    """
+
+    z: np.ndarray | None
+    R: np.ndarray | None
+    cost: float = float("nan")
+    reason: str = "ok"
+    result: FlexResult | None = None
+
+
+class _Hypothesis:
+    """One branch: a :class:`PoseTracker` and its history (steps and fits since the sequence start)."""
+
+    def __init__(self, tracker: PoseTracker, steps: list, fits: list, born: int) -> None:
+        self.tracker = tracker
+        self.steps = steps
+        self.fits = fits
+        self.score = 0.0
+        self.last_cost = float("nan")
+        self.born = born
+
+
+class BranchTracker:
+    """Competing :class:`PoseTracker` hypotheses on the branches a silhouette cannot tell apart.
+
+    A silhouette often fits two poses nearly equally (the sign of a later bend, the roll mirrored
+    about the view): a single track started on the wrong one stays there, since fits warm-started
+    from it agree with it and the gate never fires. Here up to ``max_hypotheses`` tracks run side
+    by side, each measured by its own warm-started fit; each accumulates the fit cost of its frames
+    (the same mask for all, so the costs compare), and after ``window`` scored frames only the
+    cheapest survives (earlier, a track more than ``margin`` above the best is dropped, and tracks
+    that converge onto each other are merged). New hypotheses come from :meth:`start` (cold fit
+    candidates at the start and at re-acquisition) and :meth:`spawn` (a periodic cold check).
+
+    Parameters
+    ----------
+    n_segments : int
+    max_hypotheses : int
+    window : int
+        Scored frames after which the bank is pruned to its best hypothesis.
+    margin : float
+        Accumulated-cost lead after which a worse hypothesis is dropped before the window ends.
+    merge_tol : float
+        Hypotheses whose poses agree within this (rad, every parameter) are merged.
+    **tracker_options
+        Passed to every :class:`PoseTracker`.
+    """
+
+    def __init__(
+        self,
+        n_segments: int,
+        *,
+        max_hypotheses: int = 3,
+        window: int = 8,
+        margin: float = 150.0,
+        merge_tol: float = 0.05,
+        **tracker_options,
+    ) -> None:
+        if max_hypotheses < 1:
+            raise ValueError(f"max_hypotheses must be >= 1, got {max_hypotheses}")
+        if window < 1:
+            raise ValueError(f"window must be >= 1, got {window}")
+        self.n_segments = int(n_segments)
+        self.max_hypotheses = int(max_hypotheses)
+        self.window = int(window)
+        self.margin = float(margin)
+        self.merge_tol = float(merge_tol)
+        self.tracker_options = tracker_options
+        self.template = PoseTracker(n_segments, **tracker_options)
+        self.reset()
+
+    def reset(self) -> None:
+        self.hyps: list[_Hypothesis] = []
+        self.k = 0  # frames seen
+        self.scored = 0  # frames scored since the last start / spawn
+        self.pre_steps: list[TrackStep] = []  # frames before the first hypothesis
+        self.pre_fits: list = []
+
+    def skip(self, m: Measurement) -> TrackStep:
+        """A frame before any hypothesis exists (no usable measurement yet)."""
+        if self.hyps:
+            raise RuntimeError("skip() is for frames before the first hypothesis; use step()")
+        st = TrackStep(None, None, None, None, False, m.reason)
+        self.pre_steps.append(st)
+        self.pre_fits.append(m.result)
+        self.k += 1
+        return st
+
+    # ------------------------------------------------------------------ queries
+
+    @property
+    def best(self) -> _Hypothesis | None:
+        live = [h for h in self.hyps if h.tracker.initialised]
+        return min(live, key=lambda h: h.score) if live else None
+
+    @property
+    def initialised(self) -> bool:
+        return self.best is not None
+
+    def predictions(self) -> list[np.ndarray]:
+        """The predicted pose ``(d,)`` of every live hypothesis for the next frame."""
+        d = self.template.d
+        return [h.tracker.predict()[0][:d] for h in self.hyps if h.tracker.initialised]
+
+    # ------------------------------------------------------------------ births
+
+    def _new(self, m: Measurement, prefix: list, fprefix: list) -> _Hypothesis:
+        h = _Hypothesis(PoseTracker(self.n_segments, **self.tracker_options), list(prefix), list(fprefix), self.k)
+        h.tracker.step(m.z, m.R, reason=m.reason)
+        x, P = h.tracker.x.copy(), h.tracker.P.copy()
+        h.steps.append(TrackStep(x, P, x, P, True, "init"))
+        h.fits.append(m.result)
+        h.score = h.last_cost = m.cost
+        return h
+
+    def start(self, candidates: list[Measurement], warm: Measurement | None = None) -> TrackStep:
+        """Begin afresh on the current frame from cold-fit ``candidates`` (best first).
+
+        ``warm`` is the running best track's own measurement of this frame (at a re-acquisition):
+        that track competes with the new ones; the others are dropped.
+        """
+        old = self.best
+        bank = []
+        if old is not None and warm is not None:
+            self._advance(old, warm)
+            bank.append(old)
+        prefix = old.steps[: self.k] if old is not None else self.pre_steps
+        fprefix = old.fits[: self.k] if old is not None else self.pre_fits
+        for m in candidates:
+            if len(bank) >= self.max_hypotheses:
+                break
+            if m.z is None or any(self._same(m.z, h) for h in bank):
+                continue
+            bank.append(self._new(m, prefix, fprefix))
+        if not bank:  # nothing usable: advance what there is without a measurement
+            m = candidates[0] if candidates else Measurement(None, None, reason="no-measurement")
+            m = Measurement(None, None, m.cost, m.reason, m.result)
+            return self.step([m] * len(self.hyps)) if self.hyps else self.skip(m)
+        self.hyps = bank
+        for h in bank:
+            h.score = h.last_cost if np.isfinite(h.last_cost) else np.inf
+        self.scored = 1
+        self.k += 1
+        return self._prune()
+
+    def spawn(self, m: Measurement) -> bool:
+        """Add a hypothesis on the frame just stepped (a cold check's find); False when not added.
+
+        Scores restart from this frame's costs, so the newcomer competes on equal terms.
+        """
+        if m.z is None or self.best is None or any(self._same(m.z, h) for h in self.hyps):
+            return False
+        if len(self.hyps) >= self.max_hypotheses:
+            worst = max(self.hyps, key=lambda h: h.score)
+            self.hyps.remove(worst)
+        parent = self.best
+        self.k -= 1
+        h = self._new(m, parent.steps[: self.k], parent.fits[: self.k])
+        self.k += 1
+        self.hyps.append(h)
+        for g in self.hyps:
+            g.score = g.last_cost if np.isfinite(g.last_cost) else np.inf
+        self.scored = 1
+        return True
+
+    # ------------------------------------------------------------------ steps
+
+    def _advance(self, h: _Hypothesis, m: Measurement) -> None:
+        h.steps.append(h.tracker.step(m.z, m.R, reason=m.reason))
+        h.fits.append(m.result)
+        h.last_cost = m.cost
+
+    def step(self, measurements: list[Measurement]) -> TrackStep:
+        """Advance every hypothesis with its own measurement (one per entry of :attr:`hyps`)."""
+        if len(measurements) != len(self.hyps):
+            raise ValueError(f"need one measurement per hypothesis ({len(self.hyps)}), got {len(measurements)}")
+        for h, m in zip(self.hyps, measurements, strict=True):
+            self._advance(h, m)
+        c = np.array([m.cost for m in measurements], dtype=float)
+        if len(self.hyps) > 1 and np.any(np.isfinite(c)):
+            c = np.where(np.isfinite(c), c, np.nanmax(c) + self.margin / 4)  # a failed fit scores worst
+            for h, ci in zip(self.hyps, c, strict=True):
+                h.score += float(ci)
+            self.scored += 1
+        self.k += 1
+        return self._prune()
+
+    def _same(self, z, h: _Hypothesis) -> bool:
+        d = self.template.d
+        za, _ = align_measurement(z, h.tracker.x[:d])
+        return bool(np.all(np.abs(za - h.tracker.x[:d]) < self.merge_tol * 4))
+
+    def _prune(self) -> TrackStep | None:
+        d = self.template.d
+        if len(self.hyps) > 1:
+            best = self.best
+            keep = [best]
+            for h in sorted(self.hyps, key=lambda h: h.score):
+                if h is best:
+                    continue
+                if h.score > best.score + self.margin or self.scored >= self.window:
+                    continue
+                za, _ = align_measurement(h.tracker.x[:d], best.tracker.x[:d])
+                if np.all(np.abs(za - best.tracker.x[:d]) < self.merge_tol):
+                    continue
+                keep.append(h)
+            self.hyps = keep
+        b = self.best
+        if b is None:
+            return TrackStep(None, None, None, None, False, "no-track")
+        return b.steps[-1]
