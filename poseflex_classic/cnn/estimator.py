@@ -6,6 +6,11 @@ It shares the marker estimators' interface (``Estimator(robot, **options)``,
 treat it like ``chain`` and ``per-marker``. It uses no markers (``markers`` is 0 in the CSV); the
 end effector is the robot's DH forward kinematics of the predicted joints. Torch is needed when
 the estimator is built.
+
+Without ``weights`` it loads the weights shipped in the package (:func:`shipped_weights`,
+``poseflex_classic/cnn/weights/``, trained for the default robot and camera of ``simulate markers``
+as ``weights/README.md`` records); a checkpoint is read with ``weights_only=True``, so a weights
+file is data, never code.
 """
 
 from __future__ import annotations
@@ -16,7 +21,20 @@ import numpy as np
 
 from ..markers.estimator import MarkerFrame, MarkerResult
 
-__all__ = ["CNNEstimator"]
+__all__ = ["SHIPPED_WEIGHTS", "CNNEstimator", "shipped_weights"]
+
+#: File name of the shipped checkpoint inside ``poseflex_classic/cnn/weights/``.
+SHIPPED_WEIGHTS = "cnn_mlp_default.pt"
+
+
+def shipped_weights():
+    """Path of the weights shipped with the package; ``ValueError`` if the install lacks them."""
+    from importlib.resources import files
+
+    path = files("poseflex_classic.cnn").joinpath("weights", SHIPPED_WEIGHTS)
+    if not path.is_file():
+        raise ValueError(f"weights: the shipped CNN weights are missing ({path}); give --weights FILE")
+    return path
 
 
 class CNNEstimator:
@@ -26,8 +44,9 @@ class CNNEstimator:
     ----------
     robot : Robot
         Gives the DH model for the end effector and the joint limits the angles are clipped to.
-    weights : path or CNNModel
-        A checkpoint from ``poseflex train cnn`` (or a model in memory).
+    weights : path or CNNModel, optional
+        A checkpoint from ``poseflex train cnn`` (or a model in memory); default: the shipped
+        weights (:func:`shipped_weights`).
     batch : int
         Frames per forward pass in :meth:`estimate_sequence`.
     **marker_options
@@ -40,7 +59,7 @@ class CNNEstimator:
         from .train import CNNModel
 
         if weights is None:
-            raise ValueError("weights: method cnn needs trained weights (--weights FILE)")
+            weights = shipped_weights()
         self.model = weights if isinstance(weights, CNNModel) else CNNModel.load(weights)
         self.robot = robot
         if self.model.n_joints != robot.n_joints:
