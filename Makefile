@@ -11,7 +11,9 @@ $(PY):
 	$(PIP) install --quiet --upgrade pip
 
 $(VENV)/.installed-demo: $(PY) setup.cfg pyproject.toml
-	$(PIP) install --quiet -e .
+	# the CPU build of torch first, as for the tests: the CNN+MLP comparison needs it
+	$(PIP) install --quiet torch==2.13.0
+	$(PIP) install --quiet -e '.[torch]'
 	touch $@
 
 $(VENV)/.installed-test: $(PY) setup.cfg pyproject.toml
