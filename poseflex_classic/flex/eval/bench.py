@@ -4,18 +4,25 @@ Every registered flexible-arm estimator runs on the same simulated frames of the
 the paper's groups G1, G2, G3 on clean data, then G3 under mask noise and occlusion, then a
 30 fps sequence with lost (10 %), partly occluded (20 %) and blurred (10 %) frames. Temporal
 methods (trackers, ``temporal = True``) run on the sequence only, per-frame methods everywhere.
-The tables put the methods side by side with ms/frame (wall clock), and quote the paper's SKL
-means on its real data for reference (not the same data: ours are exact synthetic renders).
+The tables put the methods side by side with ms/frame (CPU time of this process, so other load
+on a shared machine does not inflate it) and quote the paper's SKL means on its real data for
+reference (not the same data: ours are exact synthetic renders). One-time set-up (building the
+estimator: CasADi code generation and compiled kernels, tables) is reported on its own line,
+with the first frame's extra time (numba's first calls), never as per-frame speed.
 """
 
 from __future__ import annotations
+
+import os
+import platform
+import time
 
 from ...estimators import available, make_flex
 from ..model.scene import default_scene
 from ..sim.sequence import simulate_sequence
 from ..sim.simulate import simulate_frames
 from .metrics import format_side_by_side, summarize_flex
-from .pipeline import frames_from_arrays, run_estimator
+from .pipeline import frames_from_arrays
 
 __all__ = ["CONDITIONS", "PAPER_SKL_MEAN_DEG", "flex_section", "parse_timing_args", "run_flex_bench"]
 
@@ -55,11 +62,48 @@ PAPER_SKL_MEAN_DEG = {
 }
 
 
-def run_flex_bench(*, n: int = 30, seed: int = 0, methods=None, conditions=CONDITIONS, progress: bool = False):
-    """Run methods on each condition; returns ``{condition: {method: (stats, ms_per_frame)}}``."""
+def _timed_run(est, inputs, *, progress: bool, desc: str):
+    """Results and the CPU seconds of each frame (a sequence method's frames are timed as they come)."""
+    from tqdm import tqdm
+
+    times, results = [], []
+    t0 = time.process_time()
+    for res in tqdm(est.estimate_sequence(inputs), total=len(inputs), desc=desc, unit="frame", disable=not progress, leave=False):
+        t1 = time.process_time()
+        times.append(t1 - t0)
+        results.append(res)
+        t0 = t1
+    return results, times
+
+
+def machine_line() -> str:
+    """Which machine and how many threads the timings are from."""
+    threads = os.environ.get("OMP_NUM_THREADS", "unset")
+    try:
+        import cv2
+
+        cv = cv2.getNumThreads()
+    except ImportError:  # pragma: no cover - OpenCV is a dependency
+        cv = "?"
+    return (
+        f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; "
+        f"OMP_NUM_THREADS={threads}, OpenCV threads {cv}; times are CPU time of this process"
+    )
+
+
+def run_flex_bench(*, n: int = 30, seed: int = 0, methods=None, conditions=CONDITIONS, progress: bool = False, setup=None):
+    """Run methods on each condition; returns ``{condition: {method: (stats, ms_per_frame)}}``.
+
+    ``setup``, a dict, receives per method the one-time set-up in CPU seconds: building the
+    estimator plus its first frame's time beyond the median frame's (first calls compile).
+    """
     scene = default_scene()
     methods = list(methods) if methods is not None else available("flex")
-    estimators = {m: make_flex(m, scene) for m in methods}  # built once, reused on every condition
+    estimators, first = {}, {}
+    for m in methods:  # built once, reused on every condition
+        t0 = time.process_time()
+        estimators[m] = make_flex(m, scene)
+        first[m] = time.process_time() - t0
     out = {}
     for k, (label, group, corrupt) in enumerate(conditions):
         if group == "sequence":
@@ -72,9 +116,15 @@ def run_flex_bench(*, n: int = 30, seed: int = 0, methods=None, conditions=CONDI
         for m, est in estimators.items():
             if getattr(est, "temporal", False) and group != "sequence":
                 continue
-            results, dt = run_estimator(est, inputs, progress=progress, desc=f"{label} {m}")
+            results, times = _timed_run(est, inputs, progress=progress, desc=f"{label} {m}")
+            if m in first:  # the method's first run: its first frame's extra time is set-up
+                extra = max(times[0] - sorted(times)[len(times) // 2], 0.0)
+                first[m] += extra
+                times[0] -= extra
             pred = [r.pose.as_array() if r.ok else [float("nan")] * len(truth[0]) for r in results]
-            out[label][m] = (summarize_flex(truth, pred), 1000.0 * dt)
+            out[label][m] = (summarize_flex(truth, pred), 1000.0 * sum(times) / max(len(times), 1))
+            if setup is not None and m in first:
+                setup[m] = first.pop(m)
     return out
 
 
@@ -87,7 +137,10 @@ def flex_section(*, n=None, seed: int = 0, quick: bool = False, progress: bool =
     ]
     if not methods:
         return "\n".join([*lines, "no flexible-arm estimators are registered"])
-    res = run_flex_bench(n=n, seed=seed, methods=methods, progress=progress)
+    setup: dict = {}
+    res = run_flex_bench(n=n, seed=seed, methods=methods, progress=progress, setup=setup)
+    lines.append(machine_line())
+    lines.append("one-time set-up (CPU s, estimator build + first calls): " + ", ".join(f"{m} {t:.1f}" for m, t in setup.items()))
     for label, per in res.items():
         stats = {m: s for m, (s, _) in per.items()}
         ms = {m: f"{t:.1f}" for m, (_, t) in per.items()}
