@@ -54,12 +54,13 @@ def register(top, groups) -> None:
     )
     p.add_argument("dataset", nargs="+", metavar="DATASET", help="folder with robot.yaml and images/; several with --out-dir")
     p.add_argument(
-        "--method", default="chain", help="chain (default), per-marker, or cnn (needs --weights)"
+        "--method", default="chain", help="chain (default), per-marker, or cnn (the CNN+MLP baseline)"
     )
     p.add_argument(
         "--weights",
         default=None,
-        help="trained weights for a learned method (cnn: from 'poseflex train cnn')",
+        help="trained weights for a learned method (cnn: from 'poseflex train cnn'; "
+        "default: the weights shipped with the package)",
     )
     p.add_argument("--out", default=None, help="CSV file (default: standard output)")
     p.add_argument(
@@ -153,14 +154,13 @@ def run_estimate(args) -> int:
     from ..estimators import get_markers
     from ..markers.dataset import iter_frames, write_estimate_csv
     from ..markers.robot import read_robot
-    from . import UsageError
+    from . import InputError, UsageError
 
     cls = get_markers(args.method)
     options = {"refine": args.refine, "static_base": not args.per_frame_base}
     if "weights" in inspect.signature(cls).parameters:
-        if args.weights is None:
-            raise UsageError(f"--method {args.method} needs --weights FILE")
-        options["weights"] = args.weights
+        if args.weights is not None:
+            options["weights"] = args.weights
     elif args.weights is not None:
         raise UsageError(f"--weights is not used by --method {args.method}")
     if args.out_dir is not None:
@@ -178,6 +178,8 @@ def run_estimate(args) -> int:
         est = cls(robot, **options)
     except ImportError as exc:  # an optional extra (torch) that is not installed
         raise UsageError(str(exc).splitlines()[0]) from None
+    except ValueError as exc:  # unreadable weights, or weights for another robot
+        raise InputError(str(exc).splitlines()[0]) from None
     results = est.estimate_sequence(frames)
     if not args.no_progress:
         from tqdm import tqdm
