@@ -55,7 +55,9 @@ def test_symbolic_kinematics_equal_the_numeric_ones(n):
 
 def _random_camera(rng, n_dist):
     f = rng.uniform(250.0, 900.0)
-    K = np.array([[f, 0.0, rng.uniform(300, 340)], [0.0, f * rng.uniform(0.98, 1.02), rng.uniform(220, 260)], [0, 0, 1]])
+    K = np.array(
+        [[f, 0.0, rng.uniform(300, 340)], [0.0, f * rng.uniform(0.98, 1.02), rng.uniform(220, 260)], [0, 0, 1]]
+    )
     d = np.zeros(n_dist)
     d[:4] = [rng.uniform(-0.35, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(-2e-3, 2e-3), rng.uniform(-2e-3, 2e-3)]
     if n_dist >= 5:

@@ -230,6 +230,7 @@ def test_signed_distance_equals_whole_image_transforms(q, holes):
     np.testing.assert_allclose(mask_signed_distance(m.astype(bool)), _sdf_ref(m.astype(bool)), rtol=1e-6, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_fit_does_not_depend_on_what_ran_before():
     # the same frame gives the same pose whatever ran before; outside the tests, OpenCV's precise
     # distance transform broke this (its rounding follows its output buffer's alignment, and the

@@ -35,6 +35,14 @@ def test_registered():
     assert get_flex("fit") is SilhouetteFitEstimator
 
 
+def test_unknown_option_is_rejected_by_name():
+    from poseflex_classic.estimators import OptionError
+
+    with pytest.raises(OptionError, match="huber_pixels"):
+        SilhouetteFitEstimator(SCENE, huber_pixels=2.0)
+    assert {"huber_px", "bend_prior", "min_area_px", "warm_accept_px"} <= SilhouetteFitEstimator.option_names()
+
+
 @pytest.mark.parametrize("theta", [0.0, 1e-5, 0.4])
 def test_symbolic_model_matches_numpy_kinematics_and_camera(theta):
     model = build_silhouette_model(SCENE, n_samples=12, n_batch=2)
@@ -140,6 +148,7 @@ def test_a_hidden_distal_bend_is_unresolved_and_the_rest_stays_resolved(est):
     assert np.all(std[[0, 2, 3]] < 10.0), std
 
 
+@pytest.mark.slow
 def test_a_hidden_distal_bend_comes_out_straight_from_a_cold_start(est):
     # the same frame from a cold start: the mask does not show beta (every beta from about -64 to
     # the limit renders it), so the fit's bend prior takes the least bend the mask allows, the
@@ -199,6 +208,7 @@ def test_lost_edge_pixels_draw_no_outline_through_the_root():
     assert clean_mask(lost)[-5, 29]  # the hole that touched the lost strip is filled
 
 
+@pytest.mark.slow
 def test_sigma_scale_is_per_parameter(est):
     plain = SilhouetteFitEstimator(SCENE, sigma_scale=1.0)
     default = est

@@ -250,7 +250,6 @@ def test_rendered_gap_is_filled(short_sequence, tracker):
     assert np.all(sig[8] > sig[5])
 
 
-
 def test_lost_first_frames_get_the_prior_then_the_track(short_sequence, tracker):
     plan, frames = short_sequence
     empty = np.zeros_like(frames[0].mask)
@@ -264,6 +263,7 @@ def test_lost_first_frames_get_the_prior_then_the_track(short_sequence, tracker)
     assert np.all(res[0].std > 5 * res[3].std)
     err = flex_errors_deg(plan.poses[:4], np.array([r.pose.as_array() for r in res[2:]]))
     assert err.max() < 5.0
+
 
 def test_a_bend_the_masks_do_not_show_keeps_its_uncertainty(scene, tracker):
     # the frame of the fit's hidden-bend test, eight times: every beta from about -64 deg to the
@@ -314,6 +314,7 @@ def test_video_with_a_corrupt_frame(tmp_path, scene, short_sequence, tracker):
     assert res[3].status in ("predicted",) or not res[3].ok
 
 
+@pytest.mark.slow
 def test_cli_sequence_same_bytes_and_track_smooth(tmp_path, capsys):
     from poseflex_classic.cli import main
     from poseflex_classic.flex.io.dataset import read_pose_csv

@@ -97,66 +97,24 @@ class SilhouetteFitEstimator(FlexEstimator):
     Parameters
     ----------
     scene : Scene
-    n_samples : int
-        Backbone samples of the model (the symbolic model is built once, here).
-    huber_px : float
-        Huber threshold of the residuals (px).
-    max_iter : int
-        Levenberg-Marquardt iterations per start.
-    n_starts : int
-        Cold-start candidates refined (from the coarse grid, plus the skeleton's when present).
-    n_finish : int
-        Distinct candidates (best after the short runs) that are refined to convergence.
     min_area_px : int
-        Masks with fewer pixels fail with ``tiny-mask`` (``empty-mask`` for none).
-    sigma_scale : float or (n + 2,) array_like
-        Factor on the Gauss-Newton one-sigma per parameter (see the module docstring). The
-        default was fitted for the default scene's two-segment arm on boundary-noise masks from
-        held-out seeds (``benchmarks/calibrate_sigma.py``: the 68th percentile of
-        ``|error| / sigma``); for another number of segments its median is used.
+        Masks with fewer pixels fail with ``no-arm`` (``empty-mask`` for none).
     use_skeleton : bool
-        Use the registered skeleton estimator for initialisation when there is one.
+        Use the registered skeleton estimator for cold starts when there is one
+        (:meth:`skeleton_starts`).
     init : PCCPose, optional
         Warm start for the next frames (a tracker may set ``estimator.init`` before each frame).
     warm_accept_px : float
         A warm fit with an RMS residual above this also runs the cold path.
-    rescan_bends : tuple of float
-        Values the distal bends restart from, around the best cold solution (empty: none).
-    grid_first : bool
-        Start the cold path from the coarse grid and run the skeleton only when that fits worse
-        than ``skip_skeleton_px`` (the default); otherwise the skeleton's starts come first.
-    skip_skeleton_px : float
-        With ``grid_first``: the RMS residual (px) below which the skeleton is not run.
-    skip_grid_px : float
-        Without ``grid_first``: when the fit from the skeleton's starts has an RMS residual
-        below this, the coarse grid of starts is skipped (0: never).
-    exact_cover : bool
-        Decide which edge points the model's own tube hides from the model's silhouette
-        (:meth:`_covered_exact`) rather than from capsules around the backbone.
-    select_ratio : float
-        Distinct basins whose cost is within this factor of the lowest are told apart by their
-        rendered masks (:meth:`pixel_misfit`).
-    n_escalate, escalate_misfit : float
-        When the cold pick's rendered mask differs from the observed one in more than
-        ``escalate_misfit`` times the mask's area, ``n_escalate`` further grid starts are tried.
-    sdf_smooth_px : float
-        Gaussian blur (px) of the mask's distance image (:func:`smooth_distance`): without it a
-        solve stops where the staircase of the mask's outline happens to stop it.
-    bend_prior : float
-        Weight (px^2 per rad^2 of cost) of a prior pulling the bends toward straight, in the cold
-        search's final solve only (and in a tracker's warm solves). Where the mask does not show
-        a distal bend (the segment hidden behind the proximal one for a wide range of bends; 8.7 %
-        of clean G3 frames) every bend of that range fits equally, and the least one is returned
-        instead of wherever the search's start left it. Where the bend is seen, the cost's own curvature in it is over 4 x 10^4
-        times this on 99 % of frames (274 clean G3 frames; median 2 x 10^6), so the pull there
-        is under 0.0015 degrees per radian of bend. (0.1 did the same on hidden bends but cost
-        2 degrees of beta median on occluded masks, where the bend is seen only weakly.) 0 turns
-        it off.
-    step_tol, cost_rtol : float
-        The solver stops when the largest parameter step (rad) falls below ``step_tol`` or a
-        step lowers the cost by less than ``cost_rtol`` times the cost. Loose values (1e-3)
-        save about 15 % of the residual evaluations on clean masks but lose accuracy on
-        occluded ones, where steps are small and many.
+    **solver_options
+        Every setting of :class:`~poseflex_classic.flex.fit.solver.SilhouetteSolver` (``n_samples``,
+        ``huber_px``, ``sigma_scale``, ``bend_prior``, ...; listed and explained there). Any
+        other name is an :class:`~poseflex_classic.flex.base.OptionError`.
+
+    Attributes
+    ----------
+    solver : SilhouetteSolver
+        The compiled model and its solver, built once here (a tracker composes its steps).
     """
 
     name = "fit"

@@ -191,19 +191,28 @@ class SilhouetteSolver:
         When the cold pick's rendered mask differs from the observed one in more than
         ``escalate_misfit`` times the mask's area, ``n_escalate`` further grid starts are tried.
     step_tol, cost_rtol : float
-        A solve stops when the largest parameter step (rad) falls below ``step_tol`` or a step
-        lowers the cost by less than ``cost_rtol`` times the cost.
+        The solver stops when the largest parameter step (rad) falls below ``step_tol`` or a
+        step lowers the cost by less than ``cost_rtol`` times the cost. Loose values (1e-3)
+        save about 15 % of the residual evaluations on clean masks but lose accuracy on
+        occluded ones, where steps are small and many.
     grid_first : bool
         Start the cold search from the coarse grid and try the extra starts only when that fits
         worse than ``skip_skeleton_px`` (the default); otherwise the extra starts come first.
     skip_skeleton_px : float
         With ``grid_first``: the RMS residual (px) below which the extra starts are not tried.
     sdf_smooth_px : float
-        Gaussian blur (px) of the mask's distance image for warm solves and the cold search's
-        final polish (:func:`~poseflex_classic.flex.mask.smooth_distance`).
+        Gaussian blur (px) of the mask's distance image (:func:`~poseflex_classic.flex.mask.smooth_distance`): without it a
+        solve stops where the staircase of the mask's outline happens to stop it.
     bend_prior : float
-        Weight (px^2 per rad^2 of cost) of the prior pulling the bends toward straight, in solves
-        with ``prior=True`` (0 turns it off).
+        Weight (px^2 per rad^2 of cost) of a prior pulling the bends toward straight, in the cold
+        search's final solve only (and in a tracker's warm solves). Where the mask does not show
+        a distal bend (the segment hidden behind the proximal one for a wide range of bends; 8.7 %
+        of clean G3 frames) every bend of that range fits equally, and the least one is returned
+        instead of wherever the search's start left it. Where the bend is seen, the cost's own
+        curvature in it is over 4 x 10^4 times this on 99 % of frames (274 clean G3 frames; median 2 x 10^6), so the pull there
+        is under 0.0015 degrees per radian of bend. (0.1 did the same on hidden bends but cost
+        2 degrees of beta median on occluded masks, where the bend is seen only weakly.) 0 turns
+        it off.
     """
 
     #: option name -> default (what :class:`SilhouetteFitEstimator` passes on)
@@ -542,7 +551,6 @@ class SilhouetteSolver:
             pc, pg = self._prior(q) if prior else (0.0, None)
             cost = self._cost(res, act) + pc
         return self._solution(q, cost, res, J, act, it)
-
 
     def _solution(self, q, cost, res, J, act, iterations) -> FitSolution:
         """A :class:`FitSolution` of a solve's end state (its RMS residual computed here)."""
