@@ -1,4 +1,8 @@
-"""Binary masks of the arm: clean-up, the signed distance to the outline, sub-pixel lookup.
+"""Binary masks of the arm: clean-up and the signed distance to the outline.
+
+One clean-up, :func:`clean_mask`, with the two rules the estimators use: ``keep="blobs"`` (the
+silhouette fit and the tracker: every blob of a useful size, holes filled) and
+``keep="border-component"`` (the skeleton: the one component the arm enters the image with).
 
 One convention for every estimator: the signed distance is in pixels, **outside > 0, inside < 0**,
 zero on the outline, which lies halfway between a boundary pixel's centre and its outside
@@ -17,6 +21,7 @@ __all__ = [
     "mask_signed_distance",
     "signed_distance_crop",
     "smooth_distance",
+    "touches_border",
 ]
 
 #: Default padding (px) of the distance images around the image, so points a little beyond the
@@ -24,8 +29,10 @@ __all__ = [
 PAD_PX = 48
 
 
-def _distance(src) -> np.ndarray:
+def _distance(src, mask_size: int = cv2.DIST_MASK_PRECISE) -> np.ndarray:
     """Euclidean distance to the nearest zero pixel (``cv2.DIST_MASK_PRECISE``), deterministic.
+
+    ``mask_size=cv2.DIST_MASK_5`` gives OpenCV's 5x5 chamfer approximation instead.
 
     OpenCV's precise transform rounds differently depending on the alignment of its output
     buffer (1-ulp differences between calls on the same input, about every other call), which
@@ -36,7 +43,7 @@ def _distance(src) -> np.ndarray:
     buf = np.empty(n + 64, np.uint8)
     o = (-buf.ctypes.data) % 64
     dst = buf[o : o + n].view(np.float32).reshape(h, w)
-    cv2.distanceTransform(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE, dst=dst)
+    cv2.distanceTransform(src, cv2.DIST_L2, mask_size, dst=dst)
     return dst
 
 
@@ -65,7 +72,7 @@ def _mask_box(m, grow):
     return grown, (r0, r1, c0, c1)
 
 
-def mask_signed_distance(mask, *, pad: int = PAD_PX, border: int = 3) -> np.ndarray:
+def mask_signed_distance(mask, *, pad: int = PAD_PX, border: int = 3, precise: bool = True) -> np.ndarray:
     """Signed distance to the mask's outline (px, outside > 0), on the image padded by ``pad``.
 
     The image border is not an outline: the mask is extended by replication before the distance
@@ -77,6 +84,13 @@ def mask_signed_distance(mask, *, pad: int = PAD_PX, border: int = 3) -> np.ndar
     Parameters
     ----------
     mask : (H, W) bool ndarray
+    pad : int
+        Pixels added on every side, by replication.
+    border : int
+        Outermost pixels replaced by replication from inside.
+    precise : bool
+        Exact Euclidean distances (default); False uses OpenCV's 5x5 chamfer approximation
+        (``cv2.DIST_MASK_5``, within a few per cent), which the skeleton's tube fit was tuned on.
 
     Returns
     -------
@@ -91,8 +105,15 @@ def mask_signed_distance(mask, *, pad: int = PAD_PX, border: int = 3) -> np.ndar
     (-1.5, 2.5)
     """
     m = _padded(mask, pad, border)
-    outside = _distance(1 - m)
+    mask_size = cv2.DIST_MASK_PRECISE if precise else cv2.DIST_MASK_5
+    outside = _distance(1 - m, mask_size)
     sdf = outside - np.float32(0.5)
+    if not precise:
+        # chamfer distances are float32 sums along OpenCV's scans, whose rounding depends on
+        # the image they run on: the whole image, as the skeleton's fit was tuned on
+        inside = _distance(m, mask_size)
+        sdf[m > 0] = 0.5 - inside[m > 0]
+        return sdf
     box = _mask_box(m, 2)
     if box is not None:
         # inside distances only on the mask's box grown by a background ring: the nearest
@@ -165,15 +186,60 @@ def signed_distance_crop(
     return sdf
 
 
-def clean_mask(mask, *, min_blob_px: int = 60, border: int = 3, max_hole_px: int = 80) -> np.ndarray:
-    """Mask without blobs smaller than ``min_blob_px`` and with enclosed holes filled.
+def touches_border(mask) -> bool:
+    """Whether any pixel of the mask lies on the image border.
 
-    The outermost ``border`` pixels are first replicated from inside (see
-    :func:`mask_signed_distance`): a strip of lost pixels along the image's edge would otherwise
-    connect the holes near the arm's root to the background, and they would stay open; holes of
-    fewer than ``max_hole_px`` pixels that still touch the image's edge are filled as well.
-    The work is done on the mask's bounding box (grown by a pixel), which gives the same result.
+    >>> m = np.zeros((4, 5), bool); m[1:3, 1:3] = True
+    >>> touches_border(m), touches_border(m | (np.arange(5) == 4))
+    (False, True)
     """
+    m = np.asarray(mask)
+    return bool(m[0].any() or m[-1].any() or m[:, 0].any() or m[:, -1].any())
+
+
+def clean_mask(
+    mask,
+    *,
+    keep: str = "blobs",
+    min_blob_px: int = 60,
+    border: int = 3,
+    max_hole_px: int = 80,
+) -> np.ndarray:
+    """The mask with stray blobs removed and holes filled.
+
+    Parameters
+    ----------
+    mask : (H, W) array_like
+        Non-zero on the robot.
+    keep : {"blobs", "border-component"}
+        ``"blobs"`` (the silhouette fit's rule): every 8-connected blob of at least
+        ``min_blob_px`` pixels (the largest always), enclosed holes filled. The outermost
+        ``border`` pixels are first replicated from inside (see :func:`mask_signed_distance`): a
+        strip of lost pixels along the image's edge would otherwise connect the holes near the
+        arm's root to the background, and they would stay open; holes of fewer than
+        ``max_hole_px`` pixels that still touch the image's edge are filled as well.
+        ``"border-component"`` (the skeleton's rule): the one component with the most pixels on
+        the image border (the arm enters from its root side), or the largest where none touches
+        the border, with every hole filled; ``min_blob_px``, ``border`` and ``max_hole_px`` do
+        not apply. Whether it touches the border is :func:`touches_border` of the result.
+
+    Returns
+    -------
+    (H, W) bool ndarray
+        Empty when the input is empty.
+
+    Examples
+    --------
+    >>> m = np.zeros((8, 8), bool); m[2:8, 3:6] = True; m[4, 4] = False  # an arm with a hole
+    >>> m[2:4, 0:2] = True  # and a blob with fewer pixels on the border
+    >>> out = clean_mask(m, keep="border-component")
+    >>> bool(out[4, 4]), bool(out[2, 1])
+    (True, False)
+    """
+    if keep == "border-component":
+        return _border_component(mask)
+    if keep != "blobs":
+        raise ValueError(f"keep must be 'blobs' or 'border-component', got {keep!r}")
     m = np.ascontiguousarray(mask, dtype=np.uint8)
     b = min(int(border), (min(m.shape) - 1) // 2)
     if b > 0:
@@ -188,9 +254,9 @@ def clean_mask(mask, *, min_blob_px: int = 60, border: int = 3, max_hole_px: int
     n, lab, stats, _ = cv2.connectedComponentsWithStats(sub, connectivity=8)
     if n > 2:
         sizes = stats[:, cv2.CC_STAT_AREA]
-        keep = sizes >= min(min_blob_px, sizes[1:].max())
-        keep[0] = False
-        sub = keep[lab].astype(np.uint8)
+        big = sizes >= min(min_blob_px, sizes[1:].max())
+        big[0] = False
+        sub = big[lab].astype(np.uint8)
     # background pieces (4-connected): those reaching the grown margin inside the image are the
     # outside; those reaching only the image's edge are the outside unless smaller than
     # max_hole_px; the rest are holes
@@ -207,4 +273,35 @@ def clean_mask(mask, *, min_blob_px: int = 60, border: int = 3, max_hole_px: int
         fill[np.unique(np.concatenate(inner))] = False
     fill[0] = False
     out[R0:R1, C0:C1] = (sub > 0) | fill[lab]
+    return out
+
+
+def _border_component(mask) -> np.ndarray:
+    """:func:`clean_mask` with ``keep="border-component"``."""
+    m = np.asarray(mask)
+    if m.ndim != 2:
+        raise ValueError(f"mask must have shape (H, W), got {m.shape}")
+    m8 = (m > 0).astype(np.uint8)
+    H, W = m8.shape
+    bx, by, bw, bh = cv2.boundingRect(m8)  # label only the box around the non-zero pixels
+    if bw == 0 or bh == 0:
+        return np.zeros(m.shape, bool)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(m8[by : by + bh, bx : bx + bw], connectivity=8)
+    edges = [labels[:, 0]] if bx == 0 else []
+    edges += [labels[:, -1]] if bx + bw == W else []
+    edges += [labels[0]] if by == 0 else []
+    edges += [labels[-1]] if by + bh == H else []
+    counts = np.bincount(np.concatenate(edges), minlength=n) if edges else np.zeros(n, int)
+    counts[0] = 0
+    if counts.max() > 0:
+        k = int(np.argmax(counts))
+    else:
+        k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    x, y, w, h = stats[k, :4]
+    comp = (labels[y : y + h, x : x + w] == k).astype(np.uint8)
+    contours, _ = cv2.findContours(comp, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    filled = np.zeros_like(comp)
+    cv2.drawContours(filled, contours, -1, 1, thickness=-1)
+    out = np.zeros(m.shape, bool)
+    out[by + y : by + y + h, bx + x : bx + x + w] = filled > 0
     return out
