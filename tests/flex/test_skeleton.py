@@ -1,4 +1,4 @@
-"""Tests of the skeleton estimator: path extraction, Bezier fit, lifting and PCC round trips.
+"""Tests of the skeleton estimator: path extraction, Bezier fit, lifting, tube fit and round trips.
 
 Masks come from the exact renderer at ``supersample=2`` (boundaries within about a quarter
 pixel). The tube fit matches the outline to a fraction of a pixel, which on well-conditioned
@@ -14,23 +14,19 @@ import pytest
 
 from poseflex_classic.camera import project_points, transform_points
 from poseflex_classic.estimators import FlexFrame, get_flex
+from poseflex_classic.flex.base import NO_ARM, OptionError, bad_frame, solver_failed
 from poseflex_classic.flex.eval.metrics import flex_errors_deg
+from poseflex_classic.flex.mask import clean_mask
 from poseflex_classic.flex.model.arm import arm_frames
 from poseflex_classic.flex.model.scene import default_scene
 from poseflex_classic.flex.sim.render import render_mask
 from poseflex_classic.flex.skeleton.bezier import bezier_points, fit_bezier
-from poseflex_classic.flex.skeleton.estimator import (
-    SkeletonEstimator,
-    _Backbone,
-    _bilinear,
-    _mask_residuals,
-    clean_mask,
-    fit_pcc_to_mask,
-    lift_curve,
-    signed_edge_distance,
-    silhouette_contour,
-    skeleton_path,
-)
+from poseflex_classic.flex.skeleton.estimator import SkeletonEstimator
+from poseflex_classic.flex.skeleton.graph import arc_length_px, skeleton_path
+from poseflex_classic.flex.skeleton.lift import lift_curve, silhouette_contour
+from poseflex_classic.flex.skeleton.tube import edge_field, fit_pcc_to_mask, lookup, mask_residuals
+
+AMBIGUOUS, PARTIAL = solver_failed("ambiguous"), solver_failed("partial")
 
 SCENE = default_scene()
 
@@ -54,10 +50,9 @@ def test_registered():
     assert get_flex("skeleton") is SkeletonEstimator
 
 
-@pytest.mark.parametrize("q", [[0.6, -0.45, 0.1, 1.0], [0.0, 0.0, 0.2, -2.0], [1.2, 1.0, -0.3, 3.0]])
-def test_fast_backbone_matches_arm_frames(q):
-    s = np.linspace(0.0, SCENE.arm.length, 50)
-    np.testing.assert_allclose(_Backbone(SCENE.arm, s)(q), arm_frames(SCENE.arm, q, s)[0], atol=1e-9)
+def test_unknown_option_is_rejected():
+    with pytest.raises(OptionError, match="smooth_pixels"):
+        SkeletonEstimator(SCENE, smooth_pixels=3)
 
 
 def test_bezier_exact_and_robust():
@@ -88,22 +83,30 @@ def test_skeleton_path_prunes_spur_and_survives_loop():
     ring = m.copy()
     ring[5:30, 35:66] = True
     ring[12:23, 42:59] = False  # a loop at the top end
-    path = skeleton_path(clean_mask(ring)[0])
+    path = skeleton_path(clean_mask(ring, keep="border-component"))
     assert path is not None and len(path.uv_px) > 50
+    assert path.uv_px[0, 1] > 110 and path.uv_px[-1, 1] < 30  # through the loop to its far end
+
+
+def test_skeleton_path_of_a_closed_ring_runs_half_way_round():
     loop = np.zeros((60, 60), bool)
     loop[10:50, 10:50] = True
     loop[20:40, 20:40] = False  # a closed ring, no border, no ends
-    assert skeleton_path(loop) is None or len(skeleton_path(loop).uv_px) >= 2
+    path = skeleton_path(loop)
+    assert path is not None and not path.root_on_border and not path.tip_on_border
+    # the farthest pixel from the root along a loop is the opposite side: half the ring (the
+    # ring's centre line is 4 x 30 px long), from one corner to the opposite one
+    assert 50.0 < arc_length_px(path.uv_px)[-1] < 70.0
+    assert np.linalg.norm(path.uv_px[-1] - path.uv_px[0]) > 35.0
+    iv, iu = np.round(path.uv_px[:, 1]).astype(int), np.round(path.uv_px[:, 0]).astype(int)
+    assert loop[iv, iu].all()
 
 
-def test_clean_mask_keeps_border_component_and_fills_holes():
-    m = np.zeros((100, 100), bool)
-    m[50:100, 40:60] = True
-    m[70:75, 48:52] = False  # a hole
-    m[5:30, 5:35] = True  # a bigger blob that does not touch the border
-    out, on_border = clean_mask(m)
-    assert on_border and out[72, 50] and not out[10, 10]
-    assert not clean_mask(np.zeros((10, 10)))[0].any()
+def test_skeleton_path_of_empty_or_tiny_masks_is_none():
+    assert skeleton_path(np.zeros((20, 20), bool)) is None
+    one = np.zeros((20, 20), bool)
+    one[10, 10] = True
+    assert skeleton_path(one) is None
 
 
 def test_lift_curve_range_from_half_width():
@@ -121,18 +124,19 @@ def test_lift_curve_range_from_half_width():
     assert np.all(w_px[valid] > 3)
 
 
-def test_signed_edge_distance_crosses_zero_at_the_pixel_edge():
-    m = np.zeros((20, 30), bool)
-    m[5:15, 4:20] = True  # columns 4..19 inside: the right edge lies at u = 19.5
-    g = signed_edge_distance(m)
-    assert g[10, 12] > 3 and g[10, 25] < -3
-    u = np.array([19.0, 19.5, 20.0, 21.0])
-    np.testing.assert_allclose(_bilinear(g, u, np.full(4, 10.0)), [0.5, 0.0, -0.5, -1.5], atol=1e-6)
+def test_edge_field_crosses_zero_at_the_pixel_edge():
+    m = np.zeros((40, 50), bool)
+    m[15:25, 14:30] = True  # columns 14..29 inside: the right edge lies at u = 29.5
+    g, (u0, v0) = edge_field(m)
+    assert (u0, v0) == (6, 7)  # the mask's box grown by 8 px
+    assert g[20 - v0, 22 - u0] < -3 and g[20 - v0, 37 - u0] > 3  # outside > 0
+    u = np.array([29.0, 29.5, 30.0, 31.0]) - u0
+    np.testing.assert_allclose(lookup(g, u, np.full(4, 20.0 - v0)), [-0.5, 0.0, 0.5, 1.5], atol=1e-6)
 
 
 def _fit_inputs(q):
     mask = render_mask(SCENE, q, supersample=2)
-    field, origin = SkeletonEstimator._edge_field(mask)
+    field, origin = edge_field(mask)
     contour, border = silhouette_contour(mask)
     return field, origin, contour[~border][::10]
 
@@ -141,7 +145,7 @@ def _fit_inputs(q):
 def test_silhouette_generators_lie_on_the_rendered_edge(q):
     """At the true pose the model's outline points sit on the mask's edge (sub-pixel)."""
     field, origin, cover = _fit_inputs(q)
-    res = _mask_residuals(SCENE.arm, SCENE.T_cam_robot, SCENE.camera, field, curve_px=cover, origin_px=origin)
+    res = mask_residuals(SCENE.arm, SCENE.T_cam_robot, SCENE.camera, field, curve_px=cover, origin_px=origin)
     r = res(np.array([q]))[0]
     m = 2 * 37
     edge = r[:m][r[:m] != 0] * 0.5  # back to pixels (sigma 0.5 px)
@@ -160,8 +164,8 @@ def test_compiled_residuals_match_numpy_reference():
     kw = dict(curve_px=cover, origin_px=origin)
     args = (SCENE.arm, SCENE.T_cam_robot, SCENE.camera, field)
     Q = q + np.random.default_rng(1).normal(0.0, 0.2, (6, 4))
-    fast = _mask_residuals(*args, compiled=True, **kw)(Q)
-    slow = _mask_residuals(*args, compiled=False, **kw)(Q)
+    fast = mask_residuals(*args, compiled=True, **kw)(Q)
+    slow = mask_residuals(*args, compiled=False, **kw)(Q)
     np.testing.assert_allclose(fast, slow, atol=1e-8)
 
 
@@ -206,7 +210,7 @@ def test_curl_back_returns_result_or_clear_failure(estimator):
     # the mask is one blob: the fit still gives a pose from the outline, and says whether the
     # distal bend (hidden behind the proximal segment) is constrained
     assert res.pose is not None and np.all(np.isfinite(res.pose.as_array()))
-    assert res.status in ("ok", "ambiguous")
+    assert res.status in ("ok", AMBIGUOUS)
     e = flex_errors_deg([[1.2, 1.0, 0.0, 1.57]], [res.pose.as_array()])[0]
     # the visible part is right to within the blob's ambiguity (measured 7, 0.1, 4 degrees)
     assert e[0] < 12.0 and e[2] < 3.0 and e[3] < 8.0, e
@@ -224,7 +228,7 @@ def test_occluded_tip_is_fitted_or_flagged(estimator):
     vv, uu = np.mgrid[: mask.shape[0], : mask.shape[1]]
     cut[(uu - tip[0]) ** 2 + (vv - tip[1]) ** 2 < 12.0**2] = False  # a bubble over the tip
     res = estimator.estimate(FlexFrame("o", mask=cut))
-    assert res.pose is not None and res.status in ("ok", "partial", "ambiguous")
+    assert res.pose is not None and res.status in ("ok", PARTIAL, AMBIGUOUS)
     e = flex_errors_deg([q], [res.pose.as_array()])[0]
     assert e[0] < 5.0 and e[2] < 5.0, e
 
@@ -232,11 +236,12 @@ def test_occluded_tip_is_fitted_or_flagged(estimator):
 def test_empty_and_missing_input_give_failed_rows(estimator):
     res = estimator.safe_estimate(FlexFrame("e", mask=np.zeros(SCENE.camera.shape, bool)))
     assert not res.ok and res.status == "empty-mask" and res.pose is None
-    assert estimator.safe_estimate(FlexFrame("n")).status == "no-input"
-    assert estimator.safe_estimate(FlexFrame("s", mask=np.ones((10, 10), bool))).status == "mask-size"
+    assert estimator.safe_estimate(FlexFrame("n")).status == bad_frame("n", "no mask or image")
+    size = estimator.safe_estimate(FlexFrame("s", mask=np.ones((10, 10), bool)))
+    assert size.status == bad_frame("s", "mask is 10x10, camera is 640x480") and size.pose is None
     tiny = np.zeros(SCENE.camera.shape, bool)
     tiny[470:480, 300:304] = True
-    assert estimator.safe_estimate(FlexFrame("t", mask=tiny)).status == "too-short"
+    assert estimator.safe_estimate(FlexFrame("t", mask=tiny)).status == NO_ARM
 
 
 def test_compiled_fit_matches_numpy_loop():
@@ -251,7 +256,7 @@ def test_compiled_fit_matches_numpy_loop():
     assert fast.nfev == slow.nfev
     np.testing.assert_allclose(fast.q, slow.q, atol=1e-6)
     np.testing.assert_allclose(fast.cost, slow.cost, rtol=1e-6)
-    res = _mask_residuals(SCENE.arm, SCENE.T_cam_robot, SCENE.camera, field, curve_px=cover, origin_px=origin)
+    res = mask_residuals(SCENE.arm, SCENE.T_cam_robot, SCENE.camera, field, curve_px=cover, origin_px=origin)
     start_cost = 4.5 * np.log1p((res(starts) / 3.0) ** 2).sum(-1)
     assert fast.cost < 0.5 * start_cost.min()  # it got somewhere
 
@@ -262,7 +267,7 @@ def test_bounded_grid_costs_keep_the_cheapest():
 
     q = np.array([0.7, -0.5, 0.15, 1.0])
     field, origin, cover = _fit_inputs(q)
-    res = _mask_residuals(
+    res = mask_residuals(
         SCENE.arm, SCENE.T_cam_robot, SCENE.camera, field, curve_px=cover, origin_px=origin, n_model=11
     )
     Q = q + np.random.default_rng(2).normal(0.0, 0.4, (300, 4))

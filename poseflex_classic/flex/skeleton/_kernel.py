@@ -1,14 +1,21 @@
-"""Compiled residuals of the skeleton estimator's tube fit (numba; installed with skan).
+"""Compiled twins of the skeleton estimator's tube fit (numba).
 
-:func:`tube_residuals` gives the same residuals as the numpy reference in
-:func:`poseflex_classic.flex.skeleton.estimator._mask_residuals` (outline generators on the signed edge
-distance, self-occlusion, coverage of mask points), for a batch of poses; :func:`grid_costs`
+:func:`tube_residuals` gives the residuals of the numpy reference
+:func:`poseflex_classic.flex.skeleton.tube.mask_residuals` (outline generators on the signed
+distance, self-occlusion, coverage of mask points) for a batch of poses; :func:`grid_costs`
 their Cauchy costs for the coarse grid, abandoning a pose as soon as its partial sum exceeds
 the ``n_keep``-th best so far; :func:`lm_fit` the Levenberg-Marquardt loop of
-:func:`poseflex_classic.flex.skeleton.estimator.fit_pcc_to_mask` around them. The tests check each against
-its numpy counterpart; the estimator uses these because a Levenberg-Marquardt iteration on a
-handful of small arrays is dominated by numpy's per-call overhead. All are cached
-(``cache=True``): the first process compiles them once (about 15-20 s), later ones load them.
+:func:`poseflex_classic.flex.skeleton.tube.fit_pcc_to_mask` around them. Numba needs its own
+copies of three pieces of geometry, each tested equal to the one numeric version:
+:func:`backbone_points` (the PCC chain of :func:`poseflex_classic.flex.model.arm.arm_frames`),
+:func:`project_point` (the distortion of :func:`poseflex_classic.camera.project_points`) and
+:func:`bilinear` (``scipy.ndimage.map_coordinates`` of order 1 on clamped positions). The
+estimator uses these because a Levenberg-Marquardt iteration on a handful of small arrays is
+dominated by numpy's per-call overhead. All are cached (``cache=True``): the first process
+compiles them once (about 15-20 s), later ones load them.
+
+The field is the signed distance of :mod:`poseflex_classic.flex.mask` (outside > 0); the
+residuals read it negated (inside > 0), as the fit was built.
 """
 
 from __future__ import annotations
@@ -18,7 +25,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["grid_costs", "lm_fit", "tube_residuals"]
+__all__ = ["backbone_points", "bilinear", "grid_costs", "lm_fit", "project_point", "tube_residuals"]
 
 
 @njit(cache=True)
@@ -29,7 +36,8 @@ def _sinc(x):
 
 
 @njit(cache=True)
-def _bilinear(field, u, v):
+def bilinear(field, u, v):
+    """``field`` at sub-pixel ``(u, v)``, the position clamped to the field."""
     H, W = field.shape
     u = min(max(u, 0.0), W - 1.000001)
     v = min(max(v, 0.0), H - 1.000001)
@@ -38,6 +46,75 @@ def _bilinear(field, u, v):
     top = field[v0, u0] * (1 - fu) + field[v0, u0 + 1] * fu
     bot = field[v0 + 1, u0] * (1 - fu) + field[v0 + 1, u0 + 1] * fu
     return top * (1 - fv) + bot * fv
+
+
+@njit(cache=True)
+def _backbone_into(q, lengths, part, u_s, theta, bx, by, hd, ch_p, sh_p, out):
+    """Backbone points (robot frame) of pose ``q`` at the samples ``(part, u_s)`` into ``out``
+    ``(M, 3)``; ``theta`` ... ``sh_p`` are work arrays of one entry per part (SPEC section 3)."""
+    p = q.shape[0]
+    n = p - 2
+    NP = lengths.shape[0]
+    for j in range(NP):
+        theta[j] = q[j - 1] if 1 <= j <= n else 0.0
+    # base of every part
+    x0 = y0 = h0 = 0.0
+    for j in range(NP):
+        bx[j], by[j], hd[j] = x0, y0, h0
+        L, th = lengths[j], theta[j]
+        ex = L * _sinc(th)
+        ey = L * 0.5 * th * _sinc(0.5 * th) ** 2
+        ch, sh = math.cos(h0), math.sin(h0)
+        x0 += ch * ex - sh * ey
+        y0 += sh * ex + ch * ey
+        h0 += th
+    for j in range(NP):
+        ch_p[j], sh_p[j] = math.cos(hd[j]), math.sin(hd[j])
+    g, d = q[p - 2], q[p - 1]
+    cg, sg, cd, sd = math.cos(g), math.sin(g), math.cos(d), math.sin(d)
+    # R_e(d) R_y(-g) applied to the planar x and y axes: R_e v = cd v + sd (e x v) + (1 - cd)(e.v) e
+    # with e = (cg, 0, sg); R_y(-g) x = e, so R_e e = e; R_y(-g) y = y, e x y = (-sg, 0, cg), e.y = 0
+    r0 = (cg, 0.0, sg)
+    r1 = (-sd * sg, cd, sd * cg)
+    for m in range(part.shape[0]):
+        jp = part[m]
+        L = lengths[jp]
+        kap = theta[jp] / L if L > 0 else 0.0
+        uu = u_s[m]
+        phi = kap * uu
+        dx = uu * _sinc(phi)
+        dy = uu * 0.5 * phi * _sinc(0.5 * phi) ** 2
+        ch, sh = ch_p[jp], sh_p[jp]
+        x = bx[jp] + ch * dx - sh * dy
+        y = by[jp] + sh * dx + ch * dy
+        out[m, 0] = x * r0[0] + y * r1[0]
+        out[m, 1] = x * r0[1] + y * r1[1]
+        out[m, 2] = x * r0[2] + y * r1[2]
+
+
+@njit(cache=True)
+def backbone_points(q, lengths, part, u_s):
+    """Backbone points ``(M, 3)`` (robot frame, mm) of pose ``q`` ``(n + 2,)`` at arc lengths
+    ``part_starts[part] + u_s``; the twin of :func:`poseflex_classic.flex.model.arm.arm_frames`."""
+    NP = lengths.shape[0]
+    out = np.zeros((part.shape[0], 3))
+    w = np.zeros((6, NP))
+    _backbone_into(q, lengths, part, u_s, w[0], w[1], w[2], w[3], w[4], w[5], out)
+    return out
+
+
+@njit(cache=True)
+def project_point(X, Y, Z, K, k):
+    """Pixel ``(u, v)`` of a camera-frame point, depth clamped to 1e-3 mm, OpenCV's model with
+    the eight coefficients ``k``; the twin of :func:`poseflex_classic.camera.project_points`."""
+    z = max(Z, 1e-3)
+    xx, yy = X / z, Y / z
+    k1, k2, p1, p2, k3, k4, k5, k6 = k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7]
+    r2 = xx * xx + yy * yy
+    rad = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+    xd = xx * rad + 2 * p1 * xx * yy + p2 * (r2 + 2 * xx * xx)
+    yd = yy * rad + p1 * (r2 + 2 * yy * yy) + 2 * p2 * xx * yy
+    return K[0, 0] * xd + K[0, 2], K[1, 1] * yd + K[1, 2]
 
 
 @njit(cache=True)
@@ -88,8 +165,7 @@ def grid_costs(
 @njit(cache=True)
 def _tube(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl, loss_c, n_keep):
     """Residuals ``(B, R)`` and, for ``loss_c > 0``, bounded costs ``(B,)`` (see grid_costs)."""
-    B, p = Q.shape
-    n = p - 2
+    B = Q.shape[0]
     M = part.shape[0]
     NP = lengths.shape[0]
     KC = C.shape[0]
@@ -109,47 +185,11 @@ def _tube(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig
     costs = np.zeros(B)
     top = np.full(max(n_keep, 1), np.inf)  # the n_keep cheapest complete costs, ascending
     bounded = loss_c > 0.0
-    k1, k2, p1, p2, k3, k4, k5, k6 = k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7]
+    Pr = np.zeros((M, 3))
     for b in range(B):
-        for j in range(NP):
-            theta[j] = Q[b, j - 1] if 1 <= j <= n else 0.0
-        # base of every part
-        x0 = y0 = h0 = 0.0
-        for j in range(NP):
-            bx[j], by[j], hd[j] = x0, y0, h0
-            L, th = lengths[j], theta[j]
-            ex = L * _sinc(th)
-            ey = L * 0.5 * th * _sinc(0.5 * th) ** 2
-            ch, sh = math.cos(h0), math.sin(h0)
-            x0 += ch * ex - sh * ey
-            y0 += sh * ex + ch * ey
-            h0 += th
-        for j in range(NP):
-            ch_p[j], sh_p[j] = math.cos(hd[j]), math.sin(hd[j])
-        g, d = Q[b, p - 2], Q[b, p - 1]
-        cg, sg, cd, sd = math.cos(g), math.sin(g), math.cos(d), math.sin(d)
-        # R_e(d) R_y(-g): columns 0 and 1 (the planar x and y axes)
-        e0, e2 = cg, sg
-        # Ry columns: c0 = (cg, 0, sg), c1 = (0, 1, 0)
-        # R_e v = cd v + sd (e x v) + (1 - cd)(e.v) e
-        c0 = (cg, 0.0, sg)  # = e, so R_e c0 = e
-        r0 = (c0[0], c0[1], c0[2])
-        # e x (0,1,0) = (-e2, 0, e0); e.(0,1,0) = 0
-        r1 = (-sd * e2, cd, sd * e0)
+        _backbone_into(Q[b], lengths, part, u_s, theta, bx, by, hd, ch_p, sh_p, Pr)
         for m in range(M):
-            jp = part[m]
-            L = lengths[jp]
-            kap = theta[jp] / L if L > 0 else 0.0
-            uu = u_s[m]
-            phi = kap * uu
-            dx = uu * _sinc(phi)
-            dy = uu * 0.5 * phi * _sinc(0.5 * phi) ** 2
-            ch, sh = ch_p[jp], sh_p[jp]
-            x = bx[jp] + ch * dx - sh * dy
-            y = by[jp] + sh * dx + ch * dy
-            pr0 = x * r0[0] + y * r1[0]
-            pr1 = x * r0[1] + y * r1[1]
-            pr2 = x * r0[2] + y * r1[2]
+            pr0, pr1, pr2 = Pr[m, 0], Pr[m, 1], Pr[m, 2]
             for i in range(3):
                 Pc[m, i] = R[i, 0] * pr0 + R[i, 1] * pr1 + R[i, 2] * pr2 + t[i]
         for m in range(M):
@@ -179,14 +219,7 @@ def _tube(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig
             for sgn in range(2):
                 sg_ = 1.0 if sgn == 0 else -1.0
                 E0, E1, E2 = X0 + sg_ * sd_ * n0, X1 + sg_ * sd_ * n1, X2 + sg_ * sd_ * n2
-                z = max(E2, 1e-3)
-                xx, yy = E0 / z, E1 / z
-                r2 = xx * xx + yy * yy
-                rad = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
-                xd = xx * rad + 2 * p1 * xx * yy + p2 * (r2 + 2 * xx * xx)
-                yd = yy * rad + p1 * (r2 + 2 * yy * yy) + 2 * p2 * xx * yy
-                u = K[0, 0] * xd + K[0, 2]
-                v = K[1, 1] * yd + K[1, 2]
+                u, v = project_point(E0, E1, E2, K, k)
                 idx = m + sgn * M
                 uv[idx, 0], uv[idx, 1] = u, v
                 zg[idx] = P2
@@ -211,7 +244,7 @@ def _tube(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig
             if not ok[idx]:
                 continue
             pu, pv = uv[idx, 0], uv[idx, 1]
-            gv = _bilinear(field, pu - ou, pv - ov)
+            gv = -bilinear(field, pu - ou, pv - ov)  # inside > 0
             if occl and gv > 0.0:
                 for m in range(M - 1):
                     if (
@@ -300,9 +333,9 @@ def lm_fit(
     X0, lo, hi, stage_c, stage_it, n_multi, h, xtol,
     lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl,
 ):
-    """Levenberg-Marquardt of :func:`poseflex_classic.flex.skeleton.estimator.fit_pcc_to_mask`, compiled.
+    """Levenberg-Marquardt of :func:`poseflex_classic.flex.skeleton.tube.fit_pcc_to_mask`, compiled.
 
-    Same steps as the numpy loop there: Cauchy-weighted normal equations with Marquardt
+    Same steps as its numpy reference ``tube._lm_numpy``: Cauchy-weighted normal equations with Marquardt
     damping, stages of decreasing loss scale ``stage_c`` with ``stage_it`` iterations each,
     every start iterated until iteration ``n_multi``, then only the cheapest. Returns the
     final poses ``(S, p)``, residuals ``(S, R)``, Jacobians ``(S, R, p)`` and the iteration
