@@ -61,3 +61,20 @@ def test_skeleton_estimator_uses_segmenter_without_mask(frame):
     assert res.ok, res.status
     e = flex_errors_deg([[0.6, 0.45, 0.1, -0.8]], [res.pose.as_array()])[0]
     assert np.all(e < [10.0, 10.0, 5.0, 8.0]), e
+
+
+def test_otsu_is_scikit_images_split():
+    """The hand-written Otsu picks scikit-image's split (where no two splits nearly tie) and
+    returns the upper edge of its last background bin."""
+    from skimage.filters import threshold_otsu
+
+    from poseflex_classic.flex.segment import _otsu
+
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        lo, hi = rng.uniform(0.02, 0.2), rng.uniform(0.4, 0.8)
+        v = np.concatenate([rng.normal(lo, 0.03, 3000), rng.normal(hi, 0.05, 5000)]).clip(0, 1)
+        hist, edges = np.histogram(v, bins=256, range=(0.0, 1.0))
+        ref = float(threshold_otsu(hist=(hist, 0.5 * (edges[:-1] + edges[1:])))) + 0.5 / 256
+        assert _otsu(v) == pytest.approx(ref, abs=1e-12)
+        assert lo < _otsu(v) < hi
