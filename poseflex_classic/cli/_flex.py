@@ -18,6 +18,13 @@ def register(top, groups) -> None:
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")
     p.add_argument("--scene", default=None, help="scene.yaml to render (default: the built-in endoscope)")
     p.add_argument(
+        "--random-scene",
+        type=int,
+        default=None,
+        metavar="S",
+        help="render a random scene of seed S instead (arm, camera, lens, placement; written to scene.yaml)",
+    )
+    p.add_argument(
         "--corrupt",
         default=None,
         metavar="KIND[:S],...",
@@ -100,7 +107,16 @@ def simulate_flex(args) -> int:
     if args.sequence is not None and args.sequence < 1:
         raise UsageError(f"--sequence must be >= 1, got {args.sequence}")
     parse_corruptions(args.corrupt)
-    scene = read_scene(args.scene) if args.scene else default_scene()
+    if args.random_scene is not None:
+        from ..flex.sim.random_scene import random_scene
+
+        if args.scene:
+            raise UsageError("--scene and --random-scene exclude each other")
+        if args.random_scene < 0:
+            raise UsageError(f"--random-scene must be >= 0, got {args.random_scene}")
+        scene = random_scene(args.random_scene, name=f"random-scene-{args.random_scene}")
+    else:
+        scene = read_scene(args.scene) if args.scene else default_scene()
     if args.variant:
         scene = scene.replace(arm=vary_arm(scene.arm, args.variant))
     if args.sequence is not None:
