@@ -6,9 +6,10 @@ start-up is timed apart; the per-scene set-up -- the estimator's compile and tab
 worker -- is measured by one task of one frame on a fresh cluster). The outputs are compared byte
 for byte.
 
-``memory``: one dataset whose ``--frames`` frames all link to one mask file, run with the
-cluster; the client's peak traced Python memory (tracemalloc) and its resident set size at the
-end, for each size given.
+``memory``: one dataset whose ``--frames`` frames all link to one mask file (``--empty``: an
+all-background mask, so each frame is only read and answered ``empty-mask``, to reach many
+frames fast), run with the cluster after a small warm-up run (imports); the client's peak traced
+Python memory (tracemalloc) and its resident set size, for each size given.
 
     OMP_NUM_THREADS=1 PYTHONPATH=. python benchmarks/bench_batch.py speed --inputs 8 --frames 40 --method fit
     OMP_NUM_THREADS=1 PYTHONPATH=. python benchmarks/bench_batch.py memory --frames 1000 20000 --method skeleton
@@ -88,9 +89,16 @@ def memory(args) -> None:
     root = Path(tempfile.mkdtemp(prefix="pf-batchmem-"))
     (src,) = make_inputs(root, 1, 1)
     mask = next((src / "masks").glob("*.png"))
+    if args.empty:
+        import cv2
+        import numpy as np
+
+        m = cv2.imread(str(mask), cv2.IMREAD_GRAYSCALE)
+        mask = root / "empty.png"
+        cv2.imwrite(str(mask), np.zeros_like(m))
     c, client, _ = cluster(args.workers)
-    print(f"method {args.method}, {args.workers} workers; client memory")
-    for n in args.frames:
+    print(f"method {args.method}, {args.workers} workers, chunk {args.chunk}, {'empty' if args.empty else 'arm'} masks; client memory")
+    for n in [50, *args.frames]:  # the first, small run only warms up (imports, first calls)
         d = root / f"big{n}"
         (d / "masks").mkdir(parents=True)
         shutil.copy(src / "scene.yaml", d)
@@ -104,6 +112,8 @@ def memory(args) -> None:
         _, peak = tracemalloc.get_traced_memory()
         tracemalloc.stop()
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        if n == 50:
+            continue
         print(f"{n:6d} frames: {wall:7.1f} s, peak traced {peak / 2**20:6.2f} MiB, max RSS so far {rss:6.0f} MiB, failed {len(report.failed)}")
     client.close()
     c.close()
@@ -125,6 +135,7 @@ def run() -> None:
     m.add_argument("--method", default="skeleton")
     m.add_argument("--workers", type=int, default=2)
     m.add_argument("--chunk", type=int, default=100)
+    m.add_argument("--empty", action="store_true", help="all-background masks (fast frames)")
     m.set_defaults(func=memory)
     args = ap.parse_args()
     args.func(args)

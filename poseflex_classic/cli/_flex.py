@@ -205,6 +205,17 @@ def run_batch_command(args, kind: str, options: dict) -> int:
     return 0
 
 
+def single_input(args) -> str:
+    """The one input of a run without ``--out-dir`` (several, or a cluster, need it)."""
+    from . import UsageError
+
+    if len(args.dataset) > 1:
+        raise UsageError(f"{len(args.dataset)} inputs need --out-dir DIR (one CSV per input)")
+    if args.workers is not None or args.scheduler is not None:
+        raise UsageError("--workers and --scheduler need --out-dir DIR")
+    return args.dataset[0]
+
+
 def parse_options(items) -> dict:
     """``KEY=VALUE`` strings as a dict, each value read as YAML (a number, a bool, a list)."""
     import yaml
@@ -235,12 +246,8 @@ def estimate_flex(args) -> int:
         options["smooth"] = True
     if args.out_dir is not None:
         return run_batch_command(args, "flex", options)
-    if len(args.dataset) > 1:
-        raise UsageError(f"{len(args.dataset)} inputs need --out-dir DIR (one CSV per input)")
-    if args.workers is not None or args.scheduler is not None:
-        raise UsageError("--workers and --scheduler need --out-dir DIR")
     text = estimate_dataset(
-        args.dataset[0], args.method, out=args.out, progress=not args.no_progress, scene=args.scene, **options
+        single_input(args), args.method, out=args.out, progress=not args.no_progress, scene=args.scene, **options
     )
     if args.out is None:
         sys.stdout.write(text)

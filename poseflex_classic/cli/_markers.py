@@ -163,15 +163,11 @@ def run_estimate(args) -> int:
             options["weights"] = args.weights
     elif args.weights is not None:
         raise UsageError(f"--weights is not used by --method {args.method}")
-    if args.out_dir is not None:
-        from ._flex import run_batch_command
+    from ._flex import run_batch_command, single_input
 
+    if args.out_dir is not None:
         return run_batch_command(args, "markers", options)
-    if len(args.dataset) > 1:
-        raise UsageError(f"{len(args.dataset)} inputs need --out-dir DIR (one CSV per input)")
-    if args.workers is not None or args.scheduler is not None:
-        raise UsageError("--workers and --scheduler need --out-dir DIR")
-    args.dataset = args.dataset[0]
+    args.dataset = single_input(args)
     robot = read_robot(Path(args.dataset))
     names, frames = iter_frames(args.dataset)
     try:
