@@ -70,7 +70,8 @@ def register(top, groups) -> None:
         metavar="FILE.csv",
         help="write the one-sigma projection uncertainty over the image here: columns x,y,sigma_px "
         "(px; the largest displacement in any direction, full covariance of the intrinsics, "
-        "camera frame held fixed) on a regular grid (see --uncertainty-grid)",
+        "camera frame held fixed; inf where the lens model folds back) on a regular grid spanning "
+        "the image (see --uncertainty-grid)",
     )
     p.add_argument(
         "--uncertainty-grid",

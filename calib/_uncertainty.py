@@ -506,6 +506,8 @@ class ViewSuggestion:
     n_candidates : int
         Board poses scored.
     image_size : (width, height)
+    spin : float
+        Rotation about the optical axis, radians.
     """
 
     T_cam_board: np.ndarray
@@ -519,6 +521,7 @@ class ViewSuggestion:
     predicted_max_sigma_px: float
     n_candidates: int
     image_size: tuple[int, int]
+    spin: float = 0.0
 
     def describe(self) -> str:
         w, h = self.image_size
@@ -528,7 +531,8 @@ class ViewSuggestion:
             f"board centre at ({self.centre_px[0]:.0f}, {self.centre_px[1]:.0f}) px ({w_part}), "
             f"{self.distance_mm:.0f} mm away (about {100 * self.fill:.0f} % of the image width), "
             f"tilted {np.degrees(self.tilt_x):+.0f} deg about x and "
-            f"{np.degrees(self.tilt_y):+.0f} deg about y: largest sigma {self.max_sigma_px:.3f} "
+            f"{np.degrees(self.tilt_y):+.0f} deg about y, turned {np.degrees(self.spin):+.0f} deg about the "
+            f"optical axis: largest sigma {self.max_sigma_px:.3f} "
             f"-> {self.predicted_max_sigma_px:.3f} px (predicted, {self.n_candidates} poses scored)"
         )
 
@@ -616,6 +620,7 @@ def suggest_next_view(
     fills=(0.25, 0.4, 0.6),
     tilts=(-0.6, 0.0, 0.6),
     positions: tuple[int, int] = (9, 7),
+    refine: int = 3,
     covariance: IntrinsicsCovariance | None = None,
 ) -> ViewSuggestion | None:
     """From the current views, the board pose that would lower the largest sigma the most.
@@ -624,59 +629,94 @@ def suggest_next_view(
     over the image, at each ``fill`` (board width over image width, which sets the distance),
     tilted about x and y by each pair of ``tilts`` (radians); only poses that keep the whole
     board inside the image with a margin of three sigma of the current lens at its corners are
-    kept (all that fit at all, if none does). Each is scored by :func:`predicted_max_sigma`.
+    kept (all that fit at all, if none does). Each is scored by :func:`predicted_max_sigma`;
+    the best ``refine`` are then polished by Nelder-Mead (scipy) over the continuous pose: aim
+    pixel, fill, the two tilts and a spin about the optical axis.
 
     Returns
     -------
     ViewSuggestion, or None when no candidate fits inside the image.
     """
     import cv2
+    from scipy.optimize import minimize
 
     from poseflex_classic.camera import project_points
 
-    from ._render import _squares_outline
+    from ._render import _board_centre, _squares_outline, board_pose_towards
 
     cov = covariance if covariance is not None else intrinsics_covariance(cal)
     camera = cal.camera
-    cands = _candidate_poses(camera, cal.board, fills, tilts, positions)
+    board = cal.board
+    cands = _candidate_poses(camera, board, fills, tilts, positions)
     if not cands:
         return None
-    # the board must stay inside the image even where the lens is off by 3 sigma: a chessboard
-    # that leaves the image is not detected
-    outline = _squares_outline(cal.board)
-    corners = np.concatenate([project_points(camera, outline, T) for T, *_ in cands])
-    reach = 3 * _largest_sigma(projection_covariance(camera, cov, corners))
+    outline = _squares_outline(board)
     w, h = camera.size
-    slack = np.minimum.reduce([corners[:, 0], corners[:, 1], w - 1 - corners[:, 0], h - 1 - corners[:, 1]]) - np.where(
-        np.isfinite(reach), reach, np.inf
-    )
-    safe = np.all(slack.reshape(len(cands), 4) > 2.0, axis=1)
+
+    def slack(*poses) -> np.ndarray:
+        # the board must stay inside the image even where the lens is off by 3 sigma: a
+        # chessboard that leaves the image is not detected
+        c = np.concatenate([project_points(camera, outline, T) for T in poses])
+        reach = 3 * _largest_sigma(projection_covariance(camera, cov, c))
+        edge = np.minimum.reduce([c[:, 0], c[:, 1], w - 1 - c[:, 0], h - 1 - c[:, 1]])
+        return (edge - np.where(np.isfinite(reach), reach, 1e6) - 2.0).reshape(len(poses), -1)
+
+    safe = np.all(slack(*(T for T, *_ in cands)) > 0, axis=1)
     if safe.any():
         cands = [c for c, ok in zip(cands, safe, strict=True) if ok]
     xs, ys = image_grid(camera.size, grid)
     xx, yy = np.meshgrid(xs, ys)
     G = _projection_jacobian(camera, np.stack([xx.ravel(), yy.ravel()], axis=1), cov.basis, clamp=True)
     now = _max_sigma(G, cov.cov)
-    obj = cal.board.object_points()
-    scores = []
-    for T, *_ in cands:
+    obj = board.object_points()
+
+    def score(T) -> float:
         rvec = cv2.Rodrigues(T[:3, :3])[0].ravel()
         extra = _view_information(camera, obj, rvec, T[:3, 3], cov.basis)
-        scores.append(_max_sigma(G, cov.with_information(extra).cov))
-    k = int(np.argmin(scores))
-    T, fill, tx, ty = cands[k]
-    outline = _squares_outline(cal.board)
-    centre = outline.mean(axis=0)
+        return _max_sigma(G, cov.with_information(extra).cov)
+
+    scores = [score(T) for T, *_ in cands]
+
+    # polish the best few in the continuous pose (aim pixel, fill, tilts, spin about z)
+    def pose(x):
+        return board_pose_towards(camera, board, x[:2], fill=float(np.exp(x[2])), angles=tuple(x[3:6]))
+
+    def objective(x):
+        if not 0.05 < np.exp(x[2]) < 1.5:
+            return 1e9
+        T = pose(x)
+        if not np.all(np.isfinite(project_points(camera, outline, T))):
+            return 1e9
+        bad = float(np.sum(np.clip(-slack(T), 0, None)))
+        return score(T) + (1e3 * (1 + bad) if bad > 0 else 0.0)
+
+    def start(k):
+        T, fill, tx, ty = cands[k]
+        c = project_points(camera, _board_centre(board)[None], T)[0]
+        return np.array([c[0], c[1], np.log(fill), tx, ty, 0.0])
+
+    k0 = int(np.argmin(scores))
+    best_T, best_s, best_x = cands[k0][0], float(scores[k0]), start(k0)
+    for k in np.argsort(scores)[: max(0, int(refine))]:
+        x0 = start(k)
+        step = np.array([0.05 * w, 0.05 * h, 0.15, 0.15, 0.15, 0.15])
+        simplex = np.vstack([x0, x0 + np.diag(step)])
+        res = minimize(objective, x0, method="Nelder-Mead", options=dict(initial_simplex=simplex, maxfev=120))
+        if res.fun < best_s:
+            best_T, best_s, best_x = pose(res.x), float(res.fun), res.x
+    T, x = best_T, best_x
+    centre = _board_centre(board)
     return ViewSuggestion(
         T_cam_board=T,
         centre_px=project_points(camera, centre[None], T)[0],
         distance_mm=float(np.linalg.norm(T[:3, :3] @ centre + T[:3, 3])),
-        fill=float(fill),
-        tilt_x=float(tx),
-        tilt_y=float(ty),
+        fill=float(np.exp(x[2])),
+        tilt_x=float(x[3]),
+        tilt_y=float(x[4]),
         outline_px=project_points(camera, outline, T),
         max_sigma_px=now,
-        predicted_max_sigma_px=float(scores[k]),
+        predicted_max_sigma_px=float(best_s),
         n_candidates=len(cands),
         image_size=camera.size,
+        spin=float(x[5]),
     )
