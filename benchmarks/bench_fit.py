@@ -19,10 +19,10 @@ import numpy as np
 from poseflex_classic.estimators import FlexFrame, available, get_flex
 from poseflex_classic.flex.eval.bench import parse_timing_args
 from poseflex_classic.flex.eval.metrics import flex_errors_deg, format_flex_table, summarize_flex
+from poseflex_classic.flex.eval.observability import determined_parameters
 from poseflex_classic.flex.fit.estimator import SilhouetteFitEstimator, fit_result_arrays
 from poseflex_classic.flex.model.arm import PCCPose, canonical_array, wrap_angle
 from poseflex_classic.flex.model.scene import default_scene
-from poseflex_classic.flex.sim.render import render_mask
 from poseflex_classic.flex.sim.simulate import simulate_frames
 
 CONDITIONS = (
@@ -45,17 +45,8 @@ def hidden_distal_bend(scene, truth, step_deg=10.0, tol_px=3):
     """Frames whose rendered mask does not change (within ``tol_px`` pixels) when the distal bend
     moves ``step_deg`` either way (clipped to the joint limit): the mask does not show it, and no
     estimator that sees only the mask can tell it within a range of at least twice the step."""
-    lim = scene.arm.bend_limit
-    out = np.zeros(len(truth), bool)
-    for i, t in enumerate(truth):
-        m0 = render_mask(scene, t)
-        same = True
-        for d in (-step_deg, step_deg):
-            tt = np.array(t, dtype=float)
-            tt[-3] = np.clip(tt[-3] + np.radians(d), -lim, lim)
-            same &= np.count_nonzero(render_mask(scene, tt) != m0) <= tol_px
-        out[i] = same
-    return out
+    det = determined_parameters(scene, truth, step_deg=step_deg, tol_px=tol_px, params=[-3], require="either")
+    return ~det[:, -3]
 
 
 def run(est, frames, repeat=1):

@@ -12,6 +12,9 @@ in that parameter (flex_errors_deg: canonical form, circular roll) has an XOR co
 for T = 10, 30, 60 (the renderer's own discretisation moves about 80-300 boundary pixels between
 supersample 2 and 4, so T = 10 is strict and T = 60 generous). Every scan's alternatives count for
 every parameter (the alpha scan's alpha' = -alpha is, canonically, beta -> -beta and roll + 180).
+Beside it the report gives the library's local test (poseflex_classic.flex.eval.observability:
+a move of 5 degrees either way changes the mask beyond the renderer's noise), the denominator of
+`poseflex bench --scenes`' "Acc5 where determined": the scans here also find distant look-alikes.
 The share of frames where a parameter is resolved is the highest Acc5 that an estimator seeing
 only the mask could be sure of. "any" counts frames with at least one unresolved parameter;
 "beta, a fixed" is beta from the scans without the alpha re-fit.
@@ -37,6 +40,7 @@ import numpy as np
 from tqdm import tqdm
 
 from poseflex_classic.flex.eval.metrics import flex_errors_deg
+from poseflex_classic.flex.eval.observability import determined_parameters, mask_xor
 from poseflex_classic.flex.model.arm import canonical_array
 from poseflex_classic.flex.model.scene import default_scene
 from poseflex_classic.flex.sim.render import render_coverage
@@ -77,11 +81,11 @@ class Scorer:
         if self.exact_only:
             return self.exact(q)
         self.n_cheap += 1
-        return int(np.count_nonzero(self._mask(q, CHEAP) != self.c0))
+        return mask_xor(self._mask(q, CHEAP), self.c0)
 
     def exact(self, q):
         self.n_exact += 1
-        return int(np.count_nonzero(self._mask(q, EXACT) != self.m0))
+        return mask_xor(self._mask(q, EXACT), self.m0)
 
 
 def descend(score, k, lo, hi, reach=2):
@@ -137,6 +141,7 @@ class FrameResult:
     beta_span: tuple  # least and greatest beta (rad) of the alternatives > 5 deg off within LIST_T px
     n_cheap: int
     n_exact: int
+    local: np.ndarray  # (len(PARAMS),) bool: determined_parameters' local test (+-5 deg)
 
 
 def analyse_frame(scene, q, seed, index, screen, exact_only):
@@ -191,7 +196,8 @@ def analyse_frame(scene, q, seed, index, screen, exact_only):
     span = (fool.min(), fool.max()) if fool.size else (np.nan, np.nan)
     b = b[np.lexsort((err[b, 1], xor[b]))[0]]  # the least count; of equal counts, the nearest
     best = (canonical_array(poses[b]), xor[b], source[b])
-    return FrameResult(seed, index, q, unresolved, least, best, span, sc.n_cheap, sc.n_exact)
+    local = determined_parameters(scene, q)[0]
+    return FrameResult(seed, index, q, unresolved, least, best, span, sc.n_cheap, sc.n_exact, local)
 
 
 def deg(x):
@@ -213,6 +219,9 @@ def report(results, args, elapsed):
         for t, T in enumerate(THRESHOLDS):
             row = tab[t]
             print(f"{T:>7} |" + "".join(f"{v:8.1f}" for v in row[:5]) + f" | {row[5]:8.1f}")
+    local = 100 * np.mean([r.local for r in results], axis=0)
+    print("\nlocal test (library determined_parameters: +-5 deg changes the mask beyond render noise), determined (%)\n"
+          f"{'':>7} |" + "".join(f"{v:8.1f}" for v in local))
     screen = max(THRESHOLDS) if args.exact else args.screen
     least = np.array([r.least for r in results])
     cells = [f"{v:8.0f}" if np.isfinite(v) else f"{'>' + str(screen):>8}" for v in np.median(least, axis=0)]

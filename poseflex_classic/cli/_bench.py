@@ -3,6 +3,10 @@
 Sections are looked up in ``BENCH_SECTIONS`` (name -> ``"module:function"``); each function takes
 keyword arguments ``n`` (frames per group, None for its default), ``seed``, ``quick`` and
 ``progress`` and returns the text it prints (paper-style tables). Later issues add sections.
+
+``--scenes K`` runs the flexible-arm section on K random scenes instead of the default scene
+(:func:`poseflex_classic.flex.eval.scenes.scenes_section`, scene seeds ``--scene-seed`` + 0..K-1);
+the other sections are unchanged, and without ``--scenes`` so is the flexible-arm one.
 """
 
 from __future__ import annotations
@@ -10,6 +14,9 @@ from __future__ import annotations
 import importlib
 import sys
 import time
+
+SCENES_SECTION = "poseflex_classic.flex.eval.scenes:scenes_section"  # flex with --scenes
+SCENE_SEED = 1000  # the default base seed of the random scenes (flex.eval.scenes.SCENE_SEED)
 
 BENCH_SECTIONS: dict[str, str] = {
     "flex": "poseflex_classic.flex.eval.bench:flex_section",
@@ -30,6 +37,26 @@ def register(top, groups) -> None:
     p.add_argument("--seed", type=int, default=0, help="random seed of the synthetic data")
     p.add_argument("--quick", action="store_true", help="a small, fast run")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    p.add_argument(
+        "--scenes",
+        type=int,
+        default=None,
+        metavar="K",
+        help="flex: run every method on K random scenes (G3, clean masks) instead of the default scene; "
+        "per-scene and pooled tables, with the share of frames whose mask determines each parameter",
+    )
+    p.add_argument(
+        "--scene-seed",
+        type=int,
+        default=SCENE_SEED,
+        help=f"with --scenes: the first scene's seed, scenes B, B+1, ... (default {SCENE_SEED}; "
+        "report on seeds not used for tuning)",
+    )
+    p.add_argument(
+        "--no-sequences",
+        action="store_true",
+        help="with --scenes: leave out the temporal methods (track) and their 30 fps sequences",
+    )
     p.set_defaults(func=run)
 
 
@@ -42,11 +69,17 @@ def run(args) -> int:
         raise UsageError(f"unknown bench section(s) {', '.join(unknown)} (known: {', '.join(BENCH_SECTIONS)})")
     if args.n is not None and args.n < 1:
         raise UsageError(f"--n must be >= 1, got {args.n}")
+    if args.scenes is not None and args.scenes < 1:
+        raise UsageError(f"--scenes must be >= 1, got {args.scenes}")
     for name in names:
-        module, _, attr = BENCH_SECTIONS[name].partition(":")
+        target, kwargs = BENCH_SECTIONS[name], {}
+        if name == "flex" and args.scenes is not None:
+            target = SCENES_SECTION
+            kwargs = {"scenes": args.scenes, "scene_seed": args.scene_seed, "sequences": not args.no_sequences}
+        module, _, attr = target.partition(":")
         fn = getattr(importlib.import_module(module), attr)
         t0 = time.perf_counter()
-        text = fn(n=args.n, seed=args.seed, quick=args.quick, progress=not args.no_progress)
+        text = fn(n=args.n, seed=args.seed, quick=args.quick, progress=not args.no_progress, **kwargs)
         print(text)
         print(f"[{name}: {time.perf_counter() - t0:.1f} s]", file=sys.stderr)
     return 0
