@@ -1,15 +1,18 @@
 """The flexible (PCC) surgical arm: its model, simulator, data files, estimators and evaluation.
 
-Each folder is one part, and a module may import only from the parts above it in this list:
+Each folder or module is one part; a part imports only from the parts listed before it:
 
-- :mod:`.model`: the arm under piecewise constant curvature (``ArmConfig``, ``PCCPose``, the one
-  forward kinematics), the scene (camera placement, ``scene.yaml``) and the paper's shape prior.
-- :mod:`.sim`: the exact renderer, corruptions, G1/G2/G3 datasets and simulated sequences.
-- :mod:`.io`: dataset folders, pose CSVs and video input.
-- :mod:`.base`: the estimator interface (``FlexFrame`` in, ``FlexResult`` out);
-  :mod:`.segment`: the image segmenter every estimator uses on colour input.
-- one folder per estimator: :mod:`.skeleton` (the paper's SKL baseline), :mod:`.fit` (the
-  render-and-compare silhouette fit, with its public solver) and :mod:`.track` (filterpy tracking
-  on the fit's measurements); the registry that names them is :mod:`poseflex_classic.estimators`.
-- :mod:`.eval`: paper-style metrics, dataset runs, the benchmark and plots.
+1. :mod:`.model`: the arm under piecewise constant curvature (``ArmConfig``, ``PCCPose``, the one
+   forward kinematics), the scene (camera placement, ``scene.yaml``) and the paper's shape prior.
+   Camera geometry is shared with the serial arm: :mod:`poseflex_classic.camera`.
+2. :mod:`.mask` (the one mask clean-up and signed-distance convention, outside > 0) and
+   :mod:`.segment` (the colour segmenter).
+3. :mod:`.base`: the estimator interface (``FlexFrame`` in, ``FlexResult`` out), the SPEC status
+   vocabulary, the one input check and the option check.
+4. :mod:`.io`: dataset folders, pose CSVs and video input.
+5. :mod:`.sim`: the exact renderer, corruptions, random scenes, G1/G2/G3 datasets, sequences.
+6. one folder per estimator: :mod:`.skeleton` (the paper's SKL baseline), :mod:`.fit` (the
+   render-and-compare silhouette fit and its public solver) and :mod:`.track` (filterpy tracking
+   on the fit's solver); the registry that names them is :mod:`poseflex_classic.estimators`.
+7. :mod:`.eval`: paper-style metrics, dataset runs, the benchmarks and plots.
 """
