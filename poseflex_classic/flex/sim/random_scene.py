@@ -19,7 +19,9 @@ scenes drawn here (issue 17). Every draw is uniform on its range:
   the default scene, the root is outside the view and the arm enters from the image border.
 
 A scene whose arm the camera does not see well (:func:`arm_in_view`: half the backbone in the
-image, straight and on average over G3 poses) is drawn again, all of it. Same ``rng`` seed, same scene, to the bit.
+image, straight and in 90 % of twenty G3 poses) is drawn again, all of it: about half the draws,
+mostly long focal lengths with the root far off the axis, so the accepted scenes lean to wide
+lenses (median focal length about 370 px, a fifth above 450 px). Same ``rng`` seed, same scene, to the bit.
 """
 
 from __future__ import annotations
@@ -48,7 +50,8 @@ RANGES = {
     "root_distance_mm": (5.0, 16.0),
     "tilt_deg": 10.0,
 }
-MIN_VISIBLE = 0.5  # least share of the backbone inside the image (straight, and G3 on average)
+MIN_VISIBLE = 0.5  # least share of the backbone inside the image for a pose to count as seen
+MIN_SEEN_POSES = 0.9  # least share of the G3 test poses that must be seen
 _NEAR_MM = 0.5
 _MAX_TRIES = 200
 
@@ -86,8 +89,8 @@ def lens_monotonic_over_image(camera: Camera, *, margin: float = 1.05) -> bool:
 
 
 def _test_poses(n_segments: int) -> np.ndarray:
-    """Poses the view is checked on: the straight arm, then twelve G3 poses (a fixed seed)."""
-    return np.concatenate([np.zeros((1, n_segments + 2)), sample_poses("G3", 12, n_segments, rng=12345)])
+    """Poses the view is checked on: the straight arm, then twenty G3 poses (a fixed seed)."""
+    return np.concatenate([np.zeros((1, n_segments + 2)), sample_poses("G3", 20, n_segments, rng=12345)])
 
 
 def visible_share(scene: Scene, poses) -> np.ndarray:
@@ -114,10 +117,10 @@ def visible_share(scene: Scene, poses) -> np.ndarray:
     return out
 
 
-def arm_in_view(scene: Scene, *, min_visible: float = MIN_VISIBLE) -> bool:
-    """True when the camera sees the arm: at least ``min_visible`` of the straight arm's backbone
-    (:func:`visible_share`), and on average as much over twelve G3 poses (a strongly bent arm
-    may well leave the view in a few of them, as it does in the default scene).
+def arm_in_view(scene: Scene, *, min_visible: float = MIN_VISIBLE, min_seen: float = MIN_SEEN_POSES) -> bool:
+    """True when the camera sees the arm: at least ``min_visible`` of the backbone
+    (:func:`visible_share`) of the straight arm and of ``min_seen`` of twenty G3 poses (a
+    strongly bent arm may leave the view now and then; the default scene sees all twenty).
 
     Examples
     --------
@@ -126,7 +129,7 @@ def arm_in_view(scene: Scene, *, min_visible: float = MIN_VISIBLE) -> bool:
     True
     """
     share = visible_share(scene, _test_poses(scene.arm.n_segments))
-    return bool(share[0] >= min_visible and share[1:].mean() >= min_visible)
+    return bool(share[0] >= min_visible and np.mean(share[1:] >= min_visible) >= min_seen)
 
 
 def _rotation(axis, angle) -> np.ndarray:
