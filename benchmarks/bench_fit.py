@@ -45,7 +45,9 @@ def hidden_distal_bend(scene, truth, step_deg=10.0, tol_px=3):
     """Frames whose rendered mask does not change (within ``tol_px`` pixels) when the distal bend
     moves ``step_deg`` either way (clipped to the joint limit): the mask does not show it, and no
     estimator that sees only the mask can tell it within a range of at least twice the step."""
-    det = determined_parameters(scene, truth, step_deg=step_deg, tol_px=tol_px, params=[-3], require="either")
+    det = determined_parameters(
+        scene, truth, step_deg=step_deg, tol_px=tol_px, boundary_frac=0.0, params=[-3], require="either"
+    )
     return ~det[:, -3]
 
 
