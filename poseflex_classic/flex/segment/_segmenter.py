@@ -1,0 +1,356 @@
+"""The endoscope segmenter: grey specular metal against red tissue, under bad light and water.
+
+One frame goes through five steps, every size taken from the scene and the image:
+
+1. **Colour model** on a small copy of the image (about 160 px wide): chromaticity
+   ``(r, g) = (R, G) / (R + G + B)`` does not change with exposure, so bright and dark frames look
+   alike in it. An Otsu split of the redness ``(R - B) / (R + G + B)`` (or the previous frame's
+   model, for a video) labels the pixels; two rounds of a linear discriminant on ``(r, g)``
+   (Fisher's LDA, the threshold where the two classes are equally many sigma away) refine it.
+   A frame whose two classes do not separate has no arm.
+2. **Full-resolution score**: the discriminant ``w . (r, g) - c`` times ``R + G + B`` is linear
+   in RGB, so one ``cv2.transform`` and one blur give the per-pixel score; metal is where it is
+   negative, and black (vignetted) pixels are never metal.
+3. **Bright neutral pixels** (specular highlights, bubbles, the water veil) are set aside: they
+   are grey like the metal but much brighter than the metal's median level.
+4. **The arm** is the component of the metal pixels where the arm enters the image
+   (:func:`~poseflex_classic.flex.segment.arm_entry`), after an opening that cuts bubble rims
+   and thin bridges.
+5. **Highlights and bubbles over the arm** come back: each set-aside component whose rim lies
+   mostly on the arm is the arm showing through; holes are filled. A veil lying mostly on
+   tissue stays out.
+
+Rotational blur needs nothing special: the score is linear in the colours, so a blurred edge
+crosses zero where the arm covers about half the pixel, as the blurred mask does.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ._chroma import otsu_threshold
+from ._entry import ArmEntry, arm_entry
+
+__all__ = ["ArmSegmenter", "ColourModel", "segment_arm", "segment_image"]
+
+_SMALL_WIDTH = 128  # px: the colour model's copy of the image (at least)
+_MIN_FISHER = 2.0  # squared class separation over summed variances: below it, no arm
+_BRIGHT = 1.6  # set aside grey pixels brighter than this times the metal's median level
+_MAX_METAL_RED = 0.4  # the metal's redness (R - B) / (R + G + B) is below this share of the tissue's
+_LIMB_PERCENTILE = 10.0  # the metal's brightness at its silhouette: this percentile of its pixels
+_CLASS_SHARE = 0.3  # a pixel is metal within this share of the way from the metal to the tissue
+
+
+@dataclass(frozen=True)
+class ColourModel:
+    """A linear discriminant on chromaticity: tissue where ``w . (r, g) > c``.
+
+    Attributes
+    ----------
+    w : (2,) ndarray
+        Direction from metal to tissue in ``(r, g)``.
+    c : float
+        Threshold that labels a pixel metal: four robust sigma of the metal's own spread
+        (at most half way to the tissue).
+    c_edge : float
+        Threshold on the arm's boundary: where a pixel half metal, half tissue lies.
+    metal_level : float
+        Median brightness ``(R + G + B) / 3`` of the metal (8-bit levels).
+    separation : float
+        Fisher's ratio of the two classes (squared distance of the means over the summed
+        variances, along ``w``).
+    """
+
+    w: np.ndarray
+    c: float
+    c_edge: float
+    metal_level: float
+    separation: float
+
+    def rgb_coefficients(self) -> np.ndarray:
+        """``(2, 3)`` weights of R, G, B: the scores (labelling, boundary) times ``R + G + B``."""
+        c = np.array([[self.c], [self.c_edge]])
+        return np.hstack([self.w[None, :] - c, -c]).astype(np.float32)
+
+
+@dataclass(frozen=True, eq=False)
+class Segmentation:
+    """A segmented frame: ``mask`` (H, W) bool, the ``model`` used (None when no arm), ``reason``."""
+
+    mask: np.ndarray
+    model: ColourModel | None
+    reason: str = ""
+
+
+def _odd(x: float) -> int:
+    k = max(round(x), 1)
+    return k + 1 - k % 2
+
+
+def _spread(x):
+    """Median and robust sigma (1.4826 MAD) of ``x``."""
+    m = float(np.median(x))
+    return m, 1.4826 * float(np.median(np.abs(x - m))) + 1e-9
+
+
+def _cov2(x):
+    d = x - x.mean(0)
+    return (d.T @ d) / max(len(x) - 1, 1) + 1e-7 * np.eye(2)
+
+
+def _fit_model(rgb, rg, intensity, metal, core=None) -> ColourModel | None:
+    """LDA direction from the two labelled classes; thresholds from the classes' robust spreads."""
+    if metal.sum() < 20 or (~metal).sum() < 20:
+        return None
+    a, t = rg[metal], rg[~metal]
+    w = np.linalg.solve(0.5 * (_cov2(a) + _cov2(t)), t.mean(0) - a.mean(0))
+    ref = metal if core is None or core.sum() < 20 else core
+    pa, sa = _spread(rg[ref] @ w)
+    pt, st = _spread(t @ w)
+    c_class = pa + max(4.0 * sa, _CLASS_SHARE * (pt - pa))
+    # where a pixel half metal, half tissue falls: the score times R + G + B is linear in RGB
+    # with the metal as dark as its silhouette's limb (its darker pixels), the tissue as it is
+    ca_rgb, ct_rgb = rgb[ref].mean(0), rgb[~metal].mean(0)
+    ca_rgb = ca_rgb * (np.percentile(intensity[ref], _LIMB_PERCENTILE) / max(float(intensity[ref].mean()), 1e-6))
+    c_edge = float(w @ (ca_rgb[:2] + ct_rgb[:2])) / float(ca_rgb.sum() + ct_rgb.sum())
+    c_edge = float(np.clip(c_edge, c_class, pa + 0.85 * (pt - pa)))
+    fisher = (pt - pa) ** 2 / (sa * sa + st * st)
+    level = float(np.median(intensity[ref]))
+    return ColourModel(w=w, c=c_class, c_edge=c_edge, metal_level=level, separation=fisher)
+
+
+def _colour_model(image, prior: ColourModel | None, entry_small) -> ColourModel | None:
+    H, W = image.shape[:2]
+    k = max(1, W // _SMALL_WIDTH)
+    small = cv2.resize(image, (W // k, H // k), interpolation=cv2.INTER_AREA).astype(np.float32)
+    ws = small.shape[1]
+    small = small.reshape(-1, 3)
+    total = small.sum(1) + 3.0
+    intensity = total / 3.0
+    floor = max(3.0, 0.03 * float(np.percentile(intensity, 99)))
+    valid = intensity > floor
+    if valid.sum() < 50:
+        return None
+    rgb, total, intensity = small[valid], total[valid], intensity[valid]
+    rg = rgb[:, :2] / total[:, None]
+    if prior is not None:
+        metal = rg @ prior.w < prior.c
+    else:
+        red = (rgb[:, 0] - rgb[:, 2]) / total
+        metal = red < 2.0 * otsu_threshold(0.5 * (red + 1.0)) - 1.0
+    core = None
+    if entry_small is not None:  # where the arm enters: metal, if it shows there
+        (u, v), rad = entry_small
+        ys, xs = np.divmod(np.nonzero(valid)[0], ws)
+        core = (xs - u) ** 2 + (ys - v) ** 2 <= rad * rad
+    model = None
+    for _ in range(2):
+        m = _fit_model(rgb, rg, intensity, metal, None if core is None else core & metal)
+        if m is None:
+            break
+        model = m
+        metal = rg @ m.w < m.c
+    if model is None or model.separation < _MIN_FISHER:
+        return None
+    red = (rgb[:, 0] - rgb[:, 2]) / total
+    if metal.sum() < 20 or (~metal).sum() < 20:
+        return None
+    if np.median(red[metal]) > _MAX_METAL_RED * max(float(np.median(red[~metal])), 1e-6):
+        return None  # two shades of tissue, no grey metal
+    return model
+
+
+def _pick_component(labels, stats, n, entry: ArmEntry | None, root_uv, min_area):
+    big = [i for i in range(1, n) if stats[i, cv2.CC_STAT_AREA] >= min_area]
+    if not big:
+        return 0
+    if entry is not None or root_uv is not None:
+        uv = entry.uv_px if entry is not None else np.asarray(root_uv, float)
+        H, W = labels.shape
+        reach = max(entry.radius_px if entry is not None else 0.0, 2.0)
+        # the biggest share of the disc of the arm's radius around the entry ...
+        u0, u1 = int(max(uv[0] - reach, 0)), int(min(uv[0] + reach + 1, W))
+        v0, v1 = int(max(uv[1] - reach, 0)), int(min(uv[1] + reach + 1, H))
+        yy, xx = np.ogrid[v0:v1, u0:u1]
+        disc = (xx - uv[0]) ** 2 + (yy - uv[1]) ** 2 <= reach * reach
+        inside = np.bincount(labels[v0:v1, u0:u1][disc], minlength=n)
+        inside[0] = 0
+        ok = np.zeros(n, bool)
+        ok[big] = True
+        inside[~ok] = 0
+        if inside.max() > 0:
+            return int(np.argmax(inside))
+        # ... or else the component nearest to it (on every other pixel)
+        sub = labels[::2, ::2]
+        ys, xs = np.nonzero(np.isin(sub, big))
+        if ys.size == 0:
+            return 0
+        d = (2 * xs - uv[0]) ** 2 + (2 * ys - uv[1]) ** 2
+        return int(sub[ys[np.argmin(d)], xs[np.argmin(d)]])
+    border = np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])
+    counts = np.bincount(border, minlength=n)
+    return max(big, key=lambda i: (counts[i], stats[i, cv2.CC_STAT_AREA]))
+
+
+def segment_image(
+    image,
+    scene=None,
+    *,
+    root_uv=None,
+    prior: ColourModel | None = None,
+    entry: ArmEntry | None = None,
+) -> Segmentation:
+    """Segment the arm in one colour image; the mask, the colour model and a reason if empty.
+
+    Parameters
+    ----------
+    image : (H, W, 3) uint8 array_like
+        RGB (the redness and chromaticity are computed on channels 0 and 2 as red and blue).
+    scene : Scene, optional
+        Gives where the arm enters the image and its thickness (:func:`arm_entry`); without it
+        the component with most pixels on the image border (or nearest to ``root_uv``) is the arm
+        and sizes follow the image width.
+    root_uv : (2,) array_like, optional
+        Without a scene: a pixel where the arm enters the view.
+    prior : ColourModel, optional
+        A model from an earlier frame of the same video: it labels the pixels the model is
+        refitted on, in place of the Otsu split.
+    entry : ArmEntry, optional
+        Precomputed ``arm_entry(scene)``.
+
+    Returns
+    -------
+    Segmentation
+        ``reason`` is ``"no-arm"`` when the frame shows no metal against tissue.
+    """
+    img = np.asarray(image)
+    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+        raise ValueError(f"image must be an (H, W, 3) uint8 array, got {img.shape} {img.dtype}")
+    H, W = img.shape[:2]
+    if entry is None and scene is not None:
+        entry = arm_entry(scene)
+    scale = W / 640.0
+    if entry is not None:
+        radius, far = entry.radius_px, entry.far_radius_px
+    else:
+        radius, far = 100.0 * scale, 10.0 * scale
+    k = max(1, W // _SMALL_WIDTH)
+    entry_small = None
+    if entry is not None:
+        entry_small = (entry.uv_px / k, max(0.7 * radius / k, 2.0))
+    empty = np.zeros((H, W), bool)
+    model = _colour_model(img, prior, entry_small)
+    if model is None:
+        return Segmentation(empty, None, "no-arm")
+    sigma = max(0.8, 0.08 * far, scale)
+    blurred = cv2.GaussianBlur(img, (0, 0), sigma)
+    fb = blurred.astype(np.float32)
+    coef = model.rgb_coefficients()
+    score_class = cv2.transform(fb, coef[:1])
+    score_edge = cv2.transform(fb, coef[1:])
+    grey = cv2.cvtColor(blurred, cv2.COLOR_RGB2GRAY)
+    floor = max(3.0, 0.03 * float(np.percentile(grey[::4, ::4], 99)))
+    lit = grey > floor
+    metal = (score_class < 0) & lit
+    edge_metal = (score_edge < 0) & lit
+    bright_level = _BRIGHT * model.metal_level
+    aside = np.zeros((H, W), bool)
+    if bright_level < 250:
+        aside = metal & (grey > bright_level)
+        metal &= ~aside
+    kern = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (_odd(max(3.0, 0.35 * far)),) * 2)
+    m8 = cv2.morphologyEx(metal.view(np.uint8), cv2.MORPH_OPEN, kern)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(m8, connectivity=8)
+    min_area = max(20.0, 0.5 * np.pi * far * far)
+    best = _pick_component(labels, stats, n, entry, root_uv, min_area)
+    if best == 0:
+        return Segmentation(empty, model, "no-arm")
+    arm = labels == best
+    grow = int(np.ceil(2 * sigma))
+    arm |= cv2.dilate(arm.view(np.uint8), np.ones((2 * grow + 1,) * 2, np.uint8)).view(bool) & edge_metal
+    if aside.any():
+        arm |= _shown_through(arm, aside)
+    arm8 = arm.view(np.uint8)
+    contours, _ = cv2.findContours(arm8, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    out = np.zeros((H, W), np.uint8)
+    cv2.drawContours(out, contours, -1, 1, thickness=-1)
+    return Segmentation(out.astype(bool), model, "")
+
+
+def _shown_through(arm, aside) -> np.ndarray:
+    """The set-aside components whose one-pixel rim lies mostly on ``arm`` (image border left out)."""
+    n, lab = cv2.connectedComponents(aside.view(np.uint8), connectivity=8)
+    if n <= 1:
+        return np.zeros_like(arm)
+    lab16 = lab.astype(np.uint16) if n < 65535 else lab.astype(np.float32)
+    grown = cv2.dilate(lab16, np.ones((3, 3), np.uint8))
+    ring = (grown > 0) & ~aside
+    ring[0, :] = ring[-1, :] = ring[:, 0] = ring[:, -1] = False
+    ids = grown[ring].astype(np.int64)
+    total = np.bincount(ids, minlength=n)
+    on_arm = np.bincount(ids, weights=arm[ring], minlength=n)
+    keep = on_arm > 0.5 * np.maximum(total, 1)
+    keep[0] = False
+    return keep[lab]
+
+
+def segment_arm(image, scene=None, *, root_uv=None, prior: ColourModel | None = None) -> np.ndarray:
+    """Binary mask of the grey arm in an endoscopic colour image (see :func:`segment_image`).
+
+    Parameters
+    ----------
+    image : (H, W, 3) uint8 array_like
+        RGB.
+    scene : Scene, optional
+        Where the arm enters and how thick it is; without it, the border component is the arm.
+    root_uv : (2,) array_like, optional
+        Without a scene: a pixel where the arm enters the view.
+    prior : ColourModel, optional
+        An earlier frame's colour model (a video).
+
+    Returns
+    -------
+    mask : (H, W) bool ndarray
+        Empty when no arm is found.
+    """
+    return segment_image(image, scene, root_uv=root_uv, prior=prior).mask
+
+
+class ArmSegmenter:
+    """Segments the frames of one video with a colour model carried from frame to frame.
+
+    The state is the last good :class:`ColourModel`; it labels the next frame's pixels (so a
+    frame where Otsu's split would go wrong, a veil over half the view, starts from the
+    video's colours) and is refitted on each frame, so slow changes of light follow.
+
+    Parameters
+    ----------
+    scene : Scene, optional
+
+    Examples
+    --------
+    >>> from poseflex_classic.flex.model.scene import default_scene
+    >>> seg = ArmSegmenter(default_scene())
+    >>> seg(np.zeros((480, 640, 3), np.uint8)).reason
+    'no-arm'
+    """
+
+    def __init__(self, scene=None) -> None:
+        self.scene = scene
+        self.entry = arm_entry(scene) if scene is not None else None
+        self.model: ColourModel | None = None
+
+    def __call__(self, image) -> Segmentation:
+        res = segment_image(image, self.scene, prior=self.model, entry=self.entry)
+        if res.model is None and self.model is not None:  # the prior may have misled: start afresh
+            res = segment_image(image, self.scene, entry=self.entry)
+        if res.model is not None and res.mask.any():
+            self.model = res.model
+        return res
+
+    def reset(self) -> None:
+        """Forget the colour model (a new video)."""
+        self.model = None
