@@ -105,6 +105,12 @@ class FlexResult:
         """True when the estimate is usable (status ``ok`` or a tracker's ``predicted``)."""
         return self.pose is not None and self.status in ("ok", "predicted")
 
+    @property
+    def has_pose(self) -> bool:
+        """True when the row carries values (SPEC section 5): any result with a pose, even an
+        ``uncertain`` or ``poor-fit`` one; False only for failures (no pose at all)."""
+        return self.pose is not None
+
     def __bool__(self) -> bool:
         return self.ok
 

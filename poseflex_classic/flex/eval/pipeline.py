@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..._threads import one_thread
 from ..._version import __version__
 from ...errors import InputError
 from ...estimators import get_flex, make_flex
@@ -35,9 +36,10 @@ def run_estimator(estimator, frames, *, progress: bool = False, total: int | Non
     results: list[FlexResult] = []
     t0 = time.perf_counter()
     bar = tqdm(total=n, desc=desc, unit="frame", disable=not progress, leave=False)
-    for res in estimator.estimate_sequence(frames):
-        results.append(res)
-        bar.update(1)
+    with one_thread():  # the same arithmetic as on a Dask worker (poseflex_classic._threads)
+        for res in estimator.estimate_sequence(frames):
+            results.append(res)
+            bar.update(1)
     bar.close()
     dt = (time.perf_counter() - t0) / max(len(results), 1)
     return results, dt
@@ -97,7 +99,11 @@ def write_meta(csv_path, info: dict) -> Path:
 
 
 def align_tables(truth, pred):
-    """Rows of ``pred`` in the order of ``truth``'s frames; a frame missing from pred is a failure."""
+    """Rows of ``pred`` in the order of ``truth``'s frames; a frame missing from pred is a failure.
+
+    Every row with values is scored, whatever its status (``uncertain`` and ``poor-fit`` rows
+    carry a pose, SPEC section 5); rows without values (failures) count as failed frames.
+    """
     index = {f: i for i, f in enumerate(pred.frames)}
     if truth.n_segments != pred.n_segments:
         raise ValueError(f"truth has {truth.n_segments} bends, the estimate {pred.n_segments}")
@@ -107,8 +113,8 @@ def align_tables(truth, pred):
         j = index.get(f)
         if j is None:
             missing += 1
-        elif pred.status[j] in ("ok", "predicted"):
-            q[i] = pred.q[j]
+        else:
+            q[i] = pred.q[j]  # NaN where the row has no values
     return q, missing
 
 

@@ -131,8 +131,9 @@ def write_pose_csv(
     w.writerow(header)
     for name, p in zip(frames, poses, strict=True):
         res = p if isinstance(p, FlexResult) else FlexResult(p)
-        usable = res.pose is not None and (res.ok or not estimate)
-        # SPEC: a frame that fails keeps its row with empty values and its status
+        usable = res.has_pose
+        # SPEC: a row has values whenever the method has a pose (ok, uncertain, poor-fit,
+        # predicted); a frame that fails keeps its row with empty values and its status
         q = res.pose.as_array() if usable else np.full(n_segments + 2, np.nan)
         row = [name, *(_fmt(v) for v in q)]
         if estimate:
