@@ -9,8 +9,9 @@ the same G3 frames estimated from colour images through the segmenter; then the 
 IoU against the renderer's ground-truth masks, clean and corrupted. Not run by the tests.
 
 Speed is CPU time per frame (``time.process_time``), after one warm-up frame that loads the
-compiled residuals; the machine is shared, so wall-clock time is not used. Frames whose status
-is not ``ok`` (``ambiguous``, ``partial``, failures) count as failures in the tables.
+compiled residuals; the machine is shared, so wall-clock time is not used. Every row with a pose
+is scored (``ok``, ``uncertain`` and ``poor-fit`` alike, SPEC section 5); rows without one
+(failures) count as failures; ``--ok-only`` scores ``ok`` rows only (the tables before issue 17).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from poseflex_classic.flex.skeleton.estimator import SkeletonEstimator
 SEG_CONDITIONS = ("clean", "occlusion:0.5", "blur:0.5", "dark:0.5", "bright:0.5")
 
 
-def run(estimator, frames, use_image=False):
+def run(estimator, frames, use_image=False, ok_only=False):
     truth, pred, statuses, cpu = [], [], {}, []
     for f in frames:
         ff = FlexFrame(f.name, image=f.image) if use_image else FlexFrame(f.name, mask=f.mask)
@@ -41,7 +42,8 @@ def run(estimator, frames, use_image=False):
         r = estimator.safe_estimate(ff)
         cpu.append(time.process_time() - t0)
         statuses[r.status] = statuses.get(r.status, 0) + 1
-        pred.append(r.pose.as_array() if r.ok else [np.nan] * len(f.pose.as_array()))
+        scored = r.ok if ok_only else r.has_pose
+        pred.append(r.pose.as_array() if scored else [np.nan] * len(f.pose.as_array()))
         truth.append(f.pose.as_array())
     ms = 1000.0 * float(np.mean(cpu)) if cpu else float("nan")
     return summarize_flex(truth, pred), ms, statuses
@@ -51,6 +53,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=30)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--ok-only", action="store_true", help="score only rows whose status is ok")
     args = ap.parse_args()
     cv2.setNumThreads(1)
     scene = default_scene()
@@ -67,7 +70,7 @@ def main() -> None:
             )
         if label == "G3":
             g3 = frames
-        stats, ms, st = run(est, frames)
+        stats, ms, st = run(est, frames, ok_only=args.ok_only)
         print(
             format_flex_table(
                 stats, title=f"-- skeleton, {label}: {ms:.1f} CPU ms/frame, status {st} --"
@@ -77,7 +80,7 @@ def main() -> None:
             quoted = ", ".join(f"{a} {v:.2f}" for a, v in PAPER_SKL_MEAN_DEG[label].items())
             print(f"paper SKL on its real data (mean, deg): {quoted}")
         print()
-    stats, ms, st = run(est, g3, use_image=True)
+    stats, ms, st = run(est, g3, use_image=True, ok_only=args.ok_only)
     print(
         format_flex_table(
             stats, title=f"-- skeleton, G3 from colour (segmenter): {ms:.1f} CPU ms/frame, {st} --"

@@ -14,7 +14,7 @@ import pytest
 
 from poseflex_classic.camera import project_points, transform_points
 from poseflex_classic.estimators import FlexFrame, get_flex
-from poseflex_classic.flex.base import NO_ARM, OptionError, bad_frame, solver_failed
+from poseflex_classic.flex.base import NO_ARM, OK, POOR_FIT, UNCERTAIN, OptionError, bad_frame
 from poseflex_classic.flex.eval.metrics import flex_errors_deg
 from poseflex_classic.flex.mask import clean_mask
 from poseflex_classic.flex.model.arm import arm_frames
@@ -25,8 +25,6 @@ from poseflex_classic.flex.skeleton.estimator import SkeletonEstimator
 from poseflex_classic.flex.skeleton.graph import arc_length_px, skeleton_path
 from poseflex_classic.flex.skeleton.lift import lift_curve, silhouette_contour
 from poseflex_classic.flex.skeleton.tube import edge_field, fit_pcc_to_mask, lookup, mask_residuals
-
-AMBIGUOUS, PARTIAL = solver_failed("ambiguous"), solver_failed("partial")
 
 SCENE = default_scene()
 
@@ -191,8 +189,11 @@ def test_round_trip_reports_curve_extras(estimator):
 
 def test_straight_arm(estimator):
     q = [0.0, 0.0, -0.25, 0.0]
-    e = _errors(q, _estimate(estimator, q))
-    assert np.isnan(e[3])  # the roll of a straight arm is unobservable (NaN)
+    res = _estimate(estimator, q)
+    # the roll of a straight arm is unobservable: a guess, with the sigma of the whole circle
+    assert res.status == UNCERTAIN and res.std[-1] >= np.radians(10.0)
+    e = flex_errors_deg([q], [res.pose.as_array()])[0]
+    assert np.isnan(e[3])  # and its error is left out (NaN)
     assert np.all(e[:3] < 3.0), e
 
 
@@ -210,12 +211,14 @@ def test_curl_back_returns_result_or_clear_failure(estimator):
     # the mask is one blob: the fit still gives a pose from the outline, and says whether the
     # distal bend (hidden behind the proximal segment) is constrained
     assert res.pose is not None and np.all(np.isfinite(res.pose.as_array()))
-    assert res.status in ("ok", AMBIGUOUS)
+    assert res.status in (OK, UNCERTAIN, POOR_FIT)
     e = flex_errors_deg([[1.2, 1.0, 0.0, 1.57]], [res.pose.as_array()])[0]
-    # the visible part is right to within the blob's ambiguity (measured 7, 0.1, 4 degrees)
-    assert e[0] < 12.0 and e[2] < 3.0 and e[3] < 8.0, e
-    if res.status == "ok":
-        assert e[1] < 5.0, e
+    # a row that says ok is right; otherwise the big errors carry a sigma or a poor-fit status
+    if res.status == OK:
+        assert np.all(np.nan_to_num(e) < 5.0), e
+    elif res.status == UNCERTAIN:
+        big = np.nan_to_num(e) > 10.0
+        assert np.all(np.degrees(res.std[big]) >= e[big] / 3.0) or e[2] < 3.0, (e, res.std)
 
 
 def test_occluded_tip_is_fitted_or_flagged(estimator):
@@ -228,7 +231,7 @@ def test_occluded_tip_is_fitted_or_flagged(estimator):
     vv, uu = np.mgrid[: mask.shape[0], : mask.shape[1]]
     cut[(uu - tip[0]) ** 2 + (vv - tip[1]) ** 2 < 12.0**2] = False  # a bubble over the tip
     res = estimator.estimate(FlexFrame("o", mask=cut))
-    assert res.pose is not None and res.status in ("ok", PARTIAL, AMBIGUOUS)
+    assert res.pose is not None and res.status in (OK, UNCERTAIN, POOR_FIT)
     e = flex_errors_deg([q], [res.pose.as_array()])[0]
     assert e[0] < 5.0 and e[2] < 5.0, e
 

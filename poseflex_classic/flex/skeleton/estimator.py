@@ -25,13 +25,26 @@ import cv2
 import numpy as np
 
 from ...camera import invert_transform, transform_points
-from ..base import EMPTY_MASK, NO_ARM, OK, FlexEstimator, FlexFrame, FlexResult, observed_mask, solver_failed
+from ..base import (
+    EMPTY_MASK,
+    NO_ARM,
+    OK,
+    POOR_FIT,
+    UNCERTAIN,
+    FlexEstimator,
+    FlexFrame,
+    FlexResult,
+    observed_mask,
+    solver_failed,
+)
 from ..mask import clean_mask, touches_border
 from ..model.arm import PCCPose, arm_frames, canonical_array
 from .bezier import BezierFit, fit_bezier
 from .graph import arc_length_px, skeleton_path
+from .judge import allowed_widths, boundary_length_px, render_misfit
 from .lift import initial_pose, lift_curve, silhouette_contour
-from .tube import TubeFit, edge_field, fit_pcc_to_mask, grid_starts, lookup, project
+from .scales import scene_scales
+from .tube import TubeFit, edge_field, fit_pcc_to_mask, grid_poses, grid_starts, lookup, mask_residuals, project
 
 __all__ = ["SkeletonEstimator"]
 
@@ -89,19 +102,20 @@ class SkeletonEstimator(FlexEstimator):
         "degree": 5,
         "n_samples": 40,
         "refine": True,
-        "min_length_px": 15.0,
+        "min_length_px": None,
         "tip_offset": 1.0,
         "tip_model_offset": 0.0,
         "use_tip": False,
         "n_outline": 60,
         "curve_stride": 2,
         "grid_stride": 6,
-        "grid_shape": (6, 7, 3, 12),
+        "grid_shape": None,
+        "grid_step": (0.25, 0.4, 0.25),
         "n_model": 37,
         "grid_model": 11,
         "grid_occlusion": False,
         "smooth_px": 0,
-        "min_piece_px": 400,
+        "min_piece_px": None,
         "partial_px": 3.0,
         "max_bend_std": np.radians(3.0),
         "grid_loss": 3.0,
@@ -110,7 +124,10 @@ class SkeletonEstimator(FlexEstimator):
         "hop_coarse_iter": None,
         "xtol": 1e-5,
         "early_cost": 25.0,
-        "max_pixels": 30000,
+        "max_pixels": None,
+        "scan_step": np.radians(2.5),
+        "scan_tol": 4.0,
+        "misfit_px": 0.5,
         "lift_start": True,
         "n_grid": 3,
         "max_iter": 12,
@@ -125,19 +142,21 @@ class SkeletonEstimator(FlexEstimator):
         self.degree = int(o["degree"])
         self.n_samples = int(o["n_samples"])
         self.refine = bool(o["refine"])
-        self.min_length_px = float(o["min_length_px"])
+        #: the scene's pixel scales; every pixel threshold left at None is a multiple of one
+        self.scales = sc = scene_scales(scene)
+        self.min_length_px = float(o["min_length_px"]) if o["min_length_px"] is not None else 0.6 * sc.radius_px
         self.tip_offset = float(o["tip_offset"])  # in radii, see _closed_form
         self.tip_model_offset = float(o["tip_model_offset"])  # radii before the end
         self.use_tip = bool(o["use_tip"])
         self.n_outline = int(o["n_outline"])
         self.curve_stride = int(o["curve_stride"])
         self.grid_stride = int(o["grid_stride"])
-        self.grid_shape = tuple(int(v) for v in o["grid_shape"])
+        self.grid_shape = self._grid_shape(o["grid_shape"], o["grid_step"])
         self.n_model = int(o["n_model"])
         self.grid_model = int(o["grid_model"])
         self.grid_occlusion = bool(o["grid_occlusion"])
         self.smooth_px = int(o["smooth_px"])
-        self.min_piece_px = int(o["min_piece_px"])
+        self.min_piece_px = int(o["min_piece_px"]) if o["min_piece_px"] is not None else int((0.75 * sc.radius_px) ** 2)
         self.partial_px = float(o["partial_px"])
         self.max_bend_std = float(o["max_bend_std"])
         self.grid_loss = float(o["grid_loss"])
@@ -146,7 +165,10 @@ class SkeletonEstimator(FlexEstimator):
         self.hop_coarse_iter = int(o["hop_coarse_iter"]) if o["hop_coarse_iter"] is not None else self.coarse_iter
         self.xtol = float(o["xtol"])
         self.early_cost = float(o["early_cost"])
-        self.max_pixels = int(o["max_pixels"])
+        self.max_pixels = int(o["max_pixels"]) if o["max_pixels"] is not None else int(0.1 * sc.width * sc.height)
+        self.scan_step = float(o["scan_step"])
+        self.scan_tol = float(o["scan_tol"])
+        self.misfit_px = float(o["misfit_px"])
         self.use_lift_start = bool(o["lift_start"])
         self.n_grid = int(o["n_grid"])
         self.max_iter = int(o["max_iter"])
@@ -157,6 +179,29 @@ class SkeletonEstimator(FlexEstimator):
         # fixed arc lengths of the reported backbone and of the distal-end check (the last 8 mm)
         L = scene.arm.length
         self._s_out = np.concatenate([np.linspace(0.0, L, N_BACKBONE), np.linspace(L - min(8.0, L), L, 5)])
+        # the grid over the joint limits and where three backbone points of each of its poses
+        # land in the image (half-way, three quarters, the tip), computed once per scene
+        self._grid = grid_poses(scene.arm, self.grid_shape)
+        T = scene.T_cam_robot
+        P = arm_frames(scene.arm, self._grid, np.array([0.5, 0.75, 1.0]) * L)[0] @ T[:3, :3].T + T[:3, 3]
+        H, W = scene.camera.shape
+        self._grid_uv = project(scene.camera, P)
+        u, v = self._grid_uv[..., 0], self._grid_uv[..., 1]
+        self._grid_in = (P[..., 2] > 1e-3) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+
+    def _grid_shape(self, shape, step) -> tuple:
+        """The grid's points per axis: given, or enough for spacings ``step`` (first bend, later
+        bends, yaw; rad) over the arm's joint limits, and 12 rolls."""
+        if shape is not None:
+            return tuple(int(v) for v in shape)
+        arm = self.scene.arm
+        s1, s2, sy = (float(v) for v in step)
+        return (
+            max(2, int(np.ceil((arm.bend_limit - 0.05) / s1)) + 1),
+            max(2, int(np.ceil(2 * arm.bend_limit / s2)) + 1),
+            max(1, int(np.ceil(2 * arm.yaw_limit / sy)) + 1) if arm.yaw_limit > 0 else 1,
+            12,
+        )
 
     # ------------------------------------------------------------------ the steps
 
@@ -194,10 +239,11 @@ class SkeletonEstimator(FlexEstimator):
         # pieces of the arm cut off by an occluder: other large components join the outline
         pieces, n_more = self._other_pieces(raw, mask)
         extras["n_pieces"] = 1 + n_more
-        field, origin = edge_field(mask | pieces if pieces is not None else mask)
+        seen = mask | pieces if pieces is not None else mask
+        field, origin = edge_field(seen)
         cover = self._coverage_points(curve, contour, cborder, tip_px if tip_ok else None, pieces)
-        fit = self._fit(field, origin, cover, bez, tip_px, tip_ok, path, starts, extras)
-        return self._result(fit, field, origin, extras)
+        fit, xor = self._fit(field, origin, cover, bez, tip_px, tip_ok, path, starts, extras, seen)
+        return self._result(fit, xor, field, origin, cover, seen, extras)
 
     def _arm_mask(self, raw):
         """The arm's component, holes filled, optionally median-filtered, and whether it touches
@@ -237,8 +283,12 @@ class SkeletonEstimator(FlexEstimator):
         extras["initial_pose"] = q0
         return [q0]
 
-    def _fit(self, field, origin, cover, bez, tip_px, tip_ok, path, starts, extras) -> TubeFit:
-        """The tube fit: the closed-form start, the grid where needed, the distal-bend hops."""
+    def _fit(self, field, origin, cover, bez, tip_px, tip_ok, path, starts, extras, seen):
+        """The tube fit: the closed-form start, the grid where needed, the distal-bend hops.
+
+        Between the fits of these starts the one whose render differs least from the mask wins
+        (the tube cost is blind where the model leaves the image); returns it and that count.
+        """
         arm, cam, T = self.scene.arm, self.scene.camera, self.scene.T_cam_robot
         use_tip = self.use_tip and tip_ok and not path.tip_on_border
         tip_dir = None
@@ -264,23 +314,53 @@ class SkeletonEstimator(FlexEstimator):
         if not skip_grid and (self.n_grid > 0 or not starts):
             grid = grid_starts(
                 arm, T, cam, field, curve_px=cover[:: self.grid_stride], n_best=max(self.n_grid, 1),
-                shape=self.grid_shape, n_model=self.grid_model, self_occlusion=self.grid_occlusion,
-                loss_scale=self.grid_loss, **kw,
+                n_model=self.grid_model, self_occlusion=self.grid_occlusion, loss_scale=self.grid_loss,
+                poses=self._grid_candidates(field, origin, path.tip_on_border), **kw,
             )  # fmt: skip
             if fit is None:
                 fit = run([*starts, *grid])
             else:
-                fit_grid = run(grid)
-                if fit_grid.cost < fit.cost:
-                    fit = fit_grid
+                fit = self._better(fit, run(grid), seen)
         if fit is None:
             fit = run(starts)
         hops = self._hops(fit.q)
         if hops:
-            fit2 = run(hops, max_iter=self.hop_iter, coarse_iter=self.hop_coarse_iter)
-            if fit2.cost < fit.cost:
-                fit = fit2
-        return fit
+            fit = self._better(fit, run(hops, max_iter=self.hop_iter, coarse_iter=self.hop_coarse_iter), seen)
+        return fit, self._xor(fit, seen)
+
+    def _xor(self, fit: TubeFit, seen) -> int:
+        """Pixels where the fit's render and the mask differ (computed once per fit)."""
+        if not hasattr(self, "_xor_cache") or self._xor_cache[0] is not fit:
+            self._xor_cache = (fit, render_misfit(self.scene, fit.q, seen, radius_px=self.scales.radius_px)[0])
+        return self._xor_cache[1]
+
+    def _better(self, a: TubeFit, b: TubeFit, seen) -> TubeFit:
+        """The fit whose render differs less from the mask (the lower cost on a tie)."""
+        xa = render_misfit(self.scene, a.q, seen, radius_px=self.scales.radius_px)[0]
+        xb = render_misfit(self.scene, b.q, seen, radius_px=self.scales.radius_px)[0]
+        best, x = (b, xb) if (xb, b.cost) < (xa, a.cost) else (a, xa)
+        self._xor_cache = (best, x)
+        return best
+
+    def _grid_candidates(self, field, origin, tip_on_border: bool) -> np.ndarray:
+        """The grid poses whose backbone agrees with the mask's extent: each of their three
+        points that lands in the image lies within ``radius_px + 0.2 length_px`` of the mask
+        (a grid cell's reach), and the tip lands in the image unless the mask's tip is cut by
+        the border. (A pose that points out of the image leaves few residuals and so a low
+        cost; this keeps it out.) The whole grid when fewer than ``n_grid`` poses remain."""
+        h, w = field.shape
+        u = self._grid_uv[..., 0] - origin[0]
+        v = self._grid_uv[..., 1] - origin[1]
+        in_crop = (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+        d = np.full(u.shape, np.inf)
+        d[in_crop] = lookup(field, u[in_crop], v[in_crop])
+        tol = self.scales.radius_px + 0.2 * self.scales.length_px
+        keep = np.all((d <= tol) | ~self._grid_in, axis=1)
+        if not tip_on_border:
+            keep &= self._grid_in[:, -1]
+        if np.count_nonzero(keep) < max(self.n_grid, 1):
+            return self._grid
+        return self._grid[keep]
 
     def _hops(self, q) -> list:
         """Restarts from the fit: the distal bend, the weakly observed one (it moves the tip
@@ -304,26 +384,36 @@ class SkeletonEstimator(FlexEstimator):
                 out.append(x)
         return out
 
-    def _result(self, fit: TubeFit, field, origin, extras) -> FlexResult:
-        """The result of a fit, with its status: the fitted tip must lie on the mask (a distal
-        part over background means the mask lost it, occluded or cut, and the distal bend is a
-        guess), and every bend must be constrained."""
-        q, std, cost = fit.q, fit.std, fit.cost
+    def _result(self, fit: TubeFit, xor: int, field, origin, cover, seen, extras) -> FlexResult:
+        """The result of a fit with an honest status and sigma (SPEC section 5, :mod:`.judge`).
+
+        Each parameter's sigma is at least ``W / sqrt(12)`` for the span ``W`` of the values the
+        outline cannot tell from the fit's (swept over the joint limits); ``poor-fit`` where the
+        pose's render differs from the mask by more than ``misfit_px`` per outline pixel, or its
+        distal end lies more than ``partial_px`` off the mask (the mask lost the tip);
+        ``uncertain`` where a sigma exceeds ``max_bend_std``; ``ok`` otherwise.
+        """
+        arm, cam, T = self.scene.arm, self.scene.camera, self.scene.T_cam_robot
+        q, cost = fit.q, fit.cost
         extras.update(fit_cost=fit.cost, fit_nfev=fit.nfev, fit_std=fit.std)
-        if std is not None and not np.all(np.isfinite(std)):
-            std = None
-        T = self.scene.T_cam_robot
-        P_out = arm_frames(self.scene.arm, q, self._s_out)[0] @ T[:3, :3].T + T[:3, 3]
+        P_out = arm_frames(arm, q, self._s_out)[0] @ T[:3, :3].T + T[:3, 3]
         tip_out = self._tip_outside(P_out[N_BACKBONE:], field, origin)
         extras["tip_outside_px"] = tip_out
         extras["backbone_cam"] = P_out[:N_BACKBONE]
-        status = OK
-        if tip_out > self.partial_px:
-            status = solver_failed("partial")
-        elif not np.max(fit.std[: self.scene.arm.n_segments]) <= self.max_bend_std:
-            # a bend the outline does not constrain (typically the distal segment hidden
-            # behind the proximal one when the arm curls toward the camera)
-            status = solver_failed("ambiguous")
+        n = arm.n_segments
+        lo = np.concatenate([np.full(n, -arm.bend_limit), [-arm.yaw_limit, -np.pi]])
+        res = mask_residuals(arm, T, cam, field, curve_px=cover, origin_px=origin, n_model=self.n_model)
+        W = allowed_widths(res, q, lo, -lo, step=self.scan_step, tol=self.scan_tol)
+        std = np.where(np.isfinite(fit.std), fit.std, 0.0)
+        std = np.maximum(std, W / np.sqrt(12.0))
+        misfit = xor / max(boundary_length_px(seen), 1)
+        extras.update(allowed_width=W, misfit_px=misfit, misfit_xor=xor)
+        if misfit > self.misfit_px or tip_out > self.partial_px:
+            status = POOR_FIT
+        elif not np.max(std) <= self.max_bend_std:
+            status = UNCERTAIN
+        else:
+            status = OK
         return FlexResult(PCCPose.from_array(canonical_array(q)), status, cost, std, extras)
 
     # ------------------------------------------------------------------ helpers
@@ -387,7 +477,7 @@ class SkeletonEstimator(FlexEstimator):
         if nd < 1e-9:
             return end, False
         d /= nd
-        steps = np.arange(0.0, 200.0, 0.5)
+        steps = np.arange(0.0, self.scales.diagonal_px, 0.5)
         pts = end[None, :] + steps[:, None] * d[None, :]
         ui, vi = np.round(pts[:, 0]).astype(int), np.round(pts[:, 1]).astype(int)
         inside = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)

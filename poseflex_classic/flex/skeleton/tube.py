@@ -26,7 +26,7 @@ from ...camera import project_points_fast
 from ..mask import mask_signed_distance
 from ..model.arm import ArmConfig, arm_frames, wrap_angle
 
-__all__ = ["TubeFit", "edge_field", "fit_pcc_to_mask", "grid_starts", "lookup", "mask_residuals"]
+__all__ = ["TubeFit", "edge_field", "fit_pcc_to_mask", "grid_poses", "grid_starts", "lookup", "mask_residuals"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -241,6 +241,27 @@ def mask_residuals(
     return residuals
 
 
+def grid_poses(arm: ArmConfig, shape) -> np.ndarray:
+    """The coarse grid of :func:`grid_starts`, ``(B, n + 2)``: the centres of ``shape`` equal
+    cells of the first bend's ``[0, bend_limit]``, the later bends' ``[-bend_limit, bend_limit]``
+    and the yaw's ``[-yaw_limit, yaw_limit]``, then ``shape[3]`` rolls over the circle.
+
+    >>> grid_poses(ArmConfig(segment_lengths=(10.0, 10.0)), (2, 3, 1, 4)).shape
+    (24, 4)
+    """
+    n = arm.n_segments
+    na, nb, ng, nd = (int(v) for v in shape)
+    bl, yl = arm.bend_limit, arm.yaw_limit
+
+    def centres(a, b, k):
+        return a + (b - a) * (np.arange(k) + 0.5) / k
+
+    axes = [centres(0.0, bl, na)]
+    axes += [centres(-bl, bl, nb)] * (n - 1)
+    axes += [centres(-yl, yl, ng), np.linspace(-np.pi, np.pi, nd, endpoint=False)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, n + 2)
+
+
 def grid_starts(
     arm: ArmConfig,
     T_cam_robot,
@@ -256,24 +277,26 @@ def grid_starts(
     n_model: int = 11,
     self_occlusion: bool = True,
     loss_scale: float = 3.0,
+    poses=None,
 ) -> np.ndarray:
     """The ``n_best`` poses of a coarse grid with the lowest outline-and-tip cost.
 
-    The grid spans the bends (the first bend over ``[0.05, 1.3]`` after the canonical flip,
-    later ones over ``[-1.2, 1.2]`` rad), the yaw over ``[-0.25, 0.25]`` and the full roll;
-    each pose is scored by the Cauchy cost of :func:`mask_residuals` on a coarse backbone
+    ``poses`` ``(B, n + 2)``, when given, are scored instead of the grid (a caller's subset of
+    :func:`grid_poses`).
+
+    The grid spans the arm's joint limits (SPEC section 5): the first bend over
+    ``[0, bend_limit]`` (the canonical flip), later ones over ``[-bend_limit, bend_limit]``,
+    the yaw over ``[-yaw_limit, yaw_limit]`` (the centres of ``shape`` equal cells of each
+    range) and the full roll; each pose is scored by the Cauchy cost of :func:`mask_residuals` on a coarse backbone
     (``n_model`` samples), all in one batched evaluation.
 
     Returns
     -------
     (n_best, n + 2) ndarray
     """
-    n = arm.n_segments
-    na, nb, ng, nd = shape
-    axes = [np.linspace(0.05, 1.3, na)]
-    axes += [np.linspace(-1.2, 1.2, nb)] * (n - 1)
-    axes += [np.linspace(-0.25, 0.25, ng), np.linspace(-np.pi, np.pi, nd, endpoint=False)]
-    Q = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, n + 2)
+    Q = grid_poses(arm, shape) if poses is None else np.asarray(poses, dtype=float)
+    if len(Q) == 0:
+        return Q
     res = mask_residuals(
         arm,
         T_cam_robot,

@@ -1,0 +1,110 @@
+"""How much a fitted pose can be trusted: the values the mask allows, and the render check.
+
+SPEC section 5 asks each row for an honest status and sigma. Two tests, both on the fitted pose:
+
+1. **The values the mask allows** (:func:`allowed_widths`). Each parameter in turn is swept over
+   its whole joint range (the others held at the fit) and every value whose tube cost stays within
+   ``tol`` of the fit's is one the outline cannot tell apart from it: a distal segment hidden
+   behind the proximal one, the roll of a nearly straight arm, a bend mirrored along the line of
+   sight. The span ``W`` of the run of those values around the fit (on the circle for the
+   roll) gives the sigma floor
+   ``W / sqrt(12)``, the standard deviation of a uniform spread over ``W``.
+2. **The render check** (:func:`render_misfit`). The fitted pose rendered as a mask
+   (:func:`poseflex_classic.flex.sim.render.render_mask_coarse`) is compared with the observed one:
+   the pixels where they differ, per pixel of the observed outline, is the mean boundary offset.
+   Rendering and quantisation flip a few per cent of the boundary pixels; a pose in the right
+   basin misses by a fraction of a pixel; a wrong answer by many.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from ..sim.render import render_mask_coarse
+
+__all__ = ["allowed_widths", "boundary_length_px", "render_misfit"]
+
+
+def _cauchy(r, c: float) -> np.ndarray:
+    return 0.5 * c * c * np.log1p((r / c) ** 2).sum(-1)
+
+
+def allowed_widths(residuals, q, lo, hi, *, step: float, tol: float, loss_scale: float = 3.0) -> np.ndarray:
+    """Span (rad) of the values of each parameter that the mask cannot tell from the fit's.
+
+    Parameters
+    ----------
+    residuals : callable
+        ``residuals(Q (B, p)) -> (B, R)``, the tube fit's residual function (in sigmas).
+    q : (p,) ndarray
+        The fitted pose; the last entry is the roll (swept on the circle).
+    lo, hi : (p,) ndarray
+        Joint limits (the roll's are ignored).
+    step : float
+        Sweep spacing (rad).
+    tol : float
+        A value whose Cauchy cost exceeds the fit's by at most this is allowed.
+
+    Returns
+    -------
+    (p,) ndarray
+        ``W_j``, at least ``step`` (the sweep's resolution).
+    """
+    q = np.asarray(q, dtype=float)
+    p = q.size
+    Qs, owner, values = [], [], []
+    for j in range(p):
+        if j == p - 1:
+            v = q[j] + np.arange(-np.pi, np.pi, step)
+        else:
+            v = np.arange(lo[j], hi[j] + 1e-12, step)
+        Q = np.repeat(q[None], len(v), axis=0)
+        Q[:, j] = v
+        Qs.append(Q)
+        owner.append(np.full(len(v), j))
+        values.append(v)
+    Q = np.vstack([q[None], *Qs])
+    cost = _cauchy(residuals(Q), loss_scale)
+    c0, cost = cost[0], cost[1:]
+    owner, values = np.concatenate(owner), np.concatenate(values)
+    W = np.full(p, step)
+    for j in range(p):
+        k = owner == j
+        v, ok = values[k], cost[k] <= c0 + tol
+        # the run of allowed values around the fit (far runs are left out: a pose swept out of
+        # the view leaves few residuals, and a strongly distorted lens folds it back in)
+        i0 = int(np.argmin(np.abs(np.angle(np.exp(1j * (v - q[j])))) if j == p - 1 else np.abs(v - q[j])))
+        if not ok[i0]:
+            continue
+        m = len(v)
+        if j == p - 1 and ok.all():
+            W[j] = 2 * np.pi
+            continue
+        a = b = i0
+        wrap = j == p - 1
+        while (ok[(a - 1) % m] if wrap else a > 0 and ok[a - 1]) and (i0 - a) < m:
+            a -= 1
+        while (ok[(b + 1) % m] if wrap else b < m - 1 and ok[b + 1]) and (b - i0) < m:
+            b += 1
+        W[j] = min((b - a + 1) * step, 2 * np.pi if wrap else np.inf)
+    return W
+
+
+def boundary_length_px(mask) -> int:
+    """Number of the mask's inner boundary pixels (8-connected), the outline's length in px."""
+    m = np.asarray(mask, bool)
+    inner = cv2.erode(m.view(np.uint8), np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE).view(bool)
+    return int(np.count_nonzero(m & ~inner))
+
+
+def render_misfit(scene, q, mask, *, radius_px: float = 20.0) -> tuple[int, int]:
+    """Pixels where the pose's render and the mask differ, and the mask's outline length (px).
+
+    The rims are polygons of enough sides to stay within a quarter pixel of a circle of
+    ``radius_px`` (the scene's projected radius, :mod:`.scales`).
+    """
+    n_rim = int(max(16, np.ceil(np.pi * np.sqrt(2.0 * radius_px))))
+    ren = render_mask_coarse(scene, q, n_rim=n_rim, step_mm=0.5 * scene.arm.radius)
+    m = np.asarray(mask, bool)
+    return int(np.count_nonzero(ren != m)), boundary_length_px(m)

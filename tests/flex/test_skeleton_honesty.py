@@ -1,0 +1,85 @@
+"""Honest rows of the skeleton estimator on a random scene (SPEC section 5, issue 17).
+
+Scales from the scene: the thresholds follow the arm's projected radius and the image size,
+the grid spans the joint limits. Statuses: a distal bend hidden behind the proximal segment is
+``uncertain`` with a sigma at least the spread of the values the mask allows (W / sqrt(12)), a
+mask that is not this arm's gives ``poor-fit`` with a pose, a clear view is ``ok``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from poseflex_classic.estimators import FlexFrame
+from poseflex_classic.flex.base import OK, POOR_FIT, UNCERTAIN, FlexResult
+from poseflex_classic.flex.eval.metrics import flex_errors_deg
+from poseflex_classic.flex.io.dataset import read_pose_csv, write_pose_csv
+from poseflex_classic.flex.sim.random_scene import random_scene
+from poseflex_classic.flex.sim.render import render_mask
+from poseflex_classic.flex.skeleton.estimator import SkeletonEstimator
+from poseflex_classic.flex.skeleton.scales import scene_scales
+from poseflex_classic.flex.skeleton.tube import grid_poses
+
+SCENE = random_scene(1002)  # two segments, f 375 px, 736x552
+
+
+@pytest.fixture(scope="module")
+def est():
+    return SkeletonEstimator(SCENE)
+
+
+def test_scales_and_grid_follow_the_scene(est):
+    sc = scene_scales(SCENE)
+    assert est.min_piece_px == int((0.75 * sc.radius_px) ** 2)
+    assert est.max_pixels == int(0.1 * 736 * 552)
+    wide = SCENE.replace(arm=SCENE.arm.replace(radius=2 * SCENE.arm.radius))
+    assert scene_scales(wide).radius_px > 1.8 * sc.radius_px
+    Q = grid_poses(SCENE.arm, est.grid_shape)
+    assert Q[:, 0].max() > 0.9 * SCENE.arm.bend_limit and Q[:, 1].min() < -0.9 * SCENE.arm.bend_limit
+    assert np.abs(Q[:, 2]).max() > 0.9 * SCENE.arm.yaw_limit
+
+
+def test_clear_view_is_ok(est):
+    q = np.array([0.6, 0.4, 0.1, 0.5])
+    res = est.estimate(FlexFrame("c", mask=render_mask(SCENE, q)))
+    assert res.status == OK, res.status
+    assert np.all(flex_errors_deg([q], [res.pose.as_array()])[0] < 3.0)
+
+
+def test_hidden_distal_bend_is_uncertain_with_a_wide_sigma():
+    # a straight-on view whose distal segment bends along the line of sight: the tube cost of
+    # many distal bends is the same, and the row must say so
+    arm = SCENE.arm.replace(segment_lengths=(SCENE.arm.segment_lengths[0], 4.0), tip_length=0.0)
+    scene = SCENE.replace(arm=arm)
+    est = SkeletonEstimator(scene, max_bend_std=np.radians(3.0))
+    q = np.array([0.0, 0.0, 0.0, 0.0])
+    res = est.estimate(FlexFrame("h", mask=render_mask(scene, q)))
+    assert res.pose is not None and res.status == UNCERTAIN, res.status
+    W = res.extras["allowed_width"]
+    assert np.all(res.std >= W / np.sqrt(12.0) - 1e-12)
+    assert np.max(W) > np.radians(10.0)  # the mask allows a wide spread of some parameter
+
+
+def test_wrong_mask_is_poor_fit_with_a_pose(est):
+    q = np.array([0.6, 0.4, 0.1, 0.5])
+    mask = render_mask(SCENE, q)
+    vv, uu = np.nonzero(mask)
+    bad = mask.copy()
+    # a slab glued to the side of the arm: no pose of this arm renders it
+    bad[vv.min() : vv.max(), max(uu.min() - 60, 0) : uu.min() + 1] = True
+    res = est.estimate(FlexFrame("p", mask=bad))
+    assert res.status == POOR_FIT and res.pose is not None, res.status
+    assert res.extras["misfit_px"] > est.misfit_px
+
+
+def test_uncertain_and_poor_fit_rows_carry_values(tmp_path):
+    pose = random_scene(3).arm  # any arm: only the CSV rows matter here
+    from poseflex_classic.flex.model.arm import PCCPose
+
+    p = PCCPose.from_array([0.5] * pose.n_segments + [0.1, 0.2])
+    rows = [FlexResult(p, UNCERTAIN, 1.0, np.ones(pose.n_segments + 2)), FlexResult(p, POOR_FIT), FlexResult.failed("no-arm")]
+    write_pose_csv(tmp_path / "e.csv", ["a", "b", "c"], rows)
+    t = read_pose_csv(tmp_path / "e.csv")
+    assert np.all(np.isfinite(t.q[:2])) and np.all(np.isnan(t.q[2]))
+    assert t.status == [UNCERTAIN, POOR_FIT, "no-arm"]
