@@ -166,9 +166,17 @@ def _build(job: Job, scene):
 def run_task(job: Job, task: Task) -> tuple[str, str]:
     """Estimate one task's frames; returns ``(header, rows)`` of the SPEC CSV (text).
 
-    Runs on a worker. A frame that fails is a row with its status; only an input that cannot be
-    read raises (:class:`~poseflex_classic.errors.InputError`).
+    Runs on a worker, on one BLAS thread as every estimation run does
+    (:mod:`poseflex_classic._threads`). A frame that fails is a row with its status; only an
+    input that cannot be read raises (:class:`~poseflex_classic.errors.InputError`).
     """
+    from ._threads import one_thread
+
+    with one_thread():
+        return _run_task(job, task)
+
+
+def _run_task(job: Job, task: Task) -> tuple[str, str]:
     if job.kind == "markers":
         from .markers.dataset import iter_frames, write_estimate_csv
         from .markers.robot import read_robot

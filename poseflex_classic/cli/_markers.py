@@ -176,12 +176,15 @@ def run_estimate(args) -> int:
         raise UsageError(str(exc).splitlines()[0]) from None
     except ValueError as exc:  # unreadable weights, or weights for another robot
         raise InputError(str(exc).splitlines()[0]) from None
+    from .._threads import one_thread
+
     results = est.estimate_sequence(frames)
     if not args.no_progress:
         from tqdm import tqdm
 
         results = tqdm(results, total=len(names), desc=f"estimate {args.method}", unit="frame")
-    results = list(results)
+    with one_thread():  # the same arithmetic as a batch on Dask workers
+        results = list(results)
     if args.out:
         with open(args.out, "w", newline="") as fh:
             write_estimate_csv(fh, names, results, robot.n_joints)
