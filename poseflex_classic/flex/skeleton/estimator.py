@@ -15,6 +15,11 @@ network. Each step is its own module:
    geometry, from the closed-form pose (alone first: where that fit is already at the noise
    level the grid is skipped), a coarse grid, and restarts of the weakly observed distal bend.
    Frames where the mask is one blob (the arm curled toward the camera) are fitted the same way.
+6. **Judgement** (:mod:`.judge`): the values of each parameter the mask allows widen its sigma,
+   the answer's render against the mask gives ``poor-fit``; the status follows (SPEC section 5).
+
+Every pixel threshold is a multiple of the scene's own scales (:mod:`.scales`), the grid spans
+the arm's joint limits.
 """
 
 from __future__ import annotations
@@ -64,27 +69,40 @@ class SkeletonEstimator(FlexEstimator):
         Points sampled on the curve for lifting (default 40).
     refine : bool
         Refine the closed-form pose by the tube fit (default True).
-    min_length_px : float
-        Shorter skeleton paths fail with status ``no-arm`` (default 15).
+    min_length_px : float, optional
+        Shorter skeleton paths fail with status ``no-arm`` (default None: 0.6 of the scene's
+        projected tube radius, :mod:`.scales`; 15.9 px on the default scene).
 
-    Statuses (SPEC section 5): ``ok``; ``solver: partial`` (a pose is given, but the fitted
-    distal end lies more than ``partial_px`` outside the mask: the mask lost the tip, for
-    example under an occluder, and the distal bend is a guess); ``solver: ambiguous`` (a pose
-    is given, but a bend's one-sigma exceeds ``max_bend_std`` [3 deg] or the fit's covariance
-    is singular: the outline does not constrain it, typically the distal segment hidden behind
-    the proximal one); ``bad-frame: <name>: <problem>`` (no mask nor image, or a mask of the
-    wrong size), ``empty-mask``, ``no-arm`` (skeleton shorter than ``min_length_px``); with
-    ``refine=False`` also ``solver: no-depth`` (fewer than four axis points with an untruncated
-    width on both sides, so no closed-form pose).
+    Every pixel scale comes from the scene (SPEC section 5; an option left at None is measured
+    once at construction by :func:`.scales.scene_scales`): ``min_piece_px`` [None: (0.75
+    radius_px)^2, the area of an arm piece cut off by an occluder that joins the outline],
+    ``max_pixels`` [None: a tenth of the image's pixels, the thinning budget], the tip search
+    [the image diagonal]; ``grid_shape`` [None: enough points for spacings ``grid_step``
+    (0.25, 0.4, 0.25) rad of the first bend, later bends and yaw over the arm's joint limits
+    ``bend_limit``, ``yaw_limit``, and 12 rolls], of which only the poses whose backbone lands
+    on the mask's extent are scored.
 
-    Fit options (defaults in brackets): ``n_grid`` grid starts kept [3], ``grid_shape`` [(6, 7,
-    3, 12)], ``max_iter`` [12], ``n_model`` backbone samples [37], ``hops`` distal-bend restarts
-    [(0.4, 0.8)], ``coarse_scale`` [4.0], ``smooth_px`` median filter of the mask [0, off],
-    ``min_piece_px`` [400], ``partial_px`` [3.0], ``early_cost`` [25: the closed-form start is
-    fitted alone first and the grid is skipped when that fit's cost is at most this, about
-    0.3 px RMS over the ~150 live edge residuals, the mask's quantisation; 0 fits every start
-    together], ``xtol`` [1e-5 rad, LM step that counts as converged], ``hop_iter`` and
-    ``hop_coarse_iter`` [as ``max_iter`` and ``coarse_iter``] for the distal-bend restarts.
+    Statuses (SPEC section 5), judged on the answer (:mod:`.judge`): every parameter is swept
+    over its joint range (step ``scan_step`` [2.5 deg]) and the run of values around the fit
+    whose tube cost stays within ``scan_tol`` [4.0] of the fit's is what the mask allows, of
+    span ``W``; each sigma is at least ``W / sqrt(12)``. ``poor-fit`` (with its pose): the
+    pose's render differs from the mask in more than ``misfit_px`` [0.5] pixels per outline
+    pixel, or its distal end lies more than ``partial_px`` [3.0] outside the mask; ``uncertain``
+    (with its pose): a sigma exceeds ``max_bend_std`` [3 deg; applied to every parameter];
+    ``ok``: neither. Without a pose: ``bad-frame: <name>: <problem>`` (no mask nor image, or a
+    mask of the wrong size), ``empty-mask``, ``no-arm`` (skeleton shorter than
+    ``min_length_px``); with ``refine=False`` also ``solver: no-depth`` (fewer than four axis
+    points with an untruncated width on both sides, so no closed-form pose).
+
+    Fit options (defaults in brackets): ``n_grid`` grid starts kept [3], ``max_iter`` [12],
+    ``n_model`` backbone samples [37], ``hops`` distal-bend restarts [(0.4, 0.8)],
+    ``coarse_scale`` [4.0], ``smooth_px`` median filter of the mask [0, off], ``early_cost``
+    [25: the closed-form start is fitted alone first and the grid is skipped when that fit's
+    cost is at most this, about 0.3 px RMS over the ~150 live edge residuals, the mask's
+    quantisation; 0 fits every start together], ``xtol`` [1e-5 rad, LM step that counts as
+    converged], ``hop_iter`` and ``hop_coarse_iter`` [as ``max_iter`` and ``coarse_iter``] for
+    the distal-bend restarts. Between the closed-form, grid and hop fits the one whose render
+    differs least from the mask is kept.
 
     Notes
     -----
@@ -93,7 +111,8 @@ class SkeletonEstimator(FlexEstimator):
     (M, 3) lifted axis points (NaN where not valid), ``valid`` (M,), ``tip_px``,
     ``initial_pose`` (the closed-form pose array, where there was one), ``backbone_cam`` (37, 3)
     the fitted backbone in the camera frame, ``fit_cost``, ``fit_nfev`` (LM iterations),
-    ``fit_std``, ``n_pieces``, ``tip_outside_px``, ``grid_skipped``.
+    ``fit_std``, ``n_pieces``, ``tip_outside_px``, ``grid_skipped``, ``allowed_width`` (n + 2,)
+    the span W of each parameter, ``misfit_px`` and ``misfit_xor`` (the render check).
     """
 
     name = "skeleton"
