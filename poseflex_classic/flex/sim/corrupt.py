@@ -56,43 +56,54 @@ def parse_corruptions(text: str | None) -> list[tuple[str, float]]:
 
 def _lighting(image, strength, rng, bright):
     img = image.astype(np.float32) / 255.0
+    s = float(np.clip(strength * rng.uniform(0.85, 1.15), 0.0, 1.0))  # each frame's own exposure
     if bright:
-        gain = 1.0 + 1.8 * strength
-        img = 1.0 - (1.0 - np.clip(img * gain, 0, 1)) ** (1.0 + strength)
+        gain = 1.0 + 1.8 * s
+        img = 1.0 - (1.0 - np.clip(img * gain, 0, 1)) ** (1.0 + s)
     else:
-        img = img * (1.0 - 0.85 * strength)
-        img += rng.normal(0.0, 0.01 + 0.02 * strength, img.shape)
+        img = img * (1.0 - 0.85 * s)
+        img += rng.normal(0.0, 0.01 + 0.02 * s, img.shape)
     return np.clip(np.round(img * 255), 0, 255).astype(np.uint8)
 
 
 def _occlusion(image, mask, strength, rng):
+    """Flushing water (a smooth veil) and bubbles, each frame with its own look.
+
+    The veil's tint (white, bluish or pinkish), its opacity and blob size, and the bubbles'
+    fill, rim width and rim brightness are drawn from ``rng``. The observer's mask keeps the arm
+    where it shows through (the occluder's opacity below one half).
+    """
     H, W = mask.shape
     img = image.astype(np.float32) / 255.0
     alpha = np.zeros((H, W), np.float32)
     colour = np.zeros((H, W, 3), np.float32)
     # flushing water: a smooth veil over part of the view
     if strength > 0:
-        g = rng.standard_normal((6, 8)).astype(np.float32)
+        blobs = int(rng.integers(4, 9))
+        g = rng.standard_normal((max(2, round(blobs * H / W)), blobs)).astype(np.float32)
         veil = cv2.resize(g, (W, H), interpolation=cv2.INTER_CUBIC)
-        veil = np.clip((veil - 1.2 + 1.5 * strength) * 0.8, 0, 0.95)
+        veil = np.clip((veil - 1.2 + 1.5 * strength) * rng.uniform(0.6, 1.0), 0, rng.uniform(0.8, 0.95))
         alpha = np.maximum(alpha, veil)
-        colour[:] = (0.85, 0.88, 0.9)
+        colour[:] = np.clip(np.array([0.85, 0.88, 0.9]) + rng.uniform(-0.06, 0.06, 3), 0, 1)
     # bubbles: some of them on the arm
     ys, xs = np.nonzero(mask)
     n = round(4 + 16 * strength)
+    fill, rim_alpha, rim_share = rng.uniform(0.35, 0.65), rng.uniform(0.3, 0.5), rng.uniform(0.1, 0.3)
+    tint = np.clip(np.array([0.92, 0.94, 0.97]) + rng.uniform(-0.05, 0.03, 3), 0, 1).astype(np.float32)
+    scale = W / 640.0
     for _ in range(n):
         if ys.size and rng.random() < 0.6:
             i = rng.integers(ys.size)
             c = (int(xs[i]), int(ys[i]))
         else:
             c = (int(rng.integers(W)), int(rng.integers(H)))
-        rad = int(rng.uniform(4, 10 + 30 * strength))
+        rad = int(rng.uniform(4, 10 + 30 * strength) * scale)
         disc = np.zeros((H, W), np.float32)
         cv2.circle(disc, c, rad, 1.0, -1, cv2.LINE_AA)
         rim = np.zeros((H, W), np.float32)
-        cv2.circle(rim, c, rad, 1.0, max(1, rad // 5), cv2.LINE_AA)
-        a = 0.55 * disc + 0.4 * rim
-        colour = np.where((a > alpha)[..., None], np.array([0.92, 0.94, 0.97], np.float32), colour)
+        cv2.circle(rim, c, rad, 1.0, max(1, round(rad * rim_share)), cv2.LINE_AA)
+        a = fill * disc + rim_alpha * rim
+        colour = np.where((a > alpha)[..., None], tint, colour)
         alpha = np.maximum(alpha, a)
     img = (1 - alpha[..., None]) * img + alpha[..., None] * colour
     seen = mask & (alpha < 0.5)
@@ -105,7 +116,7 @@ def _rotate(a, angle_deg, centre):
 
 
 def _blur(image, mask, strength, rng, centre):
-    span = (1.0 + 7.0 * strength) * (1 if rng.random() < 0.5 else -1)
+    span = (1.0 + 7.0 * strength) * rng.uniform(0.8, 1.2) * (1 if rng.random() < 0.5 else -1)
     steps = max(3, int(abs(span) * 3))
     acc = np.zeros(image.shape, np.float32)
     macc = np.zeros(mask.shape, np.float32)

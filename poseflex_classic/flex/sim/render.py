@@ -26,8 +26,11 @@ from ..model.arm import arm_frames
 from ..model.scene import Scene
 
 __all__ = [
+    "DEFAULT_LOOK",
+    "ImageLook",
     "RenderedFrame",
     "cast_rays",
+    "draw_look",
     "render_coverage",
     "render_coverage_box",
     "render_frame",
@@ -142,9 +145,7 @@ def render_coverage(scene: Scene, pose, *, supersample: int = 4, n_rim: int | No
     return cov
 
 
-def render_coverage_box(
-    scene: Scene, pose, *, supersample: int = 4, n_rim: int | None = None, step_mm: float = 0.25
-):
+def render_coverage_box(scene: Scene, pose, *, supersample: int = 4, n_rim: int | None = None, step_mm: float = 0.25):
     """The coverage of :func:`render_coverage` on the arm's bounding box only.
 
     Returns ``(small, (v0, v1, u0, u1))``: ``small`` is a ``(v1 - v0, u1 - u0)`` uint8 array,
@@ -345,51 +346,145 @@ def _fractal_noise(shape, rng, octaves=(4, 8, 16, 48), weights=(1.0, 0.6, 0.35, 
     return out
 
 
-def tissue_image(shape, rng) -> np.ndarray:
-    """Reddish, textured tissue with vessels, float32 RGB in [0, 1], shape ``(H, W, 3)``."""
+@dataclass(frozen=True)
+class ImageLook:
+    """How one rendered image looks: tissue, metal, highlights and light (not the geometry).
+
+    Every frame draws its own look (:func:`draw_look`), so a segmenter meets many tissues,
+    metals and lights, not one; :data:`DEFAULT_LOOK` is the single look of earlier versions.
+
+    Attributes
+    ----------
+    tissue_rgb : (3,) tuple of float
+        Mean tissue colour in [0, 1] (red to pink to orange mucosa).
+    texture : float
+        Contrast of the coarse tissue texture (relative).
+    fine_texture : float
+        Contrast of the fine texture.
+    vessels : (int, int)
+        Range of the number of vessels.
+    vessel_depth : float
+        How much a vessel darkens the tissue (0-1).
+    metal_rgb : (3,) tuple of float
+        Diffuse colour of the metal (grey with a slight cool or warm tint).
+    spec_exponent : float
+        Phong exponent of the sharp highlight (higher: a narrower highlight).
+    spec_strength : float
+        Peak of the sharp highlight.
+    sheen : float
+        Peak of the broad highlight.
+    depth_ref_mm : float
+        Distance at which the light on the metal is 1.5 times the light at twice that distance.
+    falloff_power : float
+        Power of the cosine fall-off of the light across the view.
+    ambient : float
+        Light left at the view's edge, before the dark border.
+    border : float
+        Radius of the dark circular border, as a share of the image diagonal.
+    """
+
+    tissue_rgb: tuple = (0.78, 0.36, 0.32)
+    texture: float = 0.12
+    fine_texture: float = 0.04
+    vessels: tuple = (4, 9)
+    vessel_depth: float = 0.35
+    metal_rgb: tuple = (0.60, 0.62, 0.66)
+    spec_exponent: float = 40.0
+    spec_strength: float = 0.8
+    sheen: float = 0.2
+    depth_ref_mm: float = 15.0
+    falloff_power: float = 3.0
+    ambient: float = 0.25
+    border: float = 0.56
+
+
+DEFAULT_LOOK = ImageLook()
+
+
+def draw_look(rng=None) -> ImageLook:
+    """A random :class:`ImageLook`: every attribute uniform on a plausible range.
+
+    Examples
+    --------
+    >>> a, b = draw_look(0), draw_look(1)
+    >>> a != b, a == draw_look(0), a.tissue_rgb[0] > 1.4 * a.tissue_rgb[2]
+    (True, True, True)
+    """
+    rng = np.random.default_rng(rng)
+    red = rng.uniform(0.62, 0.92)
+    tissue = (red, red * rng.uniform(0.3, 0.52), red * rng.uniform(0.25, 0.5))
+    albedo = rng.uniform(0.4, 0.8)
+    tint = rng.uniform(-0.04, 0.04, 3) + np.array([-0.02, 0.0, 0.03]) * rng.uniform(0.0, 1.5)
+    metal = tuple(float(x) for x in np.clip(albedo * (1.0 + tint), 0.05, 1.0))
+    return ImageLook(
+        tissue_rgb=tuple(float(x) for x in tissue),
+        texture=float(rng.uniform(0.06, 0.2)),
+        fine_texture=float(rng.uniform(0.02, 0.07)),
+        vessels=(int(rng.integers(1, 6)), int(rng.integers(7, 14))),
+        vessel_depth=float(rng.uniform(0.2, 0.5)),
+        metal_rgb=metal,
+        spec_exponent=float(np.exp(rng.uniform(np.log(10.0), np.log(100.0)))),
+        spec_strength=float(rng.uniform(0.4, 1.0)),
+        sheen=float(rng.uniform(0.05, 0.3)),
+        depth_ref_mm=float(rng.uniform(10.0, 30.0)),
+        falloff_power=float(rng.uniform(2.0, 4.5)),
+        ambient=float(rng.uniform(0.15, 0.4)),
+        border=float(rng.uniform(0.5, 0.62)),
+    )
+
+
+def tissue_image(shape, rng, look: ImageLook = DEFAULT_LOOK) -> np.ndarray:
+    """Textured tissue with vessels in ``look``'s colours, float32 RGB in [0, 1], shape ``(H, W, 3)``.
+
+    Texture and vessel sizes scale with the image width (640 px: the sizes of the default look).
+    """
     H, W = shape
+    scale = W / 640.0
     n = _fractal_noise(shape, rng)
     fine = _fractal_noise(shape, rng, octaves=(64, 128), weights=(1.0, 0.7))
-    base = np.array([0.78, 0.36, 0.32], np.float32)
-    img = base[None, None, :] * (1.0 + 0.12 * n[..., None] + 0.04 * fine[..., None])
-    img[..., 1] *= 1.0 - 0.08 * n
+    base = np.asarray(look.tissue_rgb, np.float32)
+    img = base[None, None, :] * (1.0 + look.texture * n[..., None] + look.fine_texture * fine[..., None])
+    img[..., 1] *= 1.0 - (2.0 / 3.0) * look.texture * n
     vessels = np.zeros(shape, np.float32)
-    for _ in range(int(rng.integers(4, 9))):  # meandering vessels: a smoothed random walk
+    lo, hi = look.vessels
+    for _ in range(int(rng.integers(lo, max(hi, lo + 1)))):  # meandering vessels: a smoothed random walk
         steps = int(rng.integers(40, 90))
         heading = rng.uniform(0, 2 * np.pi) + np.cumsum(rng.normal(0, 0.12, steps))
-        step = rng.uniform(4, 9)
+        step = rng.uniform(4, 9) * scale
         pts = np.cumsum(np.column_stack([np.cos(heading), np.sin(heading)]) * step, axis=0)
         pts += rng.uniform([0, 0], [W, H])
-        thick = int(rng.integers(1, 4))
+        thick = max(1, round(int(rng.integers(1, 4)) * scale))
         cv2.polylines(vessels, [np.round(pts).astype(np.int32)], False, 1.0, thick, cv2.LINE_AA)
-    vessels = cv2.GaussianBlur(vessels, (0, 0), 1.5)
-    img *= (1.0 - 0.35 * vessels[..., None] * np.array([0.6, 1.0, 0.9], np.float32))
+    vessels = cv2.GaussianBlur(vessels, (0, 0), 1.5 * scale)
+    img *= 1.0 - look.vessel_depth * vessels[..., None] * np.array([0.6, 1.0, 0.9], np.float32)
     return np.clip(img, 0, 1)
 
 
-def vignetting(camera) -> np.ndarray:
+def vignetting(camera, look: ImageLook = DEFAULT_LOOK) -> np.ndarray:
     """Endoscope illumination falloff with a dark circular border, shape ``(H, W)`` float32."""
     H, W = camera.shape
     v, u = np.mgrid[0:H, 0:W].astype(np.float32)
     r = np.hypot(u - camera.cx, v - camera.cy)
-    r0 = 0.56 * np.hypot(W, H)
+    r0 = look.border * np.hypot(W, H)
     edge = np.clip((r0 - r) / (0.06 * r0), 0, 1)
-    field = np.cos(np.arctan(r / camera.fx)) ** 3
-    return (edge * (0.25 + 0.75 * field)).astype(np.float32)
+    field = np.cos(np.arctan(r / camera.fx)) ** look.falloff_power
+    return (edge * (look.ambient + (1.0 - look.ambient) * field)).astype(np.float32)
 
 
-def shade_arm(normal, depth, rays) -> np.ndarray:
-    """Grey metal under a light at the camera: ambient, diffuse and a sharp specular lobe."""
+def shade_arm(normal, depth, rays, look: ImageLook = DEFAULT_LOOK) -> np.ndarray:
+    """Metal under a light at the camera: ambient, diffuse, a sharp and a broad specular lobe."""
     view = -rays / np.linalg.norm(rays, axis=-1, keepdims=True)
     ndv = np.clip(np.einsum("...j,...j->...", normal, view), 0.0, 1.0)
-    falloff = np.clip(30.0 / (depth + 15.0), 0.3, 1.3)
-    diffuse = 0.18 + 0.55 * np.sqrt(ndv)
-    spec = 0.8 * ndv**40 + 0.2 * ndv**6
-    grey = (diffuse * falloff)[..., None] * np.array([0.60, 0.62, 0.66]) + spec[..., None]
+    falloff = np.clip(2.0 * look.depth_ref_mm / (depth + look.depth_ref_mm), 0.3, 1.3)
+    diffuse = 0.3 + 0.917 * np.sqrt(ndv)  # 0.18 + 0.55 sqrt(ndv) over the default grey's 0.6
+    spec = look.spec_strength * ndv**look.spec_exponent + look.sheen * ndv**6
+    grey = (diffuse * falloff)[..., None] * np.asarray(look.metal_rgb) + spec[..., None]
     return np.clip(grey, 0, 1)
 
 
-def render_frame(scene: Scene, pose, rng=None, *, supersample: int = 4, noise: float = 2.0) -> RenderedFrame:
+def render_frame(
+    scene: Scene, pose, rng=None, *, supersample: int = 4, noise: float = 2.0, look: ImageLook | None = None
+) -> RenderedFrame:
     """Mask, colour image and depth map of the arm in ``pose``.
 
     Parameters
@@ -400,14 +495,19 @@ def render_frame(scene: Scene, pose, rng=None, *, supersample: int = 4, noise: f
         Source of the tissue texture and sensor noise.
     noise : float
         Standard deviation of the sensor noise in 8-bit grey levels.
+    look : ImageLook, optional
+        Tissue, metal and light; drawn from ``rng`` (:func:`draw_look`) when None, so images
+        vary from frame to frame. The mask, depth and coverage do not depend on it.
     """
     rng = np.random.default_rng(rng)
+    if look is None:
+        look = draw_look(rng)
     cam = scene.camera
     H, W = cam.shape
     cov = render_coverage(scene, pose, supersample=supersample)
     mask = cov >= 0.5
     depth = np.zeros((H, W), np.float32)
-    img = tissue_image((H, W), rng)
+    img = tissue_image((H, W), rng, look)
     ys, xs = np.nonzero(cov > 0)
     if ys.size:
         uv = np.column_stack([xs, ys]).astype(float)
@@ -415,7 +515,7 @@ def render_frame(scene: Scene, pose, rng=None, *, supersample: int = 4, noise: f
         hit = np.isfinite(d)
         xy = undistort_points(cam, uv[hit])
         rays = np.column_stack([xy, np.ones(len(xy))])
-        col = shade_arm(nrm[hit], d[hit], rays)
+        col = shade_arm(nrm[hit], d[hit], rays, look)
         a = cov[ys[hit], xs[hit], None]
         img[ys[hit], xs[hit]] = (1 - a) * img[ys[hit], xs[hit]] + a * col
         inmask = hit & mask[ys, xs]
@@ -424,7 +524,7 @@ def render_frame(scene: Scene, pose, rng=None, *, supersample: int = 4, noise: f
         miss = ~hit
         a = cov[ys[miss], xs[miss], None]
         img[ys[miss], xs[miss]] = (1 - a) * img[ys[miss], xs[miss]] + a * 0.35
-    img *= vignetting(cam)[..., None]
+    img *= vignetting(cam, look)[..., None]
     img = img * 255.0 + rng.normal(0.0, noise, img.shape)
     image = np.clip(np.round(img), 0, 255).astype(np.uint8)
     return RenderedFrame(mask=mask, image=image, depth=depth, coverage=cov)
