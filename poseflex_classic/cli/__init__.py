@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "poseflex_classic.cli._markers",
     "poseflex_classic.cli._cnn",
     "poseflex_classic.cli._bench",
+    "poseflex_classic.cli._segment",
     "calib._cli",
 )
 
