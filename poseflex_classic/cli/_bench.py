@@ -22,6 +22,7 @@ BENCH_SECTIONS: dict[str, str] = {
     "flex": "poseflex_classic.flex.eval.bench:flex_section",
     "markers": "poseflex_classic.markers.bench:markers_section",
     "cnn": "poseflex_classic.cnn.bench:cnn_section",  # a one-line note without torch
+    "table4": "poseflex_classic.flex.eval.table4:table4_section",  # environment columns, from images
 }
 
 
