@@ -17,11 +17,13 @@ import os
 import platform
 import time
 
+import numpy as np
+
 from ...estimators import available, make_flex
 from ..model.scene import default_scene
 from ..sim.sequence import simulate_sequence
 from ..sim.simulate import simulate_frames
-from .metrics import format_side_by_side, summarize_flex
+from .metrics import flex_errors_deg, format_side_by_side, summarize_flex
 from .pipeline import frames_from_arrays
 
 __all__ = ["CONDITIONS", "PAPER_SKL_MEAN_DEG", "flex_section", "parse_timing_args", "run_flex_bench"]
@@ -44,6 +46,7 @@ def parse_timing_args(parser, argv=None):
     args = parser.parse_args(argv)
     cv2.setNumThreads(args.cv_threads)
     return args
+
 
 CONDITIONS = (
     ("G1", "G1", None),
@@ -68,7 +71,9 @@ def _timed_run(est, inputs, *, progress: bool, desc: str):
 
     times, results = [], []
     t0 = time.process_time()
-    for res in tqdm(est.estimate_sequence(inputs), total=len(inputs), desc=desc, unit="frame", disable=not progress, leave=False):
+    for res in tqdm(
+        est.estimate_sequence(inputs), total=len(inputs), desc=desc, unit="frame", disable=not progress, leave=False
+    ):
         t1 = time.process_time()
         times.append(t1 - t0)
         results.append(res)
@@ -91,11 +96,15 @@ def machine_line() -> str:
     )
 
 
-def run_flex_bench(*, n: int = 30, seed: int = 0, methods=None, conditions=CONDITIONS, progress: bool = False, setup=None):
+def run_flex_bench(
+    *, n: int = 30, seed: int = 0, methods=None, conditions=CONDITIONS, progress: bool = False, setup=None, errors=None
+):
     """Run methods on each condition; returns ``{condition: {method: (stats, ms_per_frame)}}``.
 
     ``setup``, a dict, receives per method the one-time set-up in CPU seconds: building the
     estimator plus its first frame's time beyond the median frame's (first calls compile).
+    ``errors``, a dict, receives ``{condition: {"truth": (N, d), method: (N, d) errors in deg}}``
+    (NaN for a frame without a pose), for plots.
     """
     scene = default_scene()
     methods = list(methods) if methods is not None else available("flex")
@@ -121,8 +130,10 @@ def run_flex_bench(*, n: int = 30, seed: int = 0, methods=None, conditions=CONDI
                 extra = max(times[0] - sorted(times)[len(times) // 2], 0.0)
                 first[m] += extra
                 times[0] -= extra
-            pred = [r.pose.as_array() if r.ok else [float("nan")] * len(truth[0]) for r in results]
+            pred = [r.pose.as_array() if r.has_pose else [float("nan")] * len(truth[0]) for r in results]
             out[label][m] = (summarize_flex(truth, pred), 1000.0 * sum(times) / max(len(times), 1))
+            if errors is not None:
+                errors.setdefault(label, {"truth": np.asarray(truth)})[m] = flex_errors_deg(truth, pred)
             if setup is not None and m in first:
                 setup[m] = first.pop(m)
     return out
@@ -139,8 +150,15 @@ def flex_section(*, n=None, seed: int = 0, quick: bool = False, progress: bool =
         return "\n".join([*lines, "no flexible-arm estimators are registered"])
     setup: dict = {}
     res = run_flex_bench(n=n, seed=seed, methods=methods, progress=progress, setup=setup)
-    lines.append(machine_line())
-    lines.append("one-time set-up (CPU s, estimator build + first calls): " + ", ".join(f"{m} {t:.1f}" for m, t in setup.items()))
+    return "\n".join([*lines, format_flex_bench(res, setup)])
+
+
+def format_flex_bench(res: dict, setup: dict) -> str:
+    """The tables of :func:`run_flex_bench`'s results, with the machine and set-up lines."""
+    lines = [machine_line()]
+    lines.append(
+        "one-time set-up (CPU s, estimator build + first calls): " + ", ".join(f"{m} {t:.1f}" for m, t in setup.items())
+    )
     for label, per in res.items():
         stats = {m: s for m, (s, _) in per.items()}
         ms = {m: f"{t:.1f}" for m, (_, t) in per.items()}
