@@ -41,7 +41,7 @@ _MIN_FISHER = 2.0  # squared class separation over summed variances: below it, n
 _BRIGHT = 1.6  # set aside grey pixels brighter than this times the metal's median level
 _MAX_METAL_RED = 0.4  # the metal's redness (R - B) / (R + G + B) is below this share of the tissue's
 _LIMB_PERCENTILE = 10.0  # the metal's brightness at its silhouette: this percentile of its pixels
-_CLASS_SHARE = 0.3  # a pixel is metal within this share of the way from the metal to the tissue
+_CLASS_SHARE = 0.22  # a pixel is metal within this share of the way from the metal to the tissue
 
 
 @dataclass(frozen=True)
@@ -202,6 +202,7 @@ def segment_image(
     root_uv=None,
     prior: ColourModel | None = None,
     entry: ArmEntry | None = None,
+    _guess: bool = True,
 ) -> Segmentation:
     """Segment the arm in one colour image; the mask, the colour model and a reason if empty.
 
@@ -269,6 +270,10 @@ def segment_image(
     if best == 0:
         return Segmentation(empty, model, "no-arm")
     arm = labels == best
+    if entry is None and root_uv is None and _guess:
+        guessed = _entry_from_border(arm)
+        if guessed is not None:  # once more, as if the scene had said where the arm enters
+            return segment_image(img, entry=guessed, prior=prior, _guess=False)
     grow = int(np.ceil(2 * sigma))
     arm |= cv2.dilate(arm.view(np.uint8), np.ones((2 * grow + 1,) * 2, np.uint8)).view(bool) & edge_metal
     if aside.any():
@@ -278,6 +283,27 @@ def segment_image(
     out = np.zeros((H, W), np.uint8)
     cv2.drawContours(out, contours, -1, 1, thickness=-1)
     return Segmentation(out.astype(bool), model, "")
+
+
+def _entry_from_border(arm) -> ArmEntry | None:
+    """Without a scene: where ``arm`` meets the image border, and half that stretch as its radius.
+
+    The far radius (the thinnest part) is taken as a tenth of it, the default scene's ratio.
+    """
+    H, W = arm.shape
+    sides = [
+        (arm[0, :], lambda t: (t, 0.0)),
+        (arm[-1, :], lambda t: (t, H - 1.0)),
+        (arm[:, 0], lambda t: (0.0, t)),
+        (arm[:, -1], lambda t: (W - 1.0, t)),
+    ]
+    side, to_uv = max(sides, key=lambda st: int(st[0].sum()))
+    idx = np.nonzero(side)[0]
+    if idx.size < 3:
+        return None
+    radius = 0.5 * float(idx.size)
+    uv = np.array(to_uv(float(np.median(idx))), float)
+    return ArmEntry(uv_px=uv, radius_px=radius, far_radius_px=max(0.1 * radius, 2.0))
 
 
 def _shown_through(arm, aside) -> np.ndarray:
