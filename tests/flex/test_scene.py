@@ -16,6 +16,8 @@ def test_scene_round_trip_and_layout(tmp_path):
         "  segment_lengths: [18.0, 16.0]",
         "  tip_length: 6.0",
         "  radius: 2.0",
+        "  bend_limit: 1.8849555921538759",  # SPEC's defaults, 0.6 pi and pi / 2, written out
+        "  yaw_limit: 1.5707963267948966",
     ]
     back = read_scene(path)
     np.testing.assert_allclose(back.T_cam_robot, sc.T_cam_robot)
@@ -46,3 +48,14 @@ def test_bad_scene_names_file_and_problem(tmp_path, body, word):
     with pytest.raises(ValueError, match=word) as info:
         read_scene(p)
     assert ".yaml" in str(info.value)
+
+
+def test_joint_limits_round_trip_through_the_scene_file(tmp_path):
+    import dataclasses
+
+    from poseflex_classic.flex.model.scene import default_scene, read_scene, write_scene
+
+    scene = default_scene()
+    arm = dataclasses.replace(scene.arm, bend_limit=1.2, yaw_limit=0.3)
+    back = read_scene(write_scene(tmp_path, scene.replace(arm=arm)))
+    assert (back.arm.bend_limit, back.arm.yaw_limit) == (1.2, 0.3)

@@ -94,6 +94,8 @@ def write_scene(path, scene: Scene, *, camera_file: str = "camera.yaml", provena
         "  segment_lengths: [" + ", ".join(_fmt(v) for v in a.segment_lengths) + "]",
         f"  tip_length: {_fmt(a.tip_length)}",
         f"  radius: {_fmt(a.radius)}",
+        f"  bend_limit: {_fmt(a.bend_limit)}",
+        f"  yaw_limit: {_fmt(a.yaw_limit)}",
     ]
     path.write_text("\n".join(lines) + "\n")
     return path
