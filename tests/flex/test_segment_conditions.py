@@ -1,0 +1,97 @@
+"""The endoscope segmenter under the paper's Table-4 conditions, and the renderer's varied looks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from poseflex_classic.flex.model.scene import default_scene
+from poseflex_classic.flex.segment import ArmSegmenter, arm_entry, iou, segment_arm, segment_image
+from poseflex_classic.flex.sim.corrupt import corrupt_frame
+from poseflex_classic.flex.sim.random_scene import random_scene
+from poseflex_classic.flex.sim.render import DEFAULT_LOOK, draw_look, render_frame
+
+SCENE = default_scene()
+POSES = ([0.6, 0.45, 0.1, 1.0], [0.9, -0.5, -0.2, 0.4], [0.3, 0.8, 0.25, -2.0])
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return [render_frame(SCENE, q, rng=40 + i, supersample=2) for i, q in enumerate(POSES)]
+
+
+@pytest.mark.parametrize("kind", [None, "bright", "dark", "occlusion", "blur"])
+def test_iou_under_each_condition(frames, kind):
+    # the exact mask (the blurred mask under blur; the whole arm under water and bubbles, which
+    # it shows through); the boundary is within about a pixel, so IoU well above 0.9 where the
+    # colours separate; a washed-out tissue centre (bright) or a veil beside the arm (occlusion)
+    # costs one of these three frames up to a quarter
+    floor = 0.85 if kind in ("bright", "occlusion") else 0.95
+    got = []
+    for i, f in enumerate(frames):
+        img, mask = (f.image, f.mask) if kind is None else corrupt_frame(f, [(kind, 0.5)], rng=i, camera=SCENE.camera)
+        truth = mask if kind == "blur" else f.mask
+        got.append(iou(segment_arm(img, SCENE), truth))
+    assert np.median(got) > floor, got
+
+
+def test_scene_free_fallback_finds_the_border_arm(frames):
+    for i, f in enumerate(frames):
+        img, _ = corrupt_frame(f, [("dark", 0.5)], rng=i, camera=SCENE.camera)
+        assert iou(segment_arm(img), f.mask) > 0.95
+
+
+def test_no_arm_frames():
+    rng = np.random.default_rng(1)
+    red = np.zeros((480, 640, 3), np.uint8)
+    red[..., 0] = rng.integers(150, 220, red.shape[:2])
+    red[..., 1], red[..., 2] = 60, 50
+    for img in (np.zeros((480, 640, 3), np.uint8), np.full((480, 640, 3), 128, np.uint8), red):
+        res = segment_image(img, SCENE)
+        assert res.reason == "no-arm" and not res.mask.any()
+
+
+def test_arm_entry_is_on_the_straight_arm():
+    for scene in (SCENE, random_scene(3)):
+        e = arm_entry(scene)
+        f = render_frame(scene, [0.0] * (scene.arm.n_segments + 2), rng=0, supersample=1)
+        u, v = np.round(e.uv_px).astype(int)
+        H, W = scene.camera.shape
+        assert 0 <= u < W and 0 <= v < H
+        win = f.mask[max(v - 3, 0) : v + 4, max(u - 3, 0) : u + 4]
+        assert win.any()
+        assert e.far_radius_px <= e.radius_px
+
+
+def test_video_segmenter_carries_its_colour_model(frames):
+    seg = ArmSegmenter(SCENE)
+    first = seg(frames[0].image)
+    assert seg.model is first.model is not None
+    second = seg(frames[1].image)
+    assert iou(second.mask, frames[1].mask) > 0.95
+    seg(np.zeros((480, 640, 3), np.uint8))  # no arm: the model is kept
+    assert seg.model is second.model
+    seg.reset()
+    assert seg.model is None
+
+
+def test_bad_image_raises():
+    with pytest.raises(ValueError, match="image"):
+        segment_arm(np.zeros((10, 10), np.uint8))
+    with pytest.raises(ValueError, match="image"):
+        segment_image(np.zeros((10, 10, 3), np.float32))
+
+
+def test_looks_vary_but_geometry_does_not():
+    q = POSES[1]
+    a = render_frame(SCENE, q, rng=5, supersample=2)
+    b = render_frame(SCENE, q, rng=6, supersample=2)
+    c = render_frame(SCENE, q, rng=5, supersample=2, look=DEFAULT_LOOK)
+    assert np.array_equal(a.mask, b.mask) and np.array_equal(a.depth, b.depth) and np.array_equal(a.mask, c.mask)
+    assert np.abs(a.image.astype(int) - b.image).mean() > 3.0
+    looks = [draw_look(i) for i in range(50)]
+    tissue = np.array([lk.tissue_rgb for lk in looks])
+    metal = np.array([lk.metal_rgb for lk in looks])
+    assert np.all(tissue[:, 0] > 1.4 * tissue[:, 2])  # reddish tissue
+    assert np.all(np.ptp(metal, axis=1) < 0.15 * metal.mean(axis=1) + 0.05)  # greyish metal
+    assert np.ptp(tissue[:, 1] / tissue[:, 0]) > 0.1 and np.ptp(metal.mean(axis=1)) > 0.2  # they vary
