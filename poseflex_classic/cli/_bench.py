@@ -58,6 +58,13 @@ def register(top, groups) -> None:
         action="store_true",
         help="with --scenes: leave out the temporal methods (track) and their 30 fps sequences",
     )
+    p.add_argument(
+        "--report",
+        default=None,
+        metavar="DIR",
+        help="write DIR/index.html instead: tables and figures (error CDFs, errors against observability, "
+        "random scenes, a tracked sequence, the serial arm, a calibration); plain HTML and PNG",
+    )
     p.set_defaults(func=run)
 
 
@@ -72,6 +79,13 @@ def run(args) -> int:
         raise UsageError(f"--n must be >= 1, got {args.n}")
     if args.scenes is not None and args.scenes < 1:
         raise UsageError(f"--scenes must be >= 1, got {args.scenes}")
+    if args.report is not None:
+        from ..report import write_report
+
+        scenes = args.scenes if args.scenes is not None else (1 if args.quick else 3)
+        page = write_report(args.report, n=args.n, seed=args.seed, quick=args.quick, scenes=scenes, progress=not args.no_progress)
+        print(f"wrote {page}", file=sys.stderr)
+        return 0
     for name in names:
         target, kwargs = BENCH_SECTIONS[name], {}
         if name == "flex" and args.scenes is not None:
