@@ -108,6 +108,16 @@ def _observability(out: Path, n: int, seed: int) -> tuple[str, list[str]]:
     return "\n".join(lines), ["observability.png"]
 
 
+def _near(q: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``q`` or its equivalent (bends negated, roll + pi; SPEC section 3), whichever is nearer ``t``."""
+    other = np.concatenate([-q[:-2], q[-2:-1], q[-1:] + np.pi])
+    wrap = np.angle(np.exp(1j * (other[-1] - t[-1])))
+    other[-1] = t[-1] + wrap
+    q = q.copy()
+    q[-1] = t[-1] + np.angle(np.exp(1j * (q[-1] - t[-1])))
+    return q if np.sum((q - t) ** 2) <= np.sum((other - t) ** 2) else other
+
+
 def _track_timeline(out: Path, n: int, seed: int) -> tuple[str, list[str]]:
     from .estimators import make_flex
     from .flex.base import FlexFrame
@@ -121,22 +131,27 @@ def _track_timeline(out: Path, n: int, seed: int) -> tuple[str, list[str]]:
     inputs = [FlexFrame(f.name, mask=f.mask) for f in frames]
     truth = np.array([f.pose.as_array() for f in frames])
     track = list(make_flex("track", scene).estimate_sequence(inputs))
-    fit = [make_flex("fit", scene)] if T <= 300 else []
-    fitres = list(fit[0].estimate_sequence(inputs)) if fit else []
+    fitres = list(make_flex("fit", scene).estimate_sequence(inputs))
     plt, _ = _fig(out)
     d = truth.shape[1]
     fig, axes = plt.subplots(d, 1, figsize=(9, 1.8 * d), sharex=True)
     t = np.arange(T)
+    def series(results):
+        q = np.full_like(truth, np.nan)
+        for i, r in enumerate(results):
+            if r.has_pose:
+                q[i] = _near(r.pose.as_array(), truth[i])
+        return q
+
+    q_fit, q_track = series(fitres), series(track)
     for j, ax in enumerate(axes):
         for i, ev in enumerate(plan.events):
             if str(ev) in ("lost", "occluded"):
                 ax.axvspan(i - 0.5, i + 0.5, color="0.6" if ev == "lost" else "tab:orange", alpha=0.35, lw=0)
         ax.plot(t, np.degrees(truth[:, j]), "k-", lw=1.2, label="truth")
         if fitres:
-            q = np.array([r.pose.as_array()[j] if r.has_pose else np.nan for r in fitres])
-            ax.plot(t, np.degrees(q), ".", ms=3, color="tab:blue", label="per-frame fit")
-        q = np.array([r.pose.as_array()[j] if r.has_pose else np.nan for r in track])
-        ax.plot(t, np.degrees(q), "-", lw=1, color="tab:red", label="track")
+            ax.plot(t, np.degrees(q_fit[:, j]), ".", ms=3, color="tab:blue", label="per-frame fit")
+        ax.plot(t, np.degrees(q_track[:, j]), "-", lw=1, color="tab:red", label="track")
         ax.set_ylabel(["alpha", "beta", "gamma", "delta"][j] if d == 4 else f"q{j}", fontsize=8)
     axes[0].legend(fontsize=7, ncol=3, loc="upper right")
     axes[-1].set_xlabel("frame (30 fps); grey: lost, orange: partly occluded")
