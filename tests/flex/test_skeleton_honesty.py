@@ -15,6 +15,7 @@ from poseflex_classic.estimators import FlexFrame
 from poseflex_classic.flex.base import OK, POOR_FIT, UNCERTAIN, FlexResult
 from poseflex_classic.flex.eval.metrics import flex_errors_deg
 from poseflex_classic.flex.io.dataset import read_pose_csv, write_pose_csv
+from poseflex_classic.flex.sim.corrupt import _mask_noise
 from poseflex_classic.flex.sim.random_scene import random_scene
 from poseflex_classic.flex.sim.render import render_mask
 from poseflex_classic.flex.skeleton.estimator import SkeletonEstimator
@@ -70,7 +71,27 @@ def test_wrong_mask_is_poor_fit_with_a_pose(est):
     bad[vv.min() : vv.max(), max(uu.min() - 60, 0) : uu.min() + 1] = True
     res = est.estimate(FlexFrame("p", mask=bad))
     assert res.status == POOR_FIT and res.pose is not None, res.status
-    assert res.extras["misfit_px"] > est.misfit_px
+    assert res.extras["excess_px"] > est.excess_px
+
+
+def test_damaged_masks_of_the_right_pose_are_not_poor_fit(est):
+    # the noise model: a correct pose's render against a noisy mask misses by a boundary band
+    # both ways, against an occluded one only by render pixels the mask lost
+    q = np.array([0.6, 0.4, 0.1, 0.5])
+    mask = render_mask(SCENE, q)
+    rng = np.random.default_rng(3)
+    noisy = _mask_noise(mask, 0.5, rng)  # the simulator's mask-noise:0.5
+    res = est.estimate(FlexFrame("n", mask=noisy))
+    assert res.status != POOR_FIT and res.extras["excess_px"] < est.excess_px, res.extras["excess_px"]
+    assert np.all(flex_errors_deg([q], [res.pose.as_array()])[0][:2] < 5.0)
+    uu = np.nonzero(mask)[1]
+    hidden = mask.copy()
+    um = int(np.median(uu))
+    hidden[:, um : um + 12] = False  # a bar across the arm
+    e, m, L = est._split(q, hidden)
+    assert e < 0.1 * L < m  # nothing outside the render, the bar's pixels missing
+    res = est.estimate(FlexFrame("o", mask=hidden))
+    assert res.status != POOR_FIT, res.extras["excess_px"]
 
 
 def test_uncertain_and_poor_fit_rows_carry_values(tmp_path):

@@ -46,7 +46,7 @@ from ..mask import clean_mask, touches_border
 from ..model.arm import PCCPose, arm_frames, canonical_array
 from .bezier import BezierFit, fit_bezier
 from .graph import arc_length_px, skeleton_path
-from .judge import allowed_widths, boundary_length_px, render_misfit
+from .judge import allowed_widths, render_split
 from .lift import initial_pose, lift_curve, silhouette_contour
 from .scales import scene_scales
 from .tube import TubeFit, edge_field, fit_pcc_to_mask, grid_poses, grid_starts, lookup, mask_residuals, project
@@ -85,11 +85,19 @@ class SkeletonEstimator(FlexEstimator):
     Statuses (SPEC section 5), judged on the answer (:mod:`.judge`): every parameter is swept
     over its joint range (step ``scan_step`` [2.5 deg]) and the run of values around the fit
     whose tube cost stays within ``scan_tol`` [4.0] of the fit's is what the mask allows, of
-    span ``W``; each sigma is at least ``W / sqrt(12)``. ``poor-fit`` (with its pose): the
-    pose's render differs from the mask in more than ``misfit_px`` [0.5] pixels per outline
-    pixel, or its distal end lies more than ``partial_px`` [3.0] outside the mask; ``uncertain``
-    (with its pose): a sigma exceeds ``max_bend_std`` [3 deg; applied to every parameter];
-    ``ok``: neither. Without a pose: ``bad-frame: <name>: <problem>`` (no mask nor image, or a
+    span ``W``; each sigma is at least ``W / sqrt(12)``. The render check counts the two ways
+    the pose's render and the mask differ apart, per pixel of the mask's outline: mask pixels
+    outside the render (only the arm makes mask pixels: evidence against the pose; boundary
+    noise gives up to about one per outline pixel) and render pixels off the mask (an occluder
+    may hide them). ``poor-fit`` (with its pose): more than ``excess_px`` [1.25] of the first, or
+    more than ``missing_px`` [40] of the second; where the second exceeds ``missing_ok_px``
+    [0.5] plus ``noise_ratio`` [1.5] times the first (more than the boundary noise explains),
+    or the fitted distal end lies more than ``partial_px`` [3.0] off the mask, the distal bend
+    is a guess: its sigma is at least its range over sqrt(12). ``uncertain`` (with its pose): a
+    sigma exceeds ``max_bend_std`` [3 deg; applied to every parameter]; ``ok``: neither.
+    Thresholds calibrated on random scenes 1000-1007 with clean, ``mask-noise:0.5`` and
+    ``occlusion:0.5`` masks: the true pose's first count stayed below 1.15, its second below 32
+    (occluded) and 0.25 (clean). Without a pose: ``bad-frame: <name>: <problem>`` (no mask nor image, or a
     mask of the wrong size), ``empty-mask``, ``no-arm`` (skeleton shorter than
     ``min_length_px``); with ``refine=False`` also ``solver: no-depth`` (fewer than four axis
     points with an untruncated width on both sides, so no closed-form pose).
@@ -101,8 +109,10 @@ class SkeletonEstimator(FlexEstimator):
     cost is at most this, about 0.3 px RMS over the ~150 live edge residuals, the mask's
     quantisation; 0 fits every start together], ``xtol`` [1e-5 rad, LM step that counts as
     converged], ``hop_iter`` and ``hop_coarse_iter`` [as ``max_iter`` and ``coarse_iter``] for
-    the distal-bend restarts. Between the closed-form, grid and hop fits the one whose render
-    differs least from the mask is kept.
+    the distal-bend restarts. Every start is iterated to the end (``pick_by_render`` [True])
+    and, among them and between the closed-form, grid and hop fits, the one whose render fits
+    the mask best is kept: the mask pixels it leaves out plus ``missing_weight`` [0.5] times its
+    pixels off the mask (a tube cost is blind to a pose that leaves the view).
 
     Notes
     -----
@@ -112,7 +122,8 @@ class SkeletonEstimator(FlexEstimator):
     ``initial_pose`` (the closed-form pose array, where there was one), ``backbone_cam`` (37, 3)
     the fitted backbone in the camera frame, ``fit_cost``, ``fit_nfev`` (LM iterations),
     ``fit_std``, ``n_pieces``, ``tip_outside_px``, ``grid_skipped``, ``allowed_width`` (n + 2,)
-    the span W of each parameter, ``misfit_px`` and ``misfit_xor`` (the render check).
+    the span W of each parameter, ``excess_px`` and ``missing_px`` (the render check's two
+    counts per outline pixel), ``misfit_px`` and ``misfit_xor`` (their sum, and in pixels).
     """
 
     name = "skeleton"
@@ -146,7 +157,12 @@ class SkeletonEstimator(FlexEstimator):
         "max_pixels": None,
         "scan_step": np.radians(2.5),
         "scan_tol": 4.0,
-        "misfit_px": 0.5,
+        "excess_px": 1.25,
+        "missing_px": 40.0,
+        "missing_ok_px": 0.5,
+        "noise_ratio": 1.5,
+        "missing_weight": 0.5,
+        "pick_by_render": True,
         "lift_start": True,
         "n_grid": 3,
         "max_iter": 12,
@@ -187,7 +203,12 @@ class SkeletonEstimator(FlexEstimator):
         self.max_pixels = int(o["max_pixels"]) if o["max_pixels"] is not None else int(0.1 * sc.width * sc.height)
         self.scan_step = float(o["scan_step"])
         self.scan_tol = float(o["scan_tol"])
-        self.misfit_px = float(o["misfit_px"])
+        self.excess_px = float(o["excess_px"])
+        self.missing_px = float(o["missing_px"])
+        self.missing_ok_px = float(o["missing_ok_px"])
+        self.noise_ratio = float(o["noise_ratio"])
+        self.missing_weight = float(o["missing_weight"])
+        self.pick_by_render = bool(o["pick_by_render"])
         self.use_lift_start = bool(o["lift_start"])
         self.n_grid = int(o["n_grid"])
         self.max_iter = int(o["max_iter"])
@@ -261,8 +282,8 @@ class SkeletonEstimator(FlexEstimator):
         seen = mask | pieces if pieces is not None else mask
         field, origin = edge_field(seen)
         cover = self._coverage_points(curve, contour, cborder, tip_px if tip_ok else None, pieces)
-        fit, xor = self._fit(field, origin, cover, bez, tip_px, tip_ok, path, starts, extras, seen)
-        return self._result(fit, xor, field, origin, cover, seen, extras)
+        fit, split = self._fit(field, origin, cover, bez, tip_px, tip_ok, path, starts, extras, seen)
+        return self._result(fit, split, field, origin, cover, seen, extras)
 
     def _arm_mask(self, raw):
         """The arm's component, holes filled, optionally median-filtered, and whether it touches
@@ -316,10 +337,16 @@ class SkeletonEstimator(FlexEstimator):
             tip_dir = d / max(np.linalg.norm(d), 1e-12)
         kw = dict(tip_px=tip_px if use_tip else None, tip_dir=tip_dir, origin_px=origin)
 
+        def choose(X, cost):
+            # every start is iterated to the end and the one whose render fits the mask best wins
+            # (a pose that leaves the view, or swallows the camera, has a low tube cost)
+            return min(range(len(X)), key=lambda i: (self._score(X[i], seen), cost[i]))
+
         def run(X, max_iter=self.max_iter, coarse_iter=self.coarse_iter):
+            multi = dict(n_multi=max_iter + coarse_iter + 1, choose=choose) if self.pick_by_render else {}
             return fit_pcc_to_mask(
                 arm, T, cam, field, np.array(X), curve_px=cover, max_iter=max_iter, n_model=self.n_model,
-                coarse_scale=self.coarse_scale, coarse_iter=coarse_iter, xtol=self.xtol, **kw,
+                coarse_scale=self.coarse_scale, coarse_iter=coarse_iter, xtol=self.xtol, **multi, **kw,
             )  # fmt: skip
 
         fit = None
@@ -345,21 +372,29 @@ class SkeletonEstimator(FlexEstimator):
         hops = self._hops(fit.q)
         if hops:
             fit = self._better(fit, run(hops, max_iter=self.hop_iter, coarse_iter=self.hop_coarse_iter), seen)
-        return fit, self._xor(fit, seen)
+        return fit, self._split(fit.q, seen)
 
-    def _xor(self, fit: TubeFit, seen) -> int:
-        """Pixels where the fit's render and the mask differ (computed once per fit)."""
-        if not hasattr(self, "_xor_cache") or self._xor_cache[0] is not fit:
-            self._xor_cache = (fit, render_misfit(self.scene, fit.q, seen, radius_px=self.scales.radius_px)[0])
-        return self._xor_cache[1]
+    def _split(self, q, seen) -> tuple[int, int, int]:
+        """Mask pixels outside the pose's render, render pixels off the mask, and the mask's
+        outline length (:func:`.judge.render_split`; the last few poses cached)."""
+        key = np.asarray(q, dtype=float).tobytes()
+        cache = getattr(self, "_split_cache", None)
+        if cache is None or cache[0] is not seen:
+            cache = self._split_cache = (seen, {})
+        if key not in cache[1]:
+            cache[1][key] = render_split(self.scene, q, seen, radius_px=self.scales.radius_px)
+        return cache[1][key]
+
+    def _score(self, q, seen) -> float:
+        """The render misfit a pick minimises, per outline pixel: mask pixels the render leaves
+        out count fully (nothing but the arm makes them), render pixels missing from the mask
+        ``missing_weight`` (an occluder may hide them)."""
+        e, m, L = self._split(q, seen)
+        return (e + self.missing_weight * m) / max(L, 1)
 
     def _better(self, a: TubeFit, b: TubeFit, seen) -> TubeFit:
-        """The fit whose render differs less from the mask (the lower cost on a tie)."""
-        xa = render_misfit(self.scene, a.q, seen, radius_px=self.scales.radius_px)[0]
-        xb = render_misfit(self.scene, b.q, seen, radius_px=self.scales.radius_px)[0]
-        best, x = (b, xb) if (xb, b.cost) < (xa, a.cost) else (a, xa)
-        self._xor_cache = (best, x)
-        return best
+        """The fit whose render fits the mask better (:meth:`_score`; the lower cost on a tie)."""
+        return b if (self._score(b.q, seen), b.cost) < (self._score(a.q, seen), a.cost) else a
 
     def _grid_candidates(self, field, origin, tip_on_border: bool) -> np.ndarray:
         """The grid poses whose backbone agrees with the mask's extent: each of their three
@@ -403,14 +438,15 @@ class SkeletonEstimator(FlexEstimator):
                 out.append(x)
         return out
 
-    def _result(self, fit: TubeFit, xor: int, field, origin, cover, seen, extras) -> FlexResult:
+    def _result(self, fit: TubeFit, split, field, origin, cover, seen, extras) -> FlexResult:
         """The result of a fit with an honest status and sigma (SPEC section 5, :mod:`.judge`).
 
         Each parameter's sigma is at least ``W / sqrt(12)`` for the span ``W`` of the values the
-        outline cannot tell from the fit's (swept over the joint limits); ``poor-fit`` where the
-        pose's render differs from the mask by more than ``misfit_px`` per outline pixel, or its
-        distal end lies more than ``partial_px`` off the mask (the mask lost the tip);
-        ``uncertain`` where a sigma exceeds ``max_bend_std``; ``ok`` otherwise.
+        outline cannot tell from the fit's (swept over the joint limits); ``poor-fit`` where more
+        mask pixels lie outside the pose's render than ``excess_px`` per outline pixel (or
+        render pixels off the mask beyond ``missing_px``); the distal bend's sigma covers its
+        range where the distal end lies off the mask or the render's pixels off the mask exceed
+        the noise; ``uncertain`` where a sigma exceeds ``max_bend_std``; ``ok`` otherwise.
         """
         arm, cam, T = self.scene.arm, self.scene.camera, self.scene.T_cam_robot
         q, cost = fit.q, fit.cost
@@ -425,9 +461,18 @@ class SkeletonEstimator(FlexEstimator):
         W = allowed_widths(res, q, lo, -lo, step=self.scan_step, tol=self.scan_tol)
         std = np.where(np.isfinite(fit.std), fit.std, 0.0)
         std = np.maximum(std, W / np.sqrt(12.0))
-        misfit = xor / max(boundary_length_px(seen), 1)
-        extras.update(allowed_width=W, misfit_px=misfit, misfit_xor=xor)
-        if misfit > self.misfit_px or tip_out > self.partial_px:
+        excess, missing, L = split
+        excess_px, missing_px = excess / max(L, 1), missing / max(L, 1)
+        extras.update(
+            allowed_width=W, misfit_px=(excess + missing) / max(L, 1), misfit_xor=excess + missing,
+            excess_px=excess_px, missing_px=missing_px,
+        )  # fmt: skip
+        if tip_out > self.partial_px or missing_px - self.noise_ratio * excess_px > self.missing_ok_px:
+            # the fitted distal end lies off the mask, or more of the render than the boundary
+            # noise explains: an occluder may hide that part, or the distal bend is wrong; it
+            # is a guess over its range
+            std[n - 1] = max(std[n - 1], 2.0 * arm.bend_limit / np.sqrt(12.0))
+        if excess_px > self.excess_px or missing_px > self.missing_px:
             status = POOR_FIT
         elif not np.max(std) <= self.max_bend_std:
             status = UNCERTAIN

@@ -13,7 +13,10 @@ SPEC section 5 asks each row for an honest status and sigma. Two tests, both on 
    (:func:`poseflex_classic.flex.sim.render.render_mask_coarse`) is compared with the observed one:
    the pixels where they differ, per pixel of the observed outline, is the mean boundary offset.
    Rendering and quantisation flip a few per cent of the boundary pixels; a pose in the right
-   basin misses by a fraction of a pixel; a wrong answer by many.
+   basin misses by a fraction of a pixel; a wrong answer by many. On damaged masks the two
+   directions differ (:func:`render_split`): boundary noise moves the outline both ways by about
+   its amplitude, while an occluder only removes arm pixels, so mask pixels outside the render
+   are evidence against the pose and render pixels missing from the mask may be occlusion.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ import numpy as np
 
 from ..sim.render import render_mask_coarse
 
-__all__ = ["allowed_widths", "boundary_length_px", "render_misfit"]
+__all__ = ["allowed_widths", "boundary_length_px", "render_misfit", "render_split"]
 
 
 def _cauchy(r, c: float) -> np.ndarray:
@@ -108,3 +111,13 @@ def render_misfit(scene, q, mask, *, radius_px: float = 20.0) -> tuple[int, int]
     ren = render_mask_coarse(scene, q, n_rim=n_rim, step_mm=0.5 * scene.arm.radius)
     m = np.asarray(mask, bool)
     return int(np.count_nonzero(ren != m)), boundary_length_px(m)
+
+
+def render_split(scene, q, mask, *, radius_px: float = 20.0) -> tuple[int, int, int]:
+    """The two directions of the render check: mask pixels outside the pose's render (evidence
+    against the pose), render pixels missing from the mask (which an occluder may explain), and
+    the mask's outline length (px); rims as in :func:`render_misfit`."""
+    n_rim = int(max(16, np.ceil(np.pi * np.sqrt(2.0 * radius_px))))
+    ren = render_mask_coarse(scene, q, n_rim=n_rim, step_mm=0.5 * scene.arm.radius)
+    m = np.asarray(mask, bool)
+    return int(np.count_nonzero(m & ~ren)), int(np.count_nonzero(ren & ~m)), boundary_length_px(m)

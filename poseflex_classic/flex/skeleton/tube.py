@@ -385,6 +385,7 @@ def fit_pcc_to_mask(
     coarse_iter: int = 6,
     self_occlusion: bool = True,
     compiled: bool = True,
+    choose=None,
 ) -> TubeFit:
     """Fit the PCC pose to the mask's outline, the skeleton curve and the tip, in pixels.
 
@@ -402,7 +403,8 @@ def fit_pcc_to_mask(
 
     Levenberg-Marquardt with a forward-difference Jacobian: the ``n + 3`` poses of one
     Jacobian are one batched evaluation. Several starting poses may be given (``(S, n + 2)``);
-    the lowest final cost wins. A wide loss (``coarse_scale`` times ``loss_scale``) comes first
+    the lowest final cost wins, or the one ``choose(X (S, n + 2), cost (S,)) -> index`` picks
+    (from the starts still iterated after ``n_multi`` iterations). A wide loss (``coarse_scale`` times ``loss_scale``) comes first
     for ``coarse_iter`` iterations: the outline cost of a far pose saturates at the narrow one
     and gives no gradient.
 
@@ -474,7 +476,7 @@ def fit_pcc_to_mask(
 
         X, r0, J, it = _lm_numpy(evaluate, X, lo, hi, stages, n_multi, xtol)
     cost = 0.5 * loss_scale**2 * np.log1p((r0 / loss_scale) ** 2).sum(-1)
-    k = int(np.argmin(cost))
+    k = int(np.argmin(cost)) if choose is None or len(X) == 1 else int(choose(X, cost))
     x, r0, J, w, cost = X[k], r0[k], J[k], 1.0 / (1.0 + (r0[k] / loss_scale) ** 2), float(cost[k])
     q = x.copy()
     q[-1] = wrap_angle(q[-1])
