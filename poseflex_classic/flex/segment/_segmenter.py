@@ -118,7 +118,9 @@ def _fit_model(rgb, rg, intensity, metal, core=None) -> ColourModel | None:
     c_edge = float(w @ (ca_rgb[:2] + ct_rgb[:2])) / float(ca_rgb.sum() + ct_rgb.sum())
     c_edge = float(np.clip(c_edge, c_class, pa + 0.85 * (pt - pa)))
     fisher = (pt - pa) ** 2 / (sa * sa + st * st)
-    level = float(np.median(intensity[ref]))
+    # the metal's level: where the arm enters, its median; without a scene, a low percentile of
+    # every grey pixel, since water and bubbles there are grey too, and brighter
+    level = float(np.median(intensity[ref]) if core is not None and ref is core else np.percentile(intensity[ref], 25))
     return ColourModel(w=w, c=c_class, c_edge=c_edge, metal_level=level, separation=fisher)
 
 
@@ -163,7 +165,7 @@ def _colour_model(image, prior: ColourModel | None, entry_small) -> ColourModel 
     return model
 
 
-def _pick_component(labels, stats, n, entry: ArmEntry | None, root_uv, min_area):
+def _pick_component(labels, stats, n, entry: ArmEntry | None, root_uv, min_area, aside=None):
     big = [i for i in range(1, n) if stats[i, cv2.CC_STAT_AREA] >= min_area]
     if not big:
         return 0
@@ -191,7 +193,13 @@ def _pick_component(labels, stats, n, entry: ArmEntry | None, root_uv, min_area)
         d = (2 * xs - uv[0]) ** 2 + (2 * ys - uv[1]) ** 2
         return int(sub[ys[np.argmin(d)], xs[np.argmin(d)]])
     border = np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])
-    counts = np.bincount(border, minlength=n)
+    counts = np.bincount(border, minlength=n).astype(float)
+    if aside is not None and aside.any():  # water: a grey fringe around bright veil, not metal
+        integral = cv2.integral(aside.view(np.uint8))
+        for i in big:
+            x, y, w, h = (int(v) for v in stats[i, :4])
+            inside = integral[y + h, x + w] - integral[y, x + w] - integral[y + h, x] + integral[y, x]
+            counts[i] *= (1.0 - inside / max(w * h, 1)) ** 2
     return max(big, key=lambda i: (counts[i], stats[i, cv2.CC_STAT_AREA]))
 
 
@@ -266,7 +274,7 @@ def segment_image(
     m8 = cv2.morphologyEx(metal.view(np.uint8), cv2.MORPH_OPEN, kern)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(m8, connectivity=8)
     min_area = max(20.0, 0.5 * np.pi * far * far)
-    best = _pick_component(labels, stats, n, entry, root_uv, min_area)
+    best = _pick_component(labels, stats, n, entry, root_uv, min_area, aside)
     if best == 0:
         return Segmentation(empty, model, "no-arm")
     arm = labels == best
