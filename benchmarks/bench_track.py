@@ -8,7 +8,19 @@ RTS-smoothed track; the fraction of frames with a finite estimate; CPU ms per fr
 worst-parameter median error <= 0.7 x the fit's on the same frames, <= 15 ms per frame.
 Writes a plot of truth, per-frame fit and track for the first sequence to ``--plot``.
 
+Lock statistics (issue 19), printed after the tables: on the frames where the per-frame fit is
+within 2 deg on every parameter ("fit-good"), the share where the track is off by more than 5 deg
+on some parameter and the longest run of such frames (over the fit-good frames in order); the
+worst-parameter median on lost and partly occluded frames; the share of rows with a pose; the
+share of errors within one reported sigma (all frames, all parameters). Targets: <= 1 %, <= 3
+frames, <= 2 deg, every row, 60-75 %, <= 10 ms per frame.
+
+With ``--random-scenes K`` the sequences (``--sequences`` per scene) are rendered on the random
+scenes ``--scene-seed`` + 0..K-1 (:func:`~poseflex_classic.flex.sim.random_scene.random_scene`)
+instead of the default scene; per-scene lines, then the pooled lock statistics.
+
     PYTHONPATH=. python benchmarks/bench_track.py --sequences 3 --T 150
+    PYTHONPATH=. python benchmarks/bench_track.py --random-scenes 6 --scene-seed 2000 --sequences 2 --T 150
 """
 
 from __future__ import annotations
@@ -36,6 +48,52 @@ def arrays(results, d=4):
         if r.ok:
             q[i] = r.pose.as_array()
     return q
+
+
+def sigmas(results, d=4):
+    s = np.full((len(results), d), np.nan)
+    for i, r in enumerate(results):
+        if r.pose is not None and r.std is not None:
+            s[i] = np.degrees(np.asarray(r.std, dtype=float))
+    return s
+
+
+def longest_run(flags) -> int:
+    best = run = 0
+    for f in flags:
+        run = run + 1 if f else 0
+        best = max(best, run)
+    return best
+
+
+def lock_stats(e_fit, e_trk, sig, events, runs=None) -> dict:
+    """The issue-19 statistics of one track (rows of all sequences pooled; see the module docstring).
+
+    ``runs`` lists the per-sequence longest runs (a run never spans two sequences); computed
+    from these rows as one sequence when None.
+    """
+    good = np.all(e_fit < 2.0, axis=1)  # NaN (failed fit) is not good
+    worst = np.max(np.where(np.isfinite(e_trk), e_trk, np.inf), axis=1)
+    off = good & (worst > 5.0)
+    hard = np.isin(events, ("lost", "occluded"))
+    fin = np.isfinite(e_trk) & np.isfinite(sig)
+    return {
+        "fit_good": int(good.sum()),
+        "off": int(off.sum()),
+        "off_share": float(off.sum() / max(good.sum(), 1)),
+        "run": max(runs) if runs else longest_run(off[good]),
+        "hard_median": float(np.max(np.nanmedian(e_trk[hard], axis=0))) if hard.any() else float("nan"),
+        "posed": float(np.mean(np.all(np.isfinite(e_trk), axis=1))),
+        "cover": float(np.mean(e_trk[fin] <= sig[fin])) if fin.any() else float("nan"),
+    }
+
+
+def lock_line(name, st) -> str:
+    return (
+        f"{name:<9} fit-good {st['fit_good']:5d}: track off >5 deg {st['off']:3d} ({100 * st['off_share']:.1f} %), "
+        f"longest run {st['run']}; lost+occluded worst-param median {st['hard_median']:.2f} deg; "
+        f"rows with a pose {100 * st['posed']:.1f} %; errors within 1 sigma {100 * st['cover']:.1f} %"
+    )
 
 
 def timed(fn):
@@ -105,12 +163,18 @@ def main():
     ap.add_argument("--T", type=int, default=150)
     ap.add_argument("--seed", type=int, default=500)
     ap.add_argument("--plot", default="docs/track.png")
+    ap.add_argument("--random-scenes", type=int, default=0, help="K random scenes instead of the default one")
+    ap.add_argument("--scene-seed", type=int, default=2000, help="first random scene's seed")
     args = parse_timing_args(ap)
+    if args.random_scenes > 0:
+        return random_main(args)
     scene = default_scene()
     fit = SilhouetteFitEstimator(scene)
     online = TrackingEstimator(scene)
     smooth = TrackingEstimator(scene, smooth=True, fit=online.fit)
     allerr = {"fit": [], "track": [], "smoothed": []}
+    allsig = {"track": [], "smoothed": []}
+    events, runs = [], {"track": [], "smoothed": []}
     fit_ok_all = []
     cpu = {"fit": 0.0, "track": 0.0, "smoothed": 0.0}
     n_frames = 0
@@ -127,6 +191,10 @@ def main():
             cpu[name] += t
             allerr[name].append(flex_errors_deg(plan.poses, q[name]))
         fit_ok_all.append(np.all(np.isfinite(q["fit"]), axis=1))
+        events.append(plan.events)
+        for name, r in (("track", r_trk), ("smoothed", r_smo)):
+            allsig[name].append(sigmas(r))
+            runs[name].append(lock_stats(allerr["fit"][-1], allerr[name][-1], allsig[name][-1], plan.events)["run"])
         n_frames += len(frames)
         ev = {e: int(np.sum(plan.events == e)) for e in ("lost", "occluded", "blur")}
         print(
@@ -169,6 +237,73 @@ def main():
         + " (target <= 15 for track)"
     )
     print("fraction of frames with a finite estimate: " + ", ".join(f"{k} {v:.3f}" for k, v in counts.items()))
+    ev = np.concatenate(events)
+    print("-- lock (issue 19; targets <= 1 %, run <= 3, <= 2 deg, every row, 60-75 %) --")
+    for name in ("track", "smoothed"):
+        print(lock_line(name, lock_stats(err["fit"], err[name], np.vstack(allsig[name]), ev, runs[name])))
+
+
+def random_main(args):
+    """The lock statistics on random scenes (``--random-scenes``)."""
+    from poseflex_classic.flex.sim.random_scene import random_scene
+
+    names = ("track", "smoothed")
+    pooled = {k: [] for k in ("fit", "events", *names, *(n + "_sig" for n in names))}
+    runs = {n: [] for n in names}
+    cpu = {"fit": 0.0, "track": 0.0, "smoothed": 0.0}
+    n_frames = 0
+    for j in range(args.random_scenes):
+        scene_seed = args.scene_seed + j
+        scene = random_scene(scene_seed, name=f"random-scene-{scene_seed}")
+        d = scene.arm.n_segments + 2
+        t0 = time.process_time()
+        online = TrackingEstimator(scene)
+        fit = online.fit  # its cold estimate is the per-frame fit (warm_accept_px only acts on warm starts)
+        smooth = TrackingEstimator(scene, smooth=True, fit=fit)
+        setup = time.process_time() - t0
+        for k in range(args.sequences):
+            seed = args.seed + k
+            plan = plan_sequence(args.T, scene.arm.n_segments, seed=seed)
+            frames = [FlexFrame(f.name, mask=f.mask) for f in simulate_sequence(scene, plan, seed=seed)]
+            r_fit, t_fit = timed(lambda frames=frames, fit=fit: [fit.estimate(f) for f in frames])
+            r_trk, t_trk = timed(lambda frames=frames, e=online: list(e.estimate_sequence(frames)))
+            r_smo, t_smo = timed(lambda frames=frames, e=smooth: list(e.estimate_sequence(frames)))
+            e_fit = flex_errors_deg(plan.poses, arrays(r_fit, d))
+            out = []
+            for name, r, t in (("track", r_trk, t_trk), ("smoothed", r_smo, t_smo)):
+                e, sg = flex_errors_deg(plan.poses, arrays(r, d)), sigmas(r, d)
+                st = lock_stats(e_fit, e, sg, plan.events)
+                runs[name].append(st["run"])
+                pooled[name].append(np.max(e, axis=1, initial=-np.inf)[:, None])
+                pooled[name + "_sig"].append(np.where(np.isfinite(e) & np.isfinite(sg), e <= sg, np.nan))
+                cpu[name] += t
+                inits = sum(x.extras.get("track") in ("init", "reinit") for x in r)
+                out.append(f"{name} off {st['off']}/{st['fit_good']} run {st['run']} hard {st['hard_median']:.2f}")
+            mf = [x.extras.get("misfit_px", np.nan) for x in r_trk]
+            out.append(f"starts {inits}, median misfit {np.nanmedian(mf) / online.radius_px:.3f} radii")
+            cpu["fit"] += t_fit
+            pooled["fit"].append(np.max(e_fit, axis=1, initial=-np.inf)[:, None])
+            pooled["events"].append(plan.events)
+            n_frames += len(frames)
+            print(
+                f"scene {scene_seed} (n={scene.arm.n_segments}, set-up {setup:.0f} s CPU) sequence seed {seed}: "
+                + "; ".join(out)
+                + f"; track {1000 * t_trk / len(frames):.1f} ms/frame (CPU)",
+                flush=True,
+            )
+    ev = np.concatenate(pooled["events"])
+    e_fit = np.vstack(pooled["fit"])
+    n_seq = args.random_scenes * args.sequences
+    print(f"\n{n_seq} sequences x {args.T} frames = {n_frames} frames on {args.random_scenes} random scenes")
+    print("-- lock (issue 19; targets <= 1 %, run <= 3, <= 2 deg, every row, 60-75 %) --")
+    for name in names:
+        # worst-parameter errors pooled across scenes of different n: the statistics on (N, 1)
+        e = np.vstack(pooled[name])
+        cov = np.concatenate([c.ravel() for c in pooled[name + "_sig"]])
+        st = lock_stats(e_fit, e, np.full_like(e, np.inf), ev, runs[name])
+        st["cover"] = float(np.nanmean(cov))
+        print(lock_line(name, st))
+    print("CPU ms/frame: " + ", ".join(f"{k} {1000 * v / n_frames:.1f}" for k, v in cpu.items()) + " (target <= 10)")
 
 
 if __name__ == "__main__":

@@ -25,6 +25,11 @@ class Measurement:
     ``z`` (``(d,)``, any form) and ``R`` (``(d, d)``) are None when the fit is not usable as a
     measurement (``reason`` says why); ``cost`` is the fit's cost on this frame's mask (NaN when
     there was none): the costs of competing hypotheses on the same frame are comparable.
+    ``misfit`` is the mask misfit of the pose (pixels where its rendered mask and the observed
+    one disagree, per pixel of the arm's projected outline: a mean outline offset in px, the same
+    on every scene), NaN when not computed; when finite it is the hypothesis's :attr:`score`.
+    ``gate_scale`` multiplies the innovation gate's threshold for this measurement (a measurement
+    that explains the mask well is let through a wider gate).
     """
 
     z: np.ndarray | None
@@ -32,6 +37,13 @@ class Measurement:
     cost: float = float("nan")
     reason: str = "ok"
     result: FlexResult | None = None
+    misfit: float = float("nan")
+    gate_scale: float = 1.0
+
+    @property
+    def score(self) -> float:
+        """What a hypothesis pays for this frame: the misfit where computed, else the fit cost."""
+        return self.misfit if np.isfinite(self.misfit) else self.cost
 
 
 class _Hypothesis:
@@ -42,7 +54,7 @@ class _Hypothesis:
         self.steps = steps
         self.fits = fits
         self.score = 0.0
-        self.last_cost = float("nan")
+        self.last_cost = float("nan")  # the score of its last frame (see Measurement.score)
         self.born = born
 
 
@@ -136,7 +148,7 @@ class BranchTracker:
         x, P = h.tracker.x.copy(), h.tracker.P.copy()
         h.steps.append(TrackStep(x, P, x, P, True, "init"))
         h.fits.append(m.result)
-        h.score = h.last_cost = m.cost
+        h.score = h.last_cost = m.score
         return h
 
     def start(self, candidates: list[Measurement], warm: Measurement | None = None) -> TrackStep:
@@ -192,9 +204,49 @@ class BranchTracker:
     # ------------------------------------------------------------------ steps
 
     def _advance(self, h: _Hypothesis, m: Measurement) -> None:
-        h.steps.append(h.tracker.step(m.z, m.R, reason=m.reason))
+        h.steps.append(h.tracker.step(m.z, m.R, reason=m.reason, gate_scale=m.gate_scale))
         h.fits.append(m.result)
-        h.last_cost = m.cost
+        h.last_cost = m.score
+
+    def reinitialise(self, h: _Hypothesis, m: Measurement) -> TrackStep:
+        """Restart ``h`` on ``m``, the frame just stepped (re-acquisition); the step says ``reinit``.
+
+        The frame's step is replaced: its prior stays, its posterior is the new start.
+        """
+        if m.z is None or not h.steps:
+            raise ValueError("reinitialise needs a usable measurement of a stepped hypothesis")
+        d = self.template.d
+        old = h.steps[-1]
+        ref = old.x_prior[:d] if old.x_prior is not None else m.z
+        za, _ = align_measurement(m.z, ref)
+        h.tracker.initialise(za, m.R)
+        h.tracker.misses = 0
+        st = TrackStep(old.x_prior, old.P_prior, h.tracker.x.copy(), h.tracker.P.copy(), True, "reinit", old.d2)
+        h.steps[-1] = st
+        h.fits[-1] = m.result
+        h.last_cost = m.score
+        return st
+
+    def snapshot(self) -> tuple:
+        """The bank's state, for :meth:`restore` (undo of a frame whose processing failed midway)."""
+        hs = [
+            (h, h.tracker.x, h.tracker.P, h.tracker.rejects, h.tracker.misses, h.score, h.last_cost, len(h.steps))
+            for h in self.hyps
+        ]
+        return hs, self.k, self.scored, len(self.pre_steps)
+
+    def restore(self, snap: tuple) -> None:
+        """Back to a :meth:`snapshot` taken earlier in the same frame."""
+        hs, self.k, self.scored, n_pre = snap
+        del self.pre_steps[n_pre:], self.pre_fits[n_pre:]
+        self.hyps = []
+        for h, x, P, rejects, misses, score, last, n in hs:
+            tr = h.tracker
+            tr.x = None if x is None else x.copy()
+            tr.P = None if P is None else P.copy()
+            tr.rejects, tr.misses, h.score, h.last_cost = rejects, misses, score, last
+            del h.steps[n:], h.fits[n:]
+            self.hyps.append(h)
 
     def step(self, measurements: list[Measurement]) -> TrackStep:
         """Advance every hypothesis with its own measurement (one per entry of :attr:`hyps`)."""
@@ -202,7 +254,7 @@ class BranchTracker:
             raise ValueError(f"need one measurement per hypothesis ({len(self.hyps)}), got {len(measurements)}")
         for h, m in zip(self.hyps, measurements, strict=True):
             self._advance(h, m)
-        c = np.array([m.cost for m in measurements], dtype=float)
+        c = np.array([m.score for m in measurements], dtype=float)
         if len(self.hyps) > 1 and np.any(np.isfinite(c)):
             c = np.where(np.isfinite(c), c, np.nanmax(c) + self.margin / 4)  # a failed fit scores worst
             for h, ci in zip(self.hyps, c, strict=True):

@@ -7,6 +7,22 @@ scaled and floored (a lower bound on its real error, which is dominated by model
 local minima, not pixel noise). The filter, the gate, the branch bank and the smoother are in
 :mod:`~poseflex_classic.flex.track.kalman` and :mod:`~poseflex_classic.flex.track.branches`; their
 notes (angles, gating, smoothing) hold here.
+
+Re-acquisition (issue 19). Each measurement carries its mask misfit: the pixels where the mask
+rendered at its pose and the observed one disagree (``solver.pixel_misfit``), per pixel of the
+arm's projected outline (``2 length_px + 2 pi radius_px`` of
+:func:`~poseflex_classic.flex.skeleton.scales.scene_scales`), so it reads as a mean outline offset
+in px on every scene; the thresholds on it are fractions of the projected radius. A measurement
+the Mahalanobis gate rejects is not dropped when its misfit is low (``good_misfit`` radii): after
+``reacquire_after`` such frames in a row the track re-initialises on the latest (the mask says
+the track, not the fit, is wrong). A measurement that passes the gate but misfits the mask
+(occlusion, a wrong basin) weighs less (its covariance grows with the misfit squared), and
+``cold_after`` frames in a row without a well-fitting used measurement run the cold search,
+whose basins compete with the running track on their misfit. Hypotheses are scored by misfit.
+
+A frame whose processing raises is a row all the same: ``predicted`` from the motion model when
+a track exists, else failed with ``solver: <reason>``; the bank is restored to its state before
+the frame, so the sequence goes on.
 """
 
 from __future__ import annotations
@@ -20,6 +36,7 @@ from ..fit.estimator import SilhouetteFitEstimator
 from ..fit.solver import FitSolution, poses_close
 from ..mask import clean_mask
 from ..model.arm import PCCPose, canonical_array
+from ..skeleton.scales import scene_scales
 from .branches import BranchTracker, Measurement
 from .kalman import ACCEL_STD, GN_SIGMA_SCALE, SIGMA_FLOOR_DEG, TrackStep, _equivalent, _per_param, smooth_states
 
@@ -28,6 +45,8 @@ __all__ = ["TrackingEstimator"]
 # measurement one-sigma (rad) of a parameter the fit does not resolve: no information, but finite
 # so that the filter's algebra (and the gate) treats the row as a measurement that weighs nothing
 _UNMEASURED_SIGMA = 100.0
+# misfit (mean outline offset, px) that pixel quantisation alone gives: the least good_misfit
+_MISFIT_FLOOR_PX = 0.3
 
 
 class TrackingEstimator(FlexEstimator):
@@ -58,18 +77,35 @@ class TrackingEstimator(FlexEstimator):
     gate_prob : float
         Chi-square quantile of the innovation gate.
     max_rejects : int
-        Consecutive rejected good fits after which the track re-initialises from the fit.
+        Consecutive gated measurements (whatever their misfit) after which the cold search runs.
+    reacquire_after : int
+        Consecutive gated measurements that fit the mask well (misfit below ``good_misfit``) after
+        which the track re-initialises on the latest.
+    good_misfit : float
+        Misfit (mean outline offset, in projected radii) below which a measurement explains the
+        mask; above it its covariance is inflated by ``(misfit / good)^2``. Never below 0.3 px
+        (what the pixel grid alone gives).
+    bad_misfit : float
+        Misfit (radii) above which a used measurement does not count as fitting the mask (see
+        ``cold_after``).
+    good_gate_scale : float
+        Factor on the gate's threshold for a measurement whose misfit is below ``good_misfit``.
     max_rms_px : float
         A fit whose RMS residual exceeds this is not used as a measurement.
     cold_after : int
-        Frames in a row without a used measurement after which the cold search runs again.
+        Frames in a row (with a mask) without a used measurement that fits the mask (misfit
+        below ``bad_misfit``) after which the cold search runs again; its basins compete with
+        the running track on their misfit.
     unresolved_sigma_deg : float
         The cap of every measurement one-sigma (degrees), and the one-sigma of a parameter whose
         estimator reports no sigma. A parameter whose fit sigma is infinite (unresolved) is not
         measured at all (its measurement sigma is :data:`_UNMEASURED_SIGMA`), so the track
         carries its prediction on.
-    max_hypotheses, window, margin :
+    max_hypotheses, window :
         Of the :class:`BranchTracker`.
+    margin : float
+        The bank's accumulated-score lead (misfit, in projected radii) after which a worse
+        hypothesis is dropped early.
     check_every : int
         Frames between cold checks (0: never).
     check_ratio : float
@@ -108,12 +144,16 @@ class TrackingEstimator(FlexEstimator):
         sigma_floor_deg=SIGMA_FLOOR_DEG,
         gate_prob: float = 0.999,
         max_rejects: int = 6,
+        reacquire_after: int = 2,
+        good_misfit: float = 0.02,
+        bad_misfit: float = 0.04,
+        good_gate_scale: float = 4.0,
         max_rms_px: float = 3.0,
-        cold_after: int = 6,
+        cold_after: int = 2,
         unresolved_sigma_deg: float = 30.0,
         max_hypotheses: int = 3,
         window: int = 8,
-        margin: float = 150.0,
+        margin: float = 1.0,
         check_every: int = 10,
         check_ratio: float = 0.8,
         cold_starts: int = 6,
@@ -138,6 +178,20 @@ class TrackingEstimator(FlexEstimator):
         self.check_ratio = float(check_ratio)
         self.cold_starts = int(cold_starts)
         self.cold_finish = int(cold_finish)
+        if reacquire_after < 1:
+            raise ValueError(f"reacquire_after must be >= 1, got {reacquire_after}")
+        self.max_rejects = int(max_rejects)
+        self.reacquire_after = int(reacquire_after)
+        scales = scene_scales(scene)
+        self.radius_px = scales.radius_px
+        self.outline_px = 2.0 * scales.length_px + 2.0 * np.pi * scales.radius_px
+        # a fit at its floor misfits by 0.1-0.2 px (the misfit's own render discretisation), a
+        # 2 deg error in the first bend by about 0.02 radii: below that floor no radius is trusted
+        self.good_misfit_px = max(float(good_misfit) * self.radius_px, _MISFIT_FLOOR_PX)
+        self.bad_misfit_px = max(float(bad_misfit) * self.radius_px, 2 * _MISFIT_FLOOR_PX)
+        self.good_gate_scale = float(good_gate_scale)
+        self._disagree = 0  # consecutive gated, well-fitting measurements of the best track
+        self._unfit = 0  # consecutive frames without a used, well-fitting measurement
         self._obs = None  # the current frame's cleaned mask
         self.gn_sigma_scale = _per_param(gn_sigma_scale, self.d, "gn_sigma_scale")
         if fit is None:
@@ -149,11 +203,11 @@ class TrackingEstimator(FlexEstimator):
             n,
             max_hypotheses=max_hypotheses if self.solver is not None else 1,
             window=window,
-            margin=margin,
+            margin=float(margin) * self.radius_px,
             dt=1.0 / fps,
             accel_std=accel_std,
             gate_prob=gate_prob,
-            max_rejects=max_rejects,
+            max_rejects=2**31,  # re-initialisation is decided here, on the misfit (see the notes)
         )
         self.tracker = self.bank.template  # F, Q, d of the model (for smoothing and callers)
         self._last_check = 0
@@ -162,6 +216,7 @@ class TrackingEstimator(FlexEstimator):
         """Forget the running track."""
         self.bank.reset()
         self._last_check = 0
+        self._disagree = self._unfit = 0
 
     # ------------------------------------------------------------------ measurement
 
@@ -201,7 +256,7 @@ class TrackingEstimator(FlexEstimator):
     def _prepare(self, frame: FlexFrame):
         """The frame's distance image for warm solves, or ``(None, status)`` (the one input check)."""
         self._obs = None  # the cleaned mask of this frame only
-        mask = observed_mask(frame, self.scene.camera, min_area_px=self.fit.min_area_px)
+        mask = observed_mask(frame, self.scene.camera, segment=True, min_area_px=self.fit.min_area_px)
         if isinstance(mask, FlexResult):
             return None, mask.status
         self._obs = clean_mask(mask)
@@ -218,11 +273,32 @@ class TrackingEstimator(FlexEstimator):
         extras = {"rms_px": sol.rms_px, "iterations": sol.iterations, "active_points": sol.n_active}
         return self.as_measurement(FlexResult(sol.pose.canonical(), OK, float(sol.cost), std, extras))
 
+    def misfit(self, q) -> float:
+        """Mask misfit of pose ``q`` on the current frame: a mean outline offset (px); NaN without a mask."""
+        if self._obs is None or self.solver is None:
+            return float("nan")
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return float(self.solver.pixel_misfit(np.asarray(q, dtype=float), self._obs)) / self.outline_px
+
+    def _scored(self, m: Measurement) -> Measurement:
+        """``m`` with its misfit, its covariance inflated when the misfit is above ``good_misfit``."""
+        if m.z is None or self._obs is None:
+            return m
+        mf = self.misfit(m.z)
+        R = m.R
+        if np.isfinite(mf) and mf > self.good_misfit_px:
+            R = R * (mf / self.good_misfit_px) ** 2
+        gate = self.good_gate_scale if mf <= self.good_misfit_px else 1.0  # NaN: the plain gate
+        r = m.result
+        if r is not None:
+            r = FlexResult(r.pose, r.status, r.cost, r.std, {**r.extras, "misfit_px": mf})
+        return Measurement(m.z, R, m.cost, m.reason, r, mf, gate)
+
     def _warm(self, q0, sdf) -> Measurement:
         try:
             with np.errstate(invalid="ignore", divide="ignore"):
                 # with the fit's bend prior: a bend the mask does not show goes straight
-                return self._solution(self.solver.solve(np.asarray(q0, dtype=float), sdf, prior=True))
+                return self._scored(self._solution(self.solver.solve(np.asarray(q0, dtype=float), sdf, prior=True)))
         except (np.linalg.LinAlgError, ValueError, ArithmeticError, RuntimeError) as exc:
             reason = solver_failed(str(exc)[:50] or type(exc).__name__)
             return Measurement(None, None, float("nan"), reason, FlexResult.failed(reason))
@@ -237,7 +313,7 @@ class TrackingEstimator(FlexEstimator):
         starts = self.fit.skeleton_starts(frame) + starts
         with np.errstate(invalid="ignore", divide="ignore"):
             finished = solver.refine_distinct(solver.short_runs(starts, sdf), sdf, n=self.cold_finish)
-        out = sorted((self._solution(f) for f in finished), key=lambda m: m.cost)
+        out = sorted((self._scored(self._solution(f)) for f in finished), key=lambda m: m.score)
         lead = self._fit_pick(frame)
         if lead is not None:  # the fit's own pick first, the other basins after it
             out = [lead] + [m for m in out if m.z is None or not poses_close(m.z, lead.z, 0.05)]
@@ -252,16 +328,17 @@ class TrackingEstimator(FlexEstimator):
             return None
         with np.errstate(invalid="ignore", divide="ignore"):
             m = self._solution(self.fit.cold_search(frame, self._obs))
-        return m if m.z is not None else None
+        return self._scored(m) if m.z is not None else None
 
     def _check(self, sdf) -> Measurement | None:
         """A basin away from every track, cheaper than the best track by ``check_ratio``; or None."""
         best = self.bank.best
-        if best is None or not np.isfinite(best.last_cost):
+        last = best.fits[-1] if best is not None and best.fits else None
+        if last is None or not np.isfinite(last.cost):
             return None
         avoid = [canonical_array(h.tracker.x[: self.d]) for h in self.bank.hyps]
         avoid += [_equivalent(a) for a in avoid]
-        bar = self.check_ratio * best.last_cost
+        bar = self.check_ratio * last.cost
         with np.errstate(invalid="ignore", divide="ignore"):
             runs = self.solver.short_runs(self.solver.grid_starts(sdf, 2, avoid=avoid), sdf)
             runs = [r for r in runs if np.isfinite(r.cost) and r.cost < bar]
@@ -269,7 +346,10 @@ class TrackingEstimator(FlexEstimator):
                 return None
             f = self.solver.refine(min(runs, key=lambda r: r.cost), sdf)
         m = self._solution(f)
-        return m if m.z is not None and m.cost < bar else None
+        if m.z is None or not m.cost < bar:
+            return None
+        m = self._scored(m)  # kept only when it also explains the mask better than the best track
+        return m if not m.misfit >= best.last_cost else None
 
     # ------------------------------------------------------------------ steps
 
@@ -297,11 +377,15 @@ class TrackingEstimator(FlexEstimator):
             return self.as_measurement(self._call_fit(frame, PCCPose.from_array(q_pred)))
 
         tr = best.tracker if best is not None else None
-        if tr is None or tr.misses >= self.cold_after or tr.rejects >= tr.max_rejects:
+        if tr is None or self._unfit >= self.cold_after or tr.rejects >= self.max_rejects:
             step = bank.start(self._cold(frame, sdf), warm(best) if best is not None else None)
             self._last_check = bank.k
+            self._disagree = 0
+            self._unfit = 0 if step is not None and step.used else self._unfit + 1
         else:
-            step = bank.step([warm(h) for h in bank.hyps])
+            ms = [warm(h) for h in bank.hyps]
+            step = bank.step(ms)
+            step = self._reacquire(ms, step)
             if direct and self.check_every and bank.k - self._last_check >= self.check_every:
                 self._last_check = bank.k
                 m = self._check(sdf)
@@ -312,13 +396,52 @@ class TrackingEstimator(FlexEstimator):
         fr = (b.fits[-1] if b is not None else bank.pre_fits[-1]) or FlexResult.failed(step.reason)
         return step, fr
 
+    def _reacquire(self, ms: list[Measurement], step: TrackStep) -> TrackStep:
+        """Count the best track's gated well-fitting measurements; re-initialise on enough in a row."""
+        bank = self.bank
+        b = bank.best
+        if b is None:
+            return step
+        m = next((mi for h, mi in zip(bank.hyps, ms, strict=False) if h is b), None)
+        good = m is not None and m.z is not None and m.misfit <= self.good_misfit_px  # NaN: not good
+        if step.reason == "gated" and good:
+            self._disagree += 1
+            if self._disagree >= self.reacquire_after:
+                self._disagree = 0
+                step = bank.reinitialise(b, m)
+        else:
+            self._disagree = 0
+        well = step.used and m is not None and not m.misfit > self.bad_misfit_px  # NaN: no misfit, well
+        self._unfit = 0 if well else self._unfit + 1
+        return step
+
+    def _safe_step(self, frame: FlexFrame) -> tuple[TrackStep, FlexResult]:
+        """:meth:`_step`, or on any exception the frame without a measurement (module notes)."""
+        snap = self.bank.snapshot()
+        counters = (self._last_check, self._disagree, self._unfit)
+        try:
+            return self._step(frame)
+        except Exception as exc:  # one frame's failure must not end the sequence
+            self.bank.restore(snap)
+            self._last_check, self._disagree, self._unfit = counters
+            self._unfit += 1
+            reason = solver_failed(f"{type(exc).__name__}: {exc}"[:60])
+            m = Measurement(None, None, reason=reason, result=FlexResult.failed(reason))
+            bank = self.bank
+            step = bank.step([m] * len(bank.hyps)) if bank.hyps else bank.skip(m)
+            return step, m.result
+
     def _result(self, step: TrackStep, fr: FlexResult, x=None, P=None) -> FlexResult:
         d = self.d
         x = step.x if x is None else x
         P = step.P if P is None else P
         extras = {"measurement": fr.status, "track": step.reason, "d2": step.d2}
+        if "misfit_px" in fr.extras:
+            extras["misfit_px"] = fr.extras["misfit_px"]
         if fr.pose is not None:
             extras["fit_pose"] = fr.pose
+        if x is None and step.reason.startswith("solver:"):
+            return FlexResult.failed(step.reason, **extras)  # the frame raised before any track
         if x is None:
             # no measurement yet (the sequence starts with lost frames): the filter's prior,
             # the straight arm with a one-sigma of the joint range, reported as predicted
@@ -336,11 +459,11 @@ class TrackingEstimator(FlexEstimator):
 
     def estimate(self, frame: FlexFrame) -> FlexResult:
         """One online step of the running track (see the class notes)."""
-        step, fr = self._step(frame)
+        step, fr = self._safe_step(frame)
         return self._result(step, fr)
 
     def safe_estimate(self, frame: FlexFrame) -> FlexResult:
-        return self.estimate(frame)  # measure() already turns a bad frame into a missing measurement
+        return self.estimate(frame)  # already safe: a frame that raises is a row (module notes)
 
     def estimate_sequence(self, frames: Iterable[FlexFrame]) -> Iterator[FlexResult]:
         """Track the frames in order (from a fresh track); smoothed at the end when ``smooth``."""
@@ -350,7 +473,7 @@ class TrackingEstimator(FlexEstimator):
                 yield self.estimate(frame)
             return
         for frame in frames:
-            self._step(frame)
+            self._safe_step(frame)
         b = self.bank.best
         steps = b.steps if b is not None else self.bank.pre_steps
         fits = [

@@ -274,10 +274,11 @@ class PoseTracker:
             raise RuntimeError("predict before the first measurement")
         return kf_predict(self.x, self.P, self.F, self.Q)
 
-    def step(self, z=None, R=None, *, reason: str = "ok") -> TrackStep:
+    def step(self, z=None, R=None, *, reason: str = "ok", gate_scale: float = 1.0) -> TrackStep:
         """Advance one frame with measurement ``z`` (canonical or not) and covariance ``R``.
 
         ``z=None`` (or a non-finite one) is a frame without a measurement; ``reason`` names why.
+        ``gate_scale`` multiplies the gate's threshold for this measurement.
         Before initialisation a frame without a measurement returns a step with ``x=None``.
         """
         usable = z is not None and R is not None and np.all(np.isfinite(z)) and np.all(np.isfinite(R))
@@ -287,11 +288,11 @@ class PoseTracker:
             self.initialise(z, R)
             self.misses = 0
             return TrackStep(self.x.copy(), self.P.copy(), self.x.copy(), self.P.copy(), True, "init")
-        step = self._step(z, R, usable, reason)
+        step = self._step(z, R, usable, reason, gate_scale)
         self.misses = 0 if step.used else self.misses + 1
         return step
 
-    def _step(self, z, R, usable, reason) -> TrackStep:
+    def _step(self, z, R, usable, reason, gate_scale=1.0) -> TrackStep:
         x_prior, P_prior = self.predict()
         if not usable:
             self.x, self.P = x_prior, P_prior
@@ -299,7 +300,7 @@ class PoseTracker:
         d = self.d
         S = P_prior[:d, :d] + R
         za, d2 = align_measurement(z, x_prior[:d], S)
-        if d2 > self.gate:
+        if d2 > self.gate * gate_scale:
             self.rejects += 1
             if self.rejects > self.max_rejects:  # the track, not the fit, has been wrong
                 za, _ = align_measurement(z, x_prior[:d])
