@@ -272,12 +272,24 @@ def segment_image(
         metal &= ~aside
     kern = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (_odd(max(3.0, 0.35 * far)),) * 2)
     m8 = cv2.morphologyEx(metal.view(np.uint8), cv2.MORPH_OPEN, kern)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(m8, connectivity=8)
     min_area = max(20.0, 0.5 * np.pi * far * far)
-    best = _pick_component(labels, stats, n, entry, root_uv, min_area, aside)
+    # components on a half-size copy where the thinnest part keeps 3 px of radius (speed)
+    f = 2 if far >= 6.0 else 1
+    if f > 1:
+        small = cv2.resize(m8, (W // f, H // f), interpolation=cv2.INTER_AREA) > 0
+        ent = None if entry is None else ArmEntry(entry.uv_px / f, entry.radius_px / f, entry.far_radius_px / f)
+        ruv = None if root_uv is None else np.asarray(root_uv, float) / f
+        asd = cv2.resize(aside.view(np.uint8), (W // f, H // f), interpolation=cv2.INTER_NEAREST).view(bool)
+    else:
+        small, ent, ruv, asd = m8.view(bool), entry, root_uv, aside
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(small.view(np.uint8), connectivity=8)
+    best = _pick_component(labels, stats, n, ent, ruv, min_area / (f * f), asd)
     if best == 0:
         return Segmentation(empty, model, "no-arm")
     arm = labels == best
+    if f > 1:
+        grown = cv2.dilate(arm.view(np.uint8), np.ones((3, 3), np.uint8))
+        arm = cv2.resize(grown, (W, H), interpolation=cv2.INTER_NEAREST).view(bool) & m8.view(bool)
     if entry is None and root_uv is None and _guess:
         guessed = _entry_from_border(arm)
         if guessed is not None:  # once more, as if the scene had said where the arm enters
