@@ -54,6 +54,9 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=30)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--ok-only", action="store_true", help="score only rows whose status is ok")
+    ap.add_argument(
+        "--no-segmenter", action="store_true", help="skip the colour-image rows and the segmenter's IoU"
+    )
     args = ap.parse_args()
     cv2.setNumThreads(1)
     scene = default_scene()
@@ -80,6 +83,8 @@ def main() -> None:
             quoted = ", ".join(f"{a} {v:.2f}" for a, v in PAPER_SKL_MEAN_DEG[label].items())
             print(f"paper SKL on its real data (mean, deg): {quoted}")
         print()
+    if args.no_segmenter:
+        return
     stats, ms, st = run(est, g3, use_image=True, ok_only=args.ok_only)
     print(
         format_flex_table(
