@@ -142,9 +142,11 @@ def test_a_hidden_distal_bend_is_unresolved_and_the_rest_stays_resolved(est):
     mirror[1] = -mirror[1]
     assert np.array_equal(mask, render_mask(SCENE, mirror))
     r = est.estimate(FlexFrame("x", mask=mask), init=PCCPose.from_array(q))
-    assert r.ok
+    # SPEC section 5: a row with a guess, ``uncertain``, its sigma at least the spread of the
+    # values the mask allows (beta and -beta alike: a width of 70 degrees or more)
+    assert r.has_pose and r.status == "uncertain", r.status
     std = np.degrees(r.std)
-    assert np.isinf(std[1])
+    assert np.isfinite(std[1]) and std[1] >= 70.0 / np.sqrt(12.0), std
     assert np.all(std[[0, 2, 3]] < 10.0), std
 
 
@@ -156,7 +158,7 @@ def test_a_hidden_distal_bend_comes_out_straight_from_a_cold_start(est):
     q = np.radians([48.9, -35.0, -17.0, 101.3])
     frame = FlexFrame("x", mask=render_mask(SCENE, q))
     r = est.estimate(frame)
-    assert r.ok and abs(np.degrees(r.pose.bends[1])) < 1.0, np.degrees(r.pose.as_array())
+    assert r.status == "uncertain" and abs(np.degrees(r.pose.bends[1])) < 1.0, np.degrees(r.pose.as_array())
     assert np.all(flex_errors_deg(q[None], r.pose.as_array()[None])[0, [0, 2, 3]] < 2.0)
     free = SilhouetteFitEstimator(SCENE, bend_prior=0.0).estimate(frame)
     assert abs(np.degrees(free.pose.bends[1])) > 10.0
@@ -180,7 +182,7 @@ def test_empty_and_tiny_masks_fail_cleanly(est):
     r = est.estimate(FlexFrame("w", mask=np.ones((10, 10), bool)))
     assert not r.ok and r.status == f"bad-frame: w: mask is 10x10, camera is {W}x{H}"
     r = est.estimate(FlexFrame("n"))
-    assert not r.ok and r.status == "bad-frame: n: no mask"
+    assert not r.ok and r.status == "bad-frame: n: no mask or image"
 
 
 def test_solver_failure_becomes_failed_result(est, monkeypatch):

@@ -14,7 +14,10 @@ the fit's time. These kernels do the same arithmetic in one call each:
   union of the convex hulls of consecutive projected disc rims (the pieces
   :func:`poseflex_classic.flex.sim.render.render_mask_coarse` fills), tested at the same ring of pixel
   centres around each point, without drawing the mask;
-- :func:`batch_costs`: the cost of many poses at once for the coarse start grid.
+- :func:`batch_costs`: the cost of many poses at once for the coarse start grid;
+- :func:`table_flags` and :func:`table_costs`: the same cost split in two, the part that depends
+  on the pose alone (the cover flags, computed once per scene for the start table) and the
+  per-frame look-ups.
 
 ``tests/test_silhouette_fit.py`` checks each against the numpy code it replaced. All are cached
 (``cache=True``): the first process compiles them (about 10 s), later ones load them.
@@ -37,6 +40,8 @@ __all__ = [
     "normal_equations",
     "residuals",
     "scatter",
+    "table_costs",
+    "table_flags",
 ]
 
 
@@ -440,3 +445,120 @@ def exact_cover(x, rims, P, M, nq, own, n_disc, margin, ring_u, ring_v, W, H, to
                 break
     covered[M:] = hull_cover(ru, rv, ok, u[M:].copy(), v[M:].copy(), ring_u, ring_v, W, H, tol)
     return covered
+
+
+@njit(cache=True)
+def table_flags(uvf, half, W, H, pad, margin):
+    """The pose-only part of :func:`batch_costs` for ``B`` poses (the start table, once per scene).
+
+    Returns ``add`` (P, B), the term added to each point's distance (the centres' half-width
+    where they count two-sided, else 0), and ``flags`` (P, B) uint8: bit 0 the point counts
+    one-sided (hidden or outside the image), bit 1 it lies within the image's margin.
+    """
+    P = uvf.shape[0] // 2
+    B = uvf.shape[1]
+    M = half.shape[0]
+    add = np.zeros((P, B))
+    flags = np.zeros((P, B), np.uint8)
+    cu = np.empty(M)
+    cv = np.empty(M)
+    hb = np.empty(M)
+    one = np.empty(P, np.bool_)
+    ins = np.empty(P, np.bool_)
+    near = np.empty(P, np.bool_)
+    e = 0.5 * pad
+    for b in range(B):
+        for i in range(M):
+            cu[i] = uvf[2 * i, b]
+            cv[i] = uvf[2 * i + 1, b]
+            hb[i] = half[i, b]
+        for i in range(P):
+            u = uvf[2 * i, b]
+            v = uvf[2 * i + 1, b]
+            own = i % M if i < 3 * M else M - 1
+            cov = False
+            for j in range(M - 1):
+                if own - 2 <= j <= own + 1:
+                    continue
+                if _capsule_hit(u, v, cu, cv, hb, j, margin):
+                    cov = True
+                    break
+            ins[i] = (u >= 0.0) and (u <= W - 1) and (v >= 0.0) and (v <= H - 1)
+            one[i] = cov or not ins[i]
+            near[i] = (u >= -e) and (u <= W - 1 + e) and (v >= -e) and (v <= H - 1 + e)
+        for i in range(M):
+            one[i] = one[i] or not ins[M + i] or not ins[2 * M + i]
+            near[i] = near[i] and near[M + i] and near[2 * M + i]
+            if not one[i]:
+                add[i, b] = hb[i]
+        for i in range(P):
+            flags[i, b] = np.uint8(1 if one[i] else 0) | np.uint8(2 if near[i] else 0)
+    return add, flags
+
+
+@njit(cache=True)
+def table_costs(uvf, add, flags, sdf, w, c, pad, far_px):
+    """Costs of the table's ``B`` poses on ``sdf``: :func:`batch_costs` from :func:`table_flags`,
+    except that a point beyond the image's margin costs as a residual of ``far_px`` (``far_px <=
+    c`` gives :func:`batch_costs`' ``c^2 / 2``; more keeps a pose that leaves the view from
+    ranking above every pose in it)."""
+    P = uvf.shape[0] // 2
+    B = uvf.shape[1]
+    costs = np.empty(B)
+    far = 0.5 * c * c if far_px <= c else c * (far_px - 0.5 * c)
+    for b in range(B):
+        total = 0.0
+        for i in range(P):
+            f = flags[i, b]
+            if not (f & 2):
+                total += w[i] * far
+                continue
+            r = _bilinear(sdf, uvf[2 * i, b] + pad, uvf[2 * i + 1, b] + pad)[0] + add[i, b]
+            if (f & 1) and r < 0.0:
+                r = 0.0
+            a = abs(r)
+            total += w[i] * (0.5 * r * r if a <= c else c * (a - 0.5 * c))
+        costs[b] = total
+    return costs
+
+
+@njit(cache=True)
+def table_cover_costs(uvf, half, samples, w, c):
+    """The reverse term of the start table's score: how far each of ``samples`` (K, 2) pixels
+    of the observed mask lies outside the tube of each of the ``B`` poses.
+
+    For every pose (centres: the first ``M`` points of ``uvf``, half-widths ``half`` (M, B)) and
+    sample, ``d`` is the distance to the nearest backbone segment less the half-width there; the
+    Huber cost of ``max(d, 0)`` (threshold ``c``), times ``w``, summed over the samples. A pose
+    folded inside the mask, whose outline points are cheap, leaves part of the mask uncovered
+    and pays here.
+    """
+    M = half.shape[0]
+    B = uvf.shape[1]
+    K = samples.shape[0]
+    costs = np.empty(B)
+    for b in range(B):
+        total = 0.0
+        for k in range(K):
+            pu = samples[k, 0]
+            pv = samples[k, 1]
+            best = 1e30
+            for j in range(M - 1):
+                au = uvf[2 * j, b]
+                av = uvf[2 * j + 1, b]
+                du = uvf[2 * j + 2, b] - au
+                dv = uvf[2 * j + 3, b] - av
+                L2 = du * du + dv * dv
+                t = 0.0
+                if L2 > 1e-12:
+                    t = ((pu - au) * du + (pv - av) * dv) / L2
+                    t = min(max(t, 0.0), 1.0)
+                eu = pu - au - t * du
+                ev = pv - av - t * dv
+                d = math.sqrt(eu * eu + ev * ev) - ((1.0 - t) * half[j, b] + t * half[j + 1, b])
+                if d < best:
+                    best = d
+            if best > 0.0:
+                total += w * (0.5 * best * best if best <= c else c * (best - 0.5 * c))
+        costs[b] = total
+    return costs

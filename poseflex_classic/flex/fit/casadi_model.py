@@ -23,7 +23,6 @@ signed-distance image) is looked up outside CasADi, see :mod:`poseflex_classic.f
 
 from __future__ import annotations
 
-import hashlib
 import os
 import shutil
 import subprocess
@@ -34,6 +33,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from ..._cache import cache_dir, cache_key, trusted_file
 from ..model.scene import Scene
 
 __all__ = [
@@ -186,19 +186,20 @@ class SilhouetteModel:
         )
 
 
-def _cache_dir() -> Path:
-    root = os.environ.get("POSEFLEX_CACHE") or os.path.join(
-        tempfile.gettempdir(), "poseflex-classic-cache"
-    )
-    return Path(root)
+def _cache_dir() -> Path | None:
+    """The user's private cache folder of compiled models (:mod:`poseflex_classic._cache`), or None."""
+    return cache_dir("casadi")
 
 
 def compiled(fn: ca.Function) -> ca.Function:
     """``fn`` as C code compiled with the system compiler and cached on disk by its hash.
 
     The compiled function is about ten times faster than CasADi's virtual machine; the first
-    build of a scene's model takes several seconds, later ones load the cached library. Without
-    a C compiler, or if compiling fails, ``fn`` is returned unchanged.
+    build of a scene's model takes several seconds, later ones load the cached library from the
+    user's private cache folder (keyed by the code, CasADi's and this package's versions; a
+    library there that is not the user's own is compiled again). Without a private cache folder
+    the library is built in a private temporary folder for this process only. Without a C
+    compiler, or if compiling fails, ``fn`` is returned unchanged.
     """
     cc = shutil.which("gcc") or shutil.which("cc")
     if cc is None:
@@ -209,12 +210,11 @@ def compiled(fn: ca.Function) -> ca.Function:
         cg.add(fn)
         cg.generate(str(tmp) + os.sep)
         code = (tmp / f"{fn.name()}.c").read_bytes()
-        key = hashlib.sha1(code + ca.__version__.encode()).hexdigest()[:16]
-        cache = _cache_dir()
-        cache.mkdir(parents=True, exist_ok=True)
+        key = cache_key(code, versions=(ca.__version__, cc))
+        cache = _cache_dir() or tmp  # tmp: mkdtemp's folder is private (0o700), gone afterwards
         lib = cache / f"{fn.name()}_{key}.so"
-        if not lib.exists():
-            part = tmp / "lib.so"
+        if not trusted_file(lib):
+            part = cache / f".{lib.name}.{os.getpid()}.part"  # same folder: the rename is atomic
             subprocess.run(
                 [
                     cc,
@@ -229,8 +229,8 @@ def compiled(fn: ca.Function) -> ca.Function:
                 check=True,
                 capture_output=True,
             )
-            shutil.move(str(part), str(lib))
-        return ca.external(fn.name(), str(lib))
+            os.replace(part, lib)
+        return ca.external(fn.name(), str(lib))  # loaded now; tmp may go
     except (OSError, subprocess.CalledProcessError, RuntimeError):
         return fn
     finally:

@@ -49,7 +49,7 @@ the model's own silhouette at the current pose (the union of the convex hulls of
 projected disc rims, tested without drawing it: about 0.15 ms). The capsule
 test alone misses where the tube is foreshortened (a distal segment bending away from or toward
 the camera runs inside the silhouette of nearer parts), and there the true pose costs more than
-a wrong one. Points beyond the image's edge (up to ``PAD_PX / 2``) count one-sided too, so that a
+a wrong one. Points beyond the image's edge (up to half the distance image's padding, ``pad_px``) count one-sided too, so that a
 tip leaving the image is not charged.
 
 The outline cost leaves distinct basins of near-equal cost (the distal bend toward or away from
@@ -78,7 +78,7 @@ from typing import ClassVar
 import numpy as np
 
 from ...estimators import available, get_flex
-from ..base import OK, FlexEstimator, FlexFrame, FlexResult, observed_mask, solver_failed
+from ..base import FlexEstimator, FlexFrame, FlexResult, observed_mask, solver_failed
 from ..mask import clean_mask
 from ..model.arm import PCCPose
 from .solver import FitSolution, SilhouetteSolver
@@ -97,15 +97,28 @@ class SilhouetteFitEstimator(FlexEstimator):
     Parameters
     ----------
     scene : Scene
-    min_area_px : int
-        Masks with fewer pixels fail with ``no-arm`` (``empty-mask`` for none).
+    min_area_px : float, optional
+        Masks with fewer pixels fail with ``no-arm`` (``empty-mask`` for none); None: a quarter
+        of the square of the arm's projected radius (``solver.scales.radius_px``; 149 px on
+        the default scene).
     use_skeleton : bool
         Use the registered skeleton estimator for cold starts when there is one
         (:meth:`skeleton_starts`).
     init : PCCPose, optional
         Warm start for the next frames (a tracker may set ``estimator.init`` before each frame).
-    warm_accept_px : float
-        A warm fit with an RMS residual above this also runs the cold path.
+    warm_accept_px : float, optional
+        A warm fit with an RMS residual above this also runs the cold path (None: a tenth of
+        the projected radius).
+    poor_fit_misfit, probe_sigma, spread_min : float
+        The row's status (:meth:`~poseflex_classic.flex.fit.solver.SilhouetteSolver.judge`):
+        ``poor-fit`` when the answer's rendered mask differs from the observed one in more than
+        ``poor_fit_misfit`` times the mask's outline pixels; a parameter whose sigma exceeds
+        ``probe_sigma`` (rad) is probed across its range, and one whose cost allows a range
+        wider than ``spread_min`` (rad) makes the row ``uncertain`` with a sigma of at least
+        that range's ``W / sqrt(12)``.
+
+    A frame without a mask is segmented from its colour image
+    (:func:`~poseflex_classic.flex.base.observed_mask` with ``segment=True``).
     **solver_options
         Every setting of :class:`~poseflex_classic.flex.fit.solver.SilhouetteSolver` (``n_samples``,
         ``huber_px``, ``sigma_scale``, ``bend_prior``, ...; listed and explained there). Any
@@ -120,20 +133,25 @@ class SilhouetteFitEstimator(FlexEstimator):
     name = "fit"
     DEFAULTS: ClassVar[dict] = {
         **SilhouetteSolver.DEFAULTS,
-        "min_area_px": 150,
+        "min_area_px": None,
         "use_skeleton": True,
         "init": None,
-        "warm_accept_px": 2.5,
+        "warm_accept_px": None,
+        "poor_fit_misfit": 1.0,
+        "probe_sigma": 0.03,
+        "spread_min": 0.15,
     }
 
     def __init__(self, scene, **options) -> None:
         super().__init__(scene, **options)
         o = self.options
-        self.min_area_px = int(o["min_area_px"])
-        self.warm_accept_px = float(o["warm_accept_px"])
         self.init = o["init"]
         #: the model and the solver (public: a tracker composes its steps)
         self.solver = SilhouetteSolver(scene, **{k: o[k] for k in SilhouetteSolver.DEFAULTS})
+        r_px = self.solver.scales.radius_px
+        self.min_area_px = float(0.25 * r_px**2 if o["min_area_px"] is None else o["min_area_px"])
+        self.warm_accept_px = float(0.1 * r_px if o["warm_accept_px"] is None else o["warm_accept_px"])
+        self._judge = {k: float(o[k]) for k in ("poor_fit_misfit", "probe_sigma", "spread_min")}
         self._skeleton = self._make_skeleton() if o["use_skeleton"] else None
 
     def _make_skeleton(self):
@@ -169,14 +187,15 @@ class SilhouetteFitEstimator(FlexEstimator):
             starts.append(p)
         return starts
 
-    def cold_search(self, frame: FlexFrame, obs) -> FitSolution:
-        """The solver's cold search on the cleaned mask ``obs`` of ``frame``, with the skeleton's
-        starts (:meth:`skeleton_starts`) as its extra starts."""
-        return self.solver.cold_search(obs, extra_starts=lambda: self.skeleton_starts(frame))
+    def cold_search(self, frame: FlexFrame, obs, *, sdf=None) -> FitSolution:
+        """The solver's cold search on the cleaned mask ``obs`` of ``frame`` (``sdf`` its distance
+        image, when known), with the skeleton's starts (:meth:`skeleton_starts`) as its extra
+        starts."""
+        return self.solver.cold_search(obs, extra_starts=lambda: self.skeleton_starts(frame), sdf=sdf)
 
     def estimate(self, frame: FlexFrame, init: PCCPose | None = None) -> FlexResult:
         """Fit the pose to ``frame.mask``; ``init`` (or ``self.init``) is a warm start."""
-        mask = observed_mask(frame, self.scene.camera, min_area_px=self.min_area_px)
+        mask = observed_mask(frame, self.scene.camera, segment=True, min_area_px=self.min_area_px)
         if isinstance(mask, FlexResult):
             return mask
         try:
@@ -187,6 +206,7 @@ class SilhouetteFitEstimator(FlexEstimator):
     def _estimate(self, frame, mask, init) -> FlexResult:
         obs = clean_mask(mask)
         solver = self.solver
+        sdf = solver.distance_image(obs)
         if init is not None:
             # a warm start stays near the mask, where the cropped distance image is exact
             q0 = init.as_array() if isinstance(init, PCCPose) else np.asarray(init, dtype=float)
@@ -194,23 +214,27 @@ class SilhouetteFitEstimator(FlexEstimator):
             tried = 1
             if best.rms_px > self.warm_accept_px:
                 # the cold search scores poses far from the mask too: the whole distance image
-                cold = self.cold_search(frame, obs)
+                cold = self.cold_search(frame, obs, sdf=sdf)
                 tried += solver.n_starts
                 if cold.cost < best.cost:
                     best = cold
         else:
-            best = self.cold_search(frame, obs)
+            best = self.cold_search(frame, obs, sdf=sdf)
             tried = solver.n_starts
         if not best.ok:
             return FlexResult.failed(best.status)
         best = solver.with_sigma(best)
+        verdict = solver.judge(best, obs, sdf, **self._judge)
         extras = {
             "rms_px": best.rms_px,
             "iterations": best.iterations,
             "active_points": best.n_active,
             "starts": tried,
+            "misfit_px": verdict.misfit_px,
+            "misfit_tol_px": verdict.misfit_tol_px,
+            "gn_std": best.sigma,
         }
-        return FlexResult(best.pose.canonical(), OK, best.cost, best.sigma, extras)
+        return FlexResult(best.pose.canonical(), verdict.status, best.cost, verdict.std, extras)
 
 
 def fit_result_arrays(results, n_params):
@@ -218,7 +242,7 @@ def fit_result_arrays(results, n_params):
     q = np.full((len(results), n_params), np.nan)
     s = np.full((len(results), n_params), np.nan)
     for i, r in enumerate(results):
-        if r.ok:
+        if r.has_pose:
             q[i] = r.pose.as_array()
             if r.std is not None:
                 s[i] = r.std

@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import warnings
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import ClassVar
@@ -33,16 +35,27 @@ from typing import ClassVar
 import cv2
 import numpy as np
 
-from ..base import OK, solver_failed
-from ..mask import PAD_PX, _mask_box, mask_signed_distance, signed_distance_crop, smooth_distance
+from ..._cache import cache_dir, cache_key, trusted_file
+from ..base import OK, POOR_FIT, UNCERTAIN, solver_failed
+from ..mask import _mask_box, mask_signed_distance, signed_distance_crop, smooth_distance
 from ..model.arm import PCCPose
 from ..sim.render import _NEAR_MM, render_coverage_box
 from . import _kernel as _k
 from .casadi_model import build_rim_model, build_silhouette_model
+from .scales import scene_pixel_scales
 
-__all__ = ["HULL_TOL_PX", "SHORT_ITER", "FitSolution", "Residuals", "SilhouetteSolver", "poses_close"]
+__all__ = [
+    "HULL_TOL_PX",
+    "SHORT_ITER",
+    "FitJudgement",
+    "FitSolution",
+    "Residuals",
+    "SilhouetteSolver",
+    "boundary_pixels",
+    "outline_roughness",
+    "poses_close",
+]
 
-_PAD = PAD_PX
 _TWO_PI = 2.0 * math.pi
 #: The self-occlusion test counts a pixel as inside the model's silhouette within this distance of
 #: it: half a pixel (0.0, the exact silhouette, cost 10 points of beta Acc5 on G3 seed 100;
@@ -50,6 +63,10 @@ _TWO_PI = 2.0 * math.pi
 HULL_TOL_PX = 0.5
 #: Levenberg-Marquardt iterations of a short run (a start's first look at its basin).
 SHORT_ITER = 6
+#: Poses per call of the compiled batched model (the start table is evaluated in such chunks).
+_BATCH = 96
+#: Version of the start table's layout and arithmetic (part of its cache key).
+_TABLE_VERSION = "start-table-2"
 
 
 @dataclass(frozen=True, eq=False)
@@ -132,6 +149,57 @@ class Residuals:
     packed: np.ndarray
 
 
+@dataclass(frozen=True, eq=False)
+class FitJudgement:
+    """What a solution's row says (:meth:`SilhouetteSolver.judge`, SPEC section 5).
+
+    Attributes
+    ----------
+    status : str
+        ``ok``, ``uncertain`` (some parameter is not determined by the mask) or ``poor-fit``
+        (the solution's rendered mask disagrees with the observed one beyond the noise model).
+    std : (n + 2,) ndarray
+        One-sigma per parameter (rad): the calibrated Gauss-Newton sigma, widened to ``W /
+        sqrt(12)`` for a parameter whose cost stays flat over a range of width ``W``.
+    misfit_px : float
+        Pixels where the rendered and observed masks differ.
+    misfit_tol_px : float
+        The noise model's limit on it (``poor_fit_misfit`` times the mask's outline pixels).
+    spread : (n + 2,) ndarray
+        Width (rad) of the range each parameter's cost allows (0 where it was not probed).
+    """
+
+    status: str
+    std: np.ndarray
+    misfit_px: float
+    misfit_tol_px: float
+    spread: np.ndarray
+
+
+def boundary_pixels(mask) -> int:
+    """Pixels of ``mask`` with a 4-neighbour outside it (the outline's length in pixels).
+
+    >>> m = np.zeros((5, 5), bool); m[1:4, 1:4] = True
+    >>> boundary_pixels(m)
+    8
+    """
+    m = np.ascontiguousarray(mask, dtype=np.uint8)
+    inner = cv2.erode(m, cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3)), borderType=cv2.BORDER_REPLICATE)
+    return int(np.count_nonzero(m) - np.count_nonzero(inner))
+
+
+def outline_roughness(mask) -> int:
+    """Pixels that a 5 x 5 median filter flips in ``mask``: the outline's noise, which no pose's
+    render can follow (about 0 on a clean mask, the flipped pixels on a noisy one).
+
+    >>> m = np.zeros((9, 9), bool); m[2:7, 2:7] = True; m[0, 0] = True
+    >>> outline_roughness(m) >= 1
+    True
+    """
+    m = np.ascontiguousarray(mask, dtype=np.uint8) * np.uint8(255)
+    return int(np.count_nonzero(cv2.medianBlur(m, 5) != m))
+
+
 def poses_close(a, b, tol: float = 0.5) -> bool:
     """Whether poses ``a`` and ``b`` differ by less than ``tol`` in every parameter (the roll,
     last, wrapped as :func:`poseflex_classic.flex.model.arm.wrap_angle` does). In plain Python: it runs
@@ -176,20 +244,25 @@ class SilhouetteSolver:
         A point counts as hidden by the model's own tube this far inside its silhouette.
     centre_weight, cap_weight : float
         Weights of the backbone-centre residuals and of the tip cap's (the edge points weigh 1).
-    rescan_bends : tuple of float
-        Values the distal bends restart from, around the best cold solution (empty: none).
-    skip_grid_px : float
+    rescan_bends : tuple of float, optional
+        Values the distal bends restart from, around the best cold solution (empty: none;
+        None: ``+-0.371 bend_limit``, +-0.7 rad at SPEC's default limit).
+    skip_grid_px : float, optional
         Without ``grid_first``: when the fit from the extra (skeleton) starts has an RMS residual
-        below this, the coarse grid of starts is skipped (0: never).
+        below this, the coarse grid of starts is skipped (0: never; None: ``0.025 radius_px``,
+        the scene's projected radius, :func:`~poseflex_classic.flex.fit.scales.scene_pixel_scales`).
     exact_cover : bool
         Decide which edge points the model's own tube hides from the model's silhouette
         (:meth:`covered`) rather than from capsules around the backbone.
     select_ratio : float
         Distinct basins whose cost is within this factor of the lowest are told apart by their
         rendered masks (:meth:`pixel_misfit`).
-    n_escalate, escalate_misfit : float
+    n_escalate, escalate_misfit, escalate_outline, escalate_rounds : float
         When the cold pick's rendered mask differs from the observed one in more than
-        ``escalate_misfit`` times the mask's area, ``n_escalate`` further grid starts are tried.
+        ``escalate_misfit`` times the mask's area or ``escalate_outline`` times its outline
+        pixels (:func:`boundary_pixels`; a right pose differs by about 0.3 of them on clean
+        masks), ``n_escalate`` further distinct table starts are tried, up to
+        ``escalate_rounds`` times, and the candidates' rendered masks pick.
     step_tol, cost_rtol : float
         The solver stops when the largest parameter step (rad) falls below ``step_tol`` or a
         step lowers the cost by less than ``cost_rtol`` times the cost. Loose values (1e-3)
@@ -198,8 +271,9 @@ class SilhouetteSolver:
     grid_first : bool
         Start the cold search from the coarse grid and try the extra starts only when that fits
         worse than ``skip_skeleton_px`` (the default); otherwise the extra starts come first.
-    skip_skeleton_px : float
-        With ``grid_first``: the RMS residual (px) below which the extra starts are not tried.
+    skip_skeleton_px : float, optional
+        With ``grid_first``: the RMS residual (px) below which the extra starts are not tried
+        (None: ``0.05 radius_px``).
     sdf_smooth_px : float
         Gaussian blur (px) of the mask's distance image (:func:`~poseflex_classic.flex.mask.smooth_distance`): without it a
         solve stops where the staircase of the mask's outline happens to stop it.
@@ -213,6 +287,18 @@ class SilhouetteSolver:
         is under 0.0015 degrees per radian of bend. (0.1 did the same on hidden bends but cost
         2 degrees of beta median on occluded masks, where the bend is seen only weakly.) 0 turns
         it off.
+    pad_px : int, optional
+        Padding of the distance images (px): points up to half of it beyond the image's edge
+        count one-sided (None: ``2 radius_px``, clipped to 16-128; 48 on the default scene).
+    grid_rolls, grid_first_bends, grid_distal_bends, grid_yaws : int, optional
+        Cells per parameter of the start table, which covers the whole pose space the arm's
+        limits allow (:meth:`_start_grid`): rolls over the circle, the first bend over
+        ``(0, bend_limit]`` (canonical form), each distal bend over ``+-bend_limit``, the yaw
+        over ``+-yaw_limit``; a start sits at each cell's centre. None for the distal bends:
+        7 for two segments, 5 for three or more.
+    cover_samples : int
+        Mask pixels whose cover by the tube also ranks the start table (:meth:`table_scores`;
+        0: the outline cost alone).
     """
 
     #: option name -> default (what :class:`SilhouetteFitEstimator` passes on)
@@ -226,18 +312,26 @@ class SilhouetteSolver:
         "cover_margin_px": 1.0,
         "centre_weight": 0.5,
         "cap_weight": 3.0,
-        "rescan_bends": (-0.7, 0.7),
-        "skip_grid_px": 0.6,
+        "rescan_bends": None,
+        "skip_grid_px": None,
         "exact_cover": True,
         "select_ratio": 1.6,
         "n_escalate": 8,
         "escalate_misfit": 0.08,
+        "escalate_outline": 0.7,
+        "escalate_rounds": 2,
         "step_tol": 1e-4,
         "cost_rtol": 0.0,
         "grid_first": True,
-        "skip_skeleton_px": 1.2,
+        "skip_skeleton_px": None,
         "sdf_smooth_px": 0.7,
         "bend_prior": 0.01,
+        "pad_px": None,
+        "grid_rolls": 16,
+        "grid_first_bends": 5,
+        "grid_distal_bends": None,
+        "grid_yaws": 3,
+        "cover_samples": 32,
     }
 
     def __init__(self, scene, **settings) -> None:
@@ -248,9 +342,12 @@ class SilhouetteSolver:
         self.scene = scene
         self.n = scene.arm.n_segments
         self._nq = self.n + 2
+        #: the scene's pixel scales (every pixel threshold is a multiple of these)
+        self.scales = scene_pixel_scales(scene)
         self._set_search(o)
         self._build_model(o)
         self._build_cover_tests()
+        self._build_table()
 
     # ------------------------------------------------------------------ set-up
 
@@ -273,19 +370,39 @@ class SilhouetteSolver:
             scale = np.full(self._nq, float(np.median(scale)))
         self.sigma_scale = np.broadcast_to(scale, (self._nq,)).copy()
         self.cover_margin_px = float(o["cover_margin_px"])
-        self.rescan_bends = tuple(float(b) for b in o["rescan_bends"])
-        self.skip_grid_px = float(o["skip_grid_px"])
+        r_px = self.scales.radius_px
+        arm = self.scene.arm
+        rescan = o["rescan_bends"]
+        if rescan is None:
+            rescan = (-0.371 * arm.bend_limit, 0.371 * arm.bend_limit)
+        self.rescan_bends = tuple(float(b) for b in rescan)
+        self.skip_grid_px = float(0.025 * r_px if o["skip_grid_px"] is None else o["skip_grid_px"])
         self.exact_cover = bool(o["exact_cover"])
         self.select_ratio = float(o["select_ratio"])
         self.n_escalate = int(o["n_escalate"])
         self.escalate_misfit = float(o["escalate_misfit"])
+        self.escalate_outline = float(o["escalate_outline"])
+        self.escalate_rounds = int(o["escalate_rounds"])
         self.step_tol = float(o["step_tol"])
         self.cost_rtol = float(o["cost_rtol"])
         self.grid_first = bool(o["grid_first"])
-        self.skip_skeleton_px = float(o["skip_skeleton_px"])
+        self.skip_skeleton_px = float(0.05 * r_px if o["skip_skeleton_px"] is None else o["skip_skeleton_px"])
+        pad = o["pad_px"]
+        self.pad_px = int(np.clip(2.0 * r_px, 16, 128)) if pad is None else int(pad)
+        if self.pad_px < 2:
+            raise ValueError(f"pad_px must be >= 2, got {self.pad_px}")
+        distal = o["grid_distal_bends"]
+        self._grid_cells = (
+            int(o["grid_rolls"]),
+            int(o["grid_first_bends"]),
+            int((7 if self.n == 2 else 5) if distal is None else distal),
+            int(o["grid_yaws"]),
+        )
+        self.cover_samples = int(o["cover_samples"])
+        if min(self._grid_cells) < 1:
+            raise ValueError(f"grid cells must be >= 1, got {self._grid_cells}")
         self.sdf_smooth_px = float(o["sdf_smooth_px"])
         self.bend_prior = float(o["bend_prior"])
-        arm = self.scene.arm
         self.lower = np.array([-arm.bend_limit] * self.n + [-arm.yaw_limit, -np.inf])
         self.upper = np.array([arm.bend_limit] * self.n + [arm.yaw_limit, np.inf])
         #: (G, n + 2) the coarse grid of cold starts
@@ -293,7 +410,7 @@ class SilhouetteSolver:
 
     def _build_model(self, o) -> None:
         """Compile the silhouette model (one pose and the grid's batch) and its evaluators."""
-        self.model = build_silhouette_model(self.scene, n_samples=o["n_samples"], n_batch=len(self.grid))
+        self.model = build_silhouette_model(self.scene, n_samples=o["n_samples"], n_batch=_BATCH)
         M = self.model.n_samples
         #: (3 M + 1,) weights of the residuals: centres, left and right edges, the tip cap
         self.weights = np.concatenate([np.full(M, o["centre_weight"]), np.ones(2 * M), [o["cap_weight"]]])
@@ -373,17 +490,115 @@ class SilhouetteSolver:
         return evaluate
 
     def _start_grid(self) -> np.ndarray:
-        n = self.n
-        rolls = np.linspace(-np.pi, np.pi, 16, endpoint=False)
-        b1 = (0.35, 0.85)
-        b2 = (-0.6, 0.0, 0.6) if n > 1 else (None,)
-        rows = []
-        for d in rolls:
-            for a in b1:
-                for b in b2:
-                    bends = [a] + ([b] * (n - 1) if b is not None else [])
-                    rows.append([*bends, 0.0, d])
-        return np.array(rows)
+        """``(G, n + 2)`` the start table's poses: cell centres over the limits' whole pose space.
+
+        The first bend covers ``(0, bend_limit]`` only: with the roll over the whole circle that
+        is every shape (SPEC section 3's canonical form). Rows run roll-major, then the bends
+        and the yaw, so neighbouring rows are neighbouring poses.
+        """
+        n_roll, n_first, n_distal, n_yaw = self._grid_cells
+        arm = self.scene.arm
+        B, Y = arm.bend_limit, arm.yaw_limit
+        rolls = np.linspace(-np.pi, np.pi, n_roll, endpoint=False)
+        first = B * (np.arange(n_first) + 0.5) / n_first
+        distal = B * (2.0 * np.arange(n_distal) + 1.0 - n_distal) / n_distal
+        yaws = Y * (2.0 * np.arange(n_yaw) + 1.0 - n_yaw) / n_yaw
+        axes = [rolls, first] + [distal] * (self.n - 1) + [yaws]
+        mesh = np.meshgrid(*axes, indexing="ij")
+        cols = [m.ravel() for m in mesh]
+        return np.column_stack([*cols[1:], cols[0]])
+
+    def _table_key(self) -> str:
+        sc, cam = self.scene, self.scene.camera
+        arm = sc.arm
+        arm_v = np.array(
+            [arm.proximal_length, arm.tip_length, arm.radius, arm.bend_limit, arm.yaw_limit, *arm.segment_lengths]
+        )
+        parts = [np.asarray(cam.K, float), np.asarray(cam.dist, float), np.array([cam.width, cam.height], float)]
+        parts += [np.asarray(sc.T_cam_robot, float), arm_v, self.grid, np.asarray(self.weights, float)]
+        parts += [np.array([self.model.n_samples, self.pad_px, self.cover_margin_px], float)]
+        return cache_key(*(p.tobytes() for p in parts), versions=(_TABLE_VERSION,))
+
+    def _build_table(self) -> None:
+        """The start table: the grid's projected points and cover flags (once per scene, cached).
+
+        Per frame only the distance look-ups remain (:func:`~poseflex_classic.flex.fit._kernel.table_costs`).
+        The arrays are kept in the user's private cache (:mod:`poseflex_classic._cache`) as
+        ``.npy`` files loaded without pickle; a file there that is not the user's own, or does
+        not have the table's shape, is computed again.
+        """
+        G, P, M = len(self.grid), self.model.n_points, self.model.n_samples
+        shapes = {
+            "uv": ((2 * P, G), np.float64),
+            "half": ((M, G), np.float64),
+            "add": ((P, G), np.float64),
+            "flags": ((P, G), np.uint8),
+        }
+        folder = cache_dir("fit-tables")
+        key = self._table_key()
+        paths = {k: folder / f"{key}_{k}.npy" for k in shapes} if folder is not None else {}
+        table = {}
+        if paths and all(trusted_file(p) for p in paths.values()):
+            try:
+                table = {k: np.load(paths[k], allow_pickle=False) for k in shapes}
+            except (OSError, ValueError):
+                table = {}
+            if any(table[k].shape != shp or table[k].dtype != dt for k, (shp, dt) in shapes.items() if k in table):
+                table = {}
+        if not table:
+            uv = np.empty((2 * P, G))
+            half = np.empty((M, G))
+            for k in range(0, G, _BATCH):
+                chunk = self.grid[k : k + _BATCH]
+                m = len(chunk)
+                if m < _BATCH:
+                    chunk = np.vstack([chunk, np.repeat(chunk[-1:], _BATCH - m, axis=0)])
+                u, h = self._evaluate_batch(chunk)
+                uv[:, k : k + m] = u[:, :m]
+                half[:, k : k + m] = h[:, :m]
+            add, flags = _k.table_flags(uv, half, self._W, self._H, float(self.pad_px), self.cover_margin_px)
+            table = {"uv": uv, "half": half, "add": add, "flags": flags}
+            for k, p in paths.items():
+                part = p.with_name(f".{p.name}.{os.getpid()}.part")
+                try:
+                    with open(part, "wb") as fh:
+                        np.save(fh, table[k], allow_pickle=False)
+                    os.replace(part, p)
+                except OSError as exc:
+                    warnings.warn(f"fit: cannot cache the start table in {folder}: {exc}", RuntimeWarning, stacklevel=2)
+                    break
+        self._table = tuple(np.ascontiguousarray(table[k]) for k in ("uv", "add", "flags"))
+        self._table_half = np.ascontiguousarray(table["half"])
+
+    def table_costs(self, sdf, *, far_px: float | None = None) -> np.ndarray:
+        """``(G,)`` costs of the start table's poses (:attr:`grid`) on ``sdf``, from the table's
+        cached points.
+
+        With ``far_px=0`` these are what :meth:`score_poses` gives. By default (None: half of
+        ``pad_px``) a point beyond the image's margin costs as a residual of ``pad_px / 2``, as
+        if it lay just beyond the margin: otherwise a pose that leaves the view (every point
+        charged only ``huber_px^2 / 2``) would rank above every pose in it.
+        """
+        uv, add, flags = self._table
+        far = 0.5 * self.pad_px if far_px is None else float(far_px)
+        return _k.table_costs(uv, add, flags, sdf, self._w, self.huber_px, float(self.pad_px), far)
+
+    def table_scores(self, sdf, obs=None) -> np.ndarray:
+        """``(G,)`` the start table's ranking scores: :meth:`table_costs` plus, with the mask
+        ``obs``, the cost of the mask's pixels the pose's tube leaves uncovered
+        (:func:`~poseflex_classic.flex.fit._kernel.table_cover_costs` on ``cover_samples``
+        pixels spread over the mask, each weighing ``2 n_samples / cover_samples``, as much in
+        all as the outline's edge points)."""
+        costs = self.table_costs(sdf)
+        if obs is None or self.cover_samples <= 0:
+            return costs
+        v, u = np.nonzero(obs)
+        if len(u) == 0:
+            return costs
+        idx = np.linspace(0, len(u) - 1, min(self.cover_samples, len(u))).round().astype(np.int64)
+        samples = np.column_stack([u[idx], v[idx]]).astype(np.float64)
+        w = 2.0 * self.model.n_samples / len(idx)
+        return costs + _k.table_cover_costs(self._table[0], self._table_half, samples, w, self.huber_px)
 
     # ------------------------------------------------------------------ residuals
 
@@ -445,7 +660,7 @@ class SilhouetteSolver:
         if covered is None:
             covered = self._covered_exact(q, x) if self.exact_cover else self._covered_capsules(x)
         res, J, act = _k.residuals(
-            x, self._nq, self.model.n_samples, sdf, covered, self._W, self._H, float(_PAD), self.r2_max
+            x, self._nq, self.model.n_samples, sdf, covered, self._W, self._H, float(self.pad_px), self.r2_max
         )
         return res, J, act, covered, x
 
@@ -467,7 +682,7 @@ class SilhouetteSolver:
                 chunk = np.vstack([chunk, np.repeat(chunk[-1:], B - m, axis=0)])
             uvf, half = self._evaluate_batch(chunk)
             cost = _k.batch_costs(
-                uvf, half, sdf, self._w, self.huber_px, self._W, self._H, float(_PAD), self.cover_margin_px
+                uvf, half, sdf, self._w, self.huber_px, self._W, self._H, float(self.pad_px), self.cover_margin_px
             )
             costs[k : k + m] = cost[:m]
         return costs
@@ -486,7 +701,7 @@ class SilhouetteSolver:
         ----------
         q0 : (n + 2,) array_like
             The start (clipped to the pose limits).
-        sdf : (H + 2 PAD_PX, W + 2 PAD_PX) float32 ndarray
+        sdf : (H + 2 pad_px, W + 2 pad_px) float32 ndarray
             A distance image (:meth:`distance_image`, :meth:`local_distance_image`).
         max_iter : int, optional
             Iterations per pass (``max_iter`` of the solver; :data:`SHORT_ITER` for a short run).
@@ -593,12 +808,13 @@ class SilhouetteSolver:
     def distance_image(self, obs) -> np.ndarray:
         """The whole padded distance image of the cleaned mask ``obs``, unsmoothed: what the
         cold search scores (poses far from the mask too)."""
-        return mask_signed_distance(obs)
+        return mask_signed_distance(obs, pad=self.pad_px)
 
     def local_distance_image(self, obs) -> np.ndarray:
         """The distance image of ``obs`` cropped to the mask and smoothed (``sdf_smooth_px``):
         exact near the mask, where a warm solve stays."""
-        return signed_distance_crop(obs, pad=_PAD, smooth_px=self.sdf_smooth_px)
+        margin = max(4, round(self.scales.radius_px))
+        return signed_distance_crop(obs, pad=self.pad_px, margin=margin, smooth_px=self.sdf_smooth_px)
 
     def refine(self, sol: FitSolution, sdf) -> FitSolution:
         """A full solve from the end of ``sol`` (a short run), or ``sol`` when that is not cheaper."""
@@ -609,10 +825,11 @@ class SilhouetteSolver:
         """A short run (:data:`SHORT_ITER` iterations) from every start."""
         return [self.solve(s, sdf, max_iter=SHORT_ITER) for s in starts]
 
-    def grid_starts(self, sdf, k: int, *, avoid: Sequence = ()) -> list[np.ndarray]:
-        """The ``k`` best distinct poses of the coarse grid on ``sdf``, best first, none within
-        0.5 rad (every parameter) of another or of a pose of ``avoid``."""
-        costs = self.score_poses(self.grid, sdf)
+    def grid_starts(self, sdf, k: int, *, avoid: Sequence = (), obs=None) -> list[np.ndarray]:
+        """The ``k`` best distinct poses of the start table on ``sdf`` (:meth:`table_scores`, with
+        the mask ``obs`` when given), best first, none within 0.5 rad (every parameter) of
+        another or of a pose of ``avoid``."""
+        costs = self.table_scores(sdf, obs)
         picked = []
         for j in np.argsort(costs):
             g = self.grid[j]
@@ -639,7 +856,7 @@ class SilhouetteSolver:
                 break
         return finished
 
-    def cold_search(self, obs, *, extra_starts: Callable[[], list] | None = None) -> FitSolution:
+    def cold_search(self, obs, *, extra_starts: Callable[[], list] | None = None, sdf=None) -> FitSolution:
         """The cold search on the mask's distance image, its pick polished on the smoothed one.
 
         Parameters
@@ -649,6 +866,8 @@ class SilhouetteSolver:
         extra_starts : callable, optional
             Returns further starts (``(n + 2,)`` arrays; the skeleton estimator's, say); called
             only when the search needs them (see ``grid_first``).
+        sdf : ndarray, optional
+            ``obs``'s :meth:`distance_image`, when the caller has it already.
 
         Returns
         -------
@@ -658,17 +877,17 @@ class SilhouetteSolver:
         The search (grid, extra starts, rescans, escalation) was tuned on the unsmoothed image,
         and smoothing changes which basins its short runs reach; the final solve from its pick
         on the smoothed image (:func:`~poseflex_classic.flex.mask.smooth_distance`, the mask's box
-        grown by ``PAD_PX``) takes the pose to the bottom of its valley. That solve also carries
+        grown by ``pad_px``) takes the pose to the bottom of its valley. That solve also carries
         the bends' prior (``bend_prior``); with neither smoothing nor prior the pick is returned
         as it is.
         """
-        sdf = self.distance_image(obs)
+        sdf = self.distance_image(obs) if sdf is None else sdf
         pick = self._cold(sdf, obs, extra_starts or list)
         found = _mask_box(obs, 0)
         if found is None or (self.sdf_smooth_px <= 0 and self.bend_prior <= 0):
             return pick
         _, (r0, r1, c0, c1) = found
-        box = (r0, r1 + 1 + 2 * _PAD, c0, c1 + 1 + 2 * _PAD)  # in the padded image
+        box = (r0, r1 + 1 + 2 * self.pad_px, c0, c1 + 1 + 2 * self.pad_px)  # in the padded image
         fin = self.solve(pick.q, smooth_distance(sdf, self.sdf_smooth_px, box), prior=True)
         return fin if np.isfinite(fin.cost) else pick
 
@@ -683,7 +902,7 @@ class SilhouetteSolver:
         starts = None
         if self.grid_first:
             # the grid's starts first: when their best fits well, the extra starts are not needed
-            starts = self.grid_starts(sdf, self.n_starts + self.n_escalate)
+            starts = self.grid_starts(sdf, self.n_starts + self.n_escalate, obs=obs)
             finished = self.refine_distinct(self.short_runs(starts[: self.n_starts], sdf), sdf)
             if min(finished, key=lambda r: r.cost).rms_px >= self.skip_skeleton_px:
                 finished += self.refine_distinct(self.short_runs(extra_starts(), sdf), sdf)
@@ -696,22 +915,34 @@ class SilhouetteSolver:
                 if fin.rms_px < self.skip_grid_px:
                     finished = [fin]
             if not finished:
-                starts = self.grid_starts(sdf, self.n_starts + self.n_escalate)
+                starts = self.grid_starts(sdf, self.n_starts + self.n_escalate, obs=obs)
                 finished = self.refine_distinct(sk_runs + self.short_runs(starts[: self.n_starts], sdf), sdf)
         best = min(finished, key=lambda r: r.cost)
         pick = self._select(finished + self._rescan_bends(best, sdf), obs)
         if self.n_escalate <= 0:
             return pick
-        misfit = self.pixel_misfit(pick.q, obs) if pick.misfit is None else pick.misfit
-        if misfit <= self.escalate_misfit * obs.sum():
-            return pick
-        more = starts[self.n_starts :] if starts is not None else self.grid_starts(sdf, self.n_starts + self.n_escalate)
-        runs = self.short_runs(more, sdf)
-        extra = self.refine_distinct([r for r in runs if not _close(r.q, pick.q, 0.05)], sdf)
-        if not extra:
-            return pick
-        best = min(extra, key=lambda r: r.cost)
-        return self._select([pick, *extra, *self._rescan_bends(best, sdf)], obs)
+        limit = min(self.escalate_misfit * obs.sum(), self.escalate_outline * boundary_pixels(obs))
+        tried = [] if starts is None else list(starts[: self.n_starts])
+        more = None if starts is None else starts[self.n_starts :]
+        for _round in range(max(self.escalate_rounds, 1)):
+            misfit = self.pixel_misfit(pick.q, obs) if pick.misfit is None else pick.misfit
+            pick = dataclasses.replace(pick, misfit=misfit)
+            if misfit <= limit:
+                return pick
+            if more is None:
+                more = self.grid_starts(sdf, self.n_escalate, avoid=[*tried, pick.q], obs=obs)
+            if not more:
+                return pick
+            tried += list(more)
+            runs = self.short_runs(more, sdf)
+            more = None
+            extra = self.refine_distinct([r for r in runs if not _close(r.q, pick.q, 0.05)], sdf)
+            if not extra:
+                continue
+            best = min(extra, key=lambda r: r.cost)
+            # the pick's own render is poor: the rendered masks judge, not the outline cost
+            pick = self._select([pick, *extra, *self._rescan_bends(best, sdf)], obs, ratio=np.inf)
+        return pick
 
     def _rescan_bends(self, best: FitSolution, sdf) -> list[FitSolution]:
         """Solutions with the distal bends restarted from a few values across their range.
@@ -742,7 +973,7 @@ class SilhouetteSolver:
             out.append(self.refine(r, sdf))
         return out
 
-    def _select(self, cands: list[FitSolution], obs) -> FitSolution:
+    def _select(self, cands: list[FitSolution], obs, ratio: float | None = None) -> FitSolution:
         """The candidate whose rendered mask matches ``obs`` best, among those whose outline cost
         is within ``select_ratio`` of the lowest, with its ``misfit`` (None when there was no
         choice).
@@ -752,14 +983,15 @@ class SilhouetteSolver:
         them apart, since it also counts the area the outline points do not sample.
         """
         c0 = min(c.cost for c in cands)
-        near = [c for c in cands if c.cost <= self.select_ratio * c0]
+        ratio = self.select_ratio if ratio is None else ratio
+        near = [c for c in cands if c.cost <= ratio * c0]
         distinct = []
         for c in sorted(near, key=lambda r: r.cost):
             if not any(_close(c.q, d.q, 0.02) for d in distinct):
                 distinct.append(c)
         if len(distinct) == 1 or obs is None:
             return dataclasses.replace(distinct[0], misfit=None)
-        scores = [self.pixel_misfit(c.q, obs) for c in distinct]
+        scores = [self.pixel_misfit(c.q, obs) if c.misfit is None else c.misfit for c in distinct]
         k = int(np.argmin(scores))
         return dataclasses.replace(distinct[k], misfit=scores[k])
 
@@ -779,6 +1011,20 @@ class SilhouetteSolver:
         inside = np.ascontiguousarray(obs[v0:v1, u0:u1]).view(np.uint8)
         diff = cv2.sumElems(cv2.absdiff(small, inside * np.uint8(255)))[0]
         return diff / 255.0 + float(np.count_nonzero(obs) - np.count_nonzero(inside))
+
+    def far_misfit(self, q, obs, sdf, band_px: float) -> float:
+        """Pixels where the mask rendered at ``q`` and ``obs`` disagree farther than ``band_px``
+        from ``obs``'s outline (``sdf`` its :meth:`distance_image`): boundary noise moves the
+        outline by a pixel or two, a wrong pose leaves or adds whole pieces of arm."""
+        obs = np.asarray(obs, dtype=bool)
+        p = self.pad_px
+        far = np.abs(sdf[p : p + obs.shape[0], p : p + obs.shape[1]]) > band_px
+        small, (v0, v1, u0, u1) = render_coverage_box(self.scene, q, supersample=2, n_rim=24, step_mm=0.5)
+        if small is None:
+            return float(np.count_nonzero(obs & far))
+        diff = (small >= 128) != obs[v0:v1, u0:u1]
+        inside = int(np.count_nonzero(obs[v0:v1, u0:u1] & far[v0:v1, u0:u1]))
+        return float(np.count_nonzero(diff & far[v0:v1, u0:u1]) + np.count_nonzero(obs & far) - inside)
 
     def sigma(self, sol: FitSolution) -> np.ndarray:
         """One-sigma per parameter (rad) from the Gauss-Newton curvature at the solution, times
@@ -803,6 +1049,133 @@ class SilhouetteSolver:
         loose = np.any(np.abs(V[:, ~seen]) > 0.1, axis=1)  # a share in an unconstrained direction
         d[loose] = np.inf
         return self.sigma_scale * np.sqrt(np.where(d > 0, d, np.inf))
+
+    def judge(
+        self,
+        sol: FitSolution,
+        obs,
+        sdf,
+        *,
+        poor_fit_misfit: float = 1.0,
+        probe_sigma: float = 0.03,
+        spread_min: float = 0.15,
+        n_probe: int = 41,
+    ) -> FitJudgement:
+        """The row's status and one-sigma for solution ``sol`` of the cleaned mask ``obs``.
+
+        Parameters
+        ----------
+        sol : FitSolution
+            With its sigma (:meth:`with_sigma`) or without (then computed here).
+        obs : (H, W) bool ndarray
+        sdf : ndarray
+            The distance image ``sol`` was solved on (:meth:`distance_image`).
+        poor_fit_misfit : float
+            ``poor-fit`` when the render and the mask differ, farther than the noise band
+            ``1.5 + 2 rms_px`` from the mask's outline (:meth:`far_misfit`), in more pixels than
+            this many times ``radius_px^2 + 0.05`` outline pixels (:func:`boundary_pixels`):
+            about a tube's diameter of arm added or missing. A right pose's render differs
+            from the mask within the band only.
+        probe_sigma : float
+            A parameter whose sigma exceeds this (rad), or is not finite, is probed: the
+            coarse cost (:meth:`score_poses`) over ``n_probe`` values across its whole range,
+            the others held; the width ``W`` of the run of values around the solution's whose
+            cost stays within the noise of the solution's is the range the mask allows.
+        spread_min : float
+            A probed range wider than this (rad) makes the row ``uncertain``, with the
+            parameter's sigma at least ``W / sqrt(12)``.
+        """
+        sigma = self.sigma(sol) if sol.sigma is None else np.asarray(sol.sigma, dtype=float)
+        std = sigma.copy()
+        band = 1.5 + 2.0 * (sol.rms_px if np.isfinite(sol.rms_px) else 0.0)
+        misfit = self.far_misfit(sol.q, obs, sdf, band)
+        tol = poor_fit_misfit * (self.scales.radius_px**2 + 0.05 * boundary_pixels(obs))
+        spread = np.zeros(self._nq)
+        loose = False
+        probe = [j for j in range(self._nq) if not (np.isfinite(sigma[j]) and sigma[j] <= probe_sigma)]
+        if probe:
+            q = np.asarray(sol.q, dtype=float)
+            rows, spans = [q], []
+            for j in probe:
+                lo, hi = (self.lower[j], self.upper[j]) if j < self._nq - 1 else (q[j] - np.pi, q[j] + np.pi)
+                v = np.linspace(lo, hi, n_probe)
+                Q = np.repeat(q[None], n_probe, axis=0)
+                Q[:, j] = v
+                rows.extend(Q)
+                spans.append(v)
+            c = self.score_poses(np.array(rows), sdf)
+            c0, c = c[0], c[1:].reshape(len(probe), n_probe)
+            allow = c0 * 1.2 + 2.0 * self.huber_px**2
+            for k, j in enumerate(probe):
+                v, ok = spans[k], c[k] <= allow
+                i0 = int(np.argmin(np.abs(v - q[j])))
+                a = b = i0
+                while a > 0 and ok[a - 1]:
+                    a -= 1
+                while b < n_probe - 1 and ok[b + 1]:
+                    b += 1
+                step = v[1] - v[0]
+                w = float(v[b] - v[a] + step)
+                spread[j] = w
+                floor = w / math.sqrt(12.0)
+                if w > spread_min:
+                    loose = True
+                    std[j] = max(std[j], floor) if np.isfinite(std[j]) else floor
+                elif not np.isfinite(std[j]):
+                    std[j] = floor
+        # the weakest direction of the curvature: bends that trade off (a distal pair bending
+        # against each other) render alike although each alone is seen
+        v, sigma_w = self._weak_direction(sol)
+        if v is not None and sigma_w > probe_sigma:
+            q = np.asarray(sol.q, dtype=float)
+            reach = float(self.upper[0] - self.lower[0])
+            t = np.linspace(-reach, reach, 2 * n_probe - 1)
+            Q = np.clip(q[None] + t[:, None] * v[None], self.lower, self.upper)
+            c = self.score_poses(np.vstack([q[None], Q]), sdf)
+            ok = c[1:] <= c[0] * 1.05 + 0.5 * self.huber_px**2
+            i0 = n_probe - 1
+            a = b = i0
+            while a > 0 and ok[a - 1]:
+                a -= 1
+            while b < len(t) - 1 and ok[b + 1]:
+                b += 1
+            # the coarse cost is blind to what its points do not sample: each end must also
+            # render the mask to within a quarter of the poor-fit limit, else it moves halfway in
+            for _ in range(3):
+                if a == i0 or self.far_misfit(Q[a], obs, sdf, band) <= 0.25 * tol:
+                    break
+                a = (a + i0) // 2
+            for _ in range(3):
+                if b == i0 or self.far_misfit(Q[b], obs, sdf, band) <= 0.25 * tol:
+                    break
+                b = (b + i0 + 1) // 2
+            d = np.abs(Q[b] - Q[a]) + np.abs(v) * (t[1] - t[0])  # per parameter, clipped moves
+            if float(np.max(d)) > spread_min:
+                for j in np.flatnonzero(d > spread_min):
+                    loose = True
+                    spread[j] = max(spread[j], d[j])
+                    std[j] = max(std[j], d[j] / math.sqrt(12.0)) if np.isfinite(std[j]) else d[j] / math.sqrt(12.0)
+        status = POOR_FIT if misfit > tol else (UNCERTAIN if loose else OK)
+        return FitJudgement(status, std, float(misfit), float(tol), spread)
+
+    def _weak_direction(self, sol: FitSolution):
+        """The unit step (rad) along which the solution's Gauss-Newton curvature is least, in the
+        bends and the yaw, and the (scaled) one-sigma along it; ``(None, 0)`` without one."""
+        res, J, act = sol.residuals, sol.jacobian, sol.active
+        c = self.huber_px
+        a = np.abs(res)
+        wr = self._w * act * np.where(a <= c, 1.0, c / np.maximum(a, 1e-12))
+        k = self._nq - 1  # not the roll: its range is the circle, probed above
+        A = (J[:, :k] * wr[:, None]).T @ J[:, :k]
+        if not np.all(np.isfinite(A)):
+            return None, 0.0
+        lam, V = np.linalg.eigh(A)
+        v = np.zeros(self._nq)
+        v[:k] = V[:, 0]
+        dof = max(act.sum() - self._nq, 1.0)
+        s2 = float(np.sum(wr * res**2) / dof)
+        sig = math.sqrt(s2 / lam[0]) if lam[0] > 1e-12 * max(lam[-1], 1e-300) else math.inf
+        return v, float(np.median(self.sigma_scale)) * sig
 
     def with_sigma(self, sol: FitSolution) -> FitSolution:
         """``sol`` with its :attr:`~FitSolution.sigma` (:meth:`sigma`)."""

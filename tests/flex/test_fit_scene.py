@@ -1,0 +1,105 @@
+"""The fit on any scene: the start table over the joint limits, its private cache, the honest
+row statuses (SPEC section 5) and colour frames without masks."""
+
+import os
+
+import numpy as np
+import pytest
+
+from poseflex_classic.estimators import FlexFrame
+from poseflex_classic.flex.fit.estimator import SilhouetteFitEstimator
+from poseflex_classic.flex.fit.solver import SilhouetteSolver, boundary_pixels
+from poseflex_classic.flex.mask import clean_mask
+from poseflex_classic.flex.model.arm import ArmConfig
+from poseflex_classic.flex.model.scene import default_scene
+from poseflex_classic.flex.sim.render import render_mask
+from poseflex_classic.flex.sim.simulate import simulate_frames
+
+SCENE = default_scene()
+
+
+@pytest.fixture(scope="module")
+def est():
+    return SilhouetteFitEstimator(SCENE, use_skeleton=False)
+
+
+def _limited_scene(bend_limit, yaw_limit):
+    a = SCENE.arm
+    arm = ArmConfig(
+        segment_lengths=a.segment_lengths,
+        proximal_length=a.proximal_length,
+        tip_length=a.tip_length,
+        radius=a.radius,
+        bend_limit=bend_limit,
+        yaw_limit=yaw_limit,
+    )
+    return SCENE.replace(arm=arm)
+
+
+def test_table_costs_are_the_batched_costs_of_the_grid(est):
+    s = est.solver
+    sdf = s.distance_image(clean_mask(render_mask(SCENE, np.array([0.6, -0.4, 0.1, 1.0]))))
+    np.testing.assert_allclose(s.table_costs(sdf, far_px=0.0), s.score_poses(s.grid, sdf), rtol=1e-12, atol=1e-9)
+
+
+def test_the_start_table_spans_the_scene_limits_not_a_simulator_range():
+    s = SilhouetteSolver(_limited_scene(1.2, 0.4))
+    bends, yaw = s.grid[:, :2], s.grid[:, 2]
+    assert np.all(np.abs(bends) <= 1.2) and bends[:, 0].min() > 0.0
+    assert bends[:, 0].max() > 0.9 and bends[:, 1].min() < -0.9 and bends[:, 1].max() > 0.9
+    assert np.all(np.abs(yaw) <= 0.4) and np.abs(yaw).max() > 0.2
+
+
+def test_a_planted_table_in_the_cache_is_refused(tmp_path, monkeypatch):
+    root = tmp_path / "cache"
+    monkeypatch.setenv("POSEFLEX_CACHE", str(root))
+    scene = _limited_scene(1.5, 0.5)
+    first = SilhouetteSolver(scene)
+    files = sorted((root / "fit-tables").glob("*_uv.npy"))
+    assert len(files) == 1 and (files[0].stat().st_mode & 0o022) == 0
+    good = np.load(files[0], allow_pickle=False)
+    np.testing.assert_array_equal(good, first._table[0])
+    # another user's (here: a world-writable) file of the right name and shape is not loaded
+    planted = np.zeros_like(good)
+    np.save(files[0], planted, allow_pickle=False)
+    os.chmod(files[0], 0o666)
+    again = SilhouetteSolver(scene)
+    np.testing.assert_array_equal(again._table[0], good)
+
+
+def test_a_mask_no_pose_explains_is_poor_fit_with_a_pose(est):
+    a = render_mask(SCENE, np.array([0.7, 0.5, 0.2, 0.3]))
+    b = render_mask(SCENE, np.array([0.9, -0.6, -0.2, 2.6]))
+    r = est.estimate(FlexFrame("two", mask=a | b))
+    assert r.has_pose and r.status == "poor-fit", r.status
+    assert r.extras["misfit_px"] > r.extras["misfit_tol_px"]
+    # the arm's own mask is not
+    r1 = est.estimate(FlexFrame("one", mask=a))
+    assert r1.status == "ok" and r1.extras["misfit_px"] < 0.5 * boundary_pixels(a)
+
+
+def test_a_wrong_pose_is_judged_poor_fit(est):
+    s = est.solver
+    obs = clean_mask(render_mask(SCENE, np.array([0.7, 0.5, 0.2, 0.3])))
+    sdf = s.distance_image(obs)
+    right = s.judge(s.solve(np.array([0.7, 0.5, 0.2, 0.3]), sdf), obs, sdf)
+    wrong = s.judge(s.solve(np.array([0.7, 0.5, 0.2, 1.9]), sdf, max_iter=1), obs, sdf)
+    assert right.status == "ok" and wrong.status == "poor-fit"
+    assert wrong.misfit_px > wrong.misfit_tol_px > right.misfit_px
+
+
+def test_a_colour_frame_without_mask_is_segmented(est):
+    f = next(simulate_frames(SCENE, group="G3", n=1, seed=5))
+    r = est.estimate(FlexFrame("c", image=f.image))
+    assert r.has_pose, r.status
+    r_mask = est.estimate(FlexFrame("m", mask=f.mask))
+    err = np.degrees(np.abs(r.pose.as_array() - r_mask.pose.as_array()))
+    assert err[0] < 5.0 and err[2] < 5.0, err
+
+
+def test_scene_scales_set_the_pixel_thresholds(est):
+    r_px = est.solver.scales.radius_px
+    assert est.min_area_px == pytest.approx(0.25 * r_px**2)
+    assert est.solver.pad_px == int(np.clip(2 * r_px, 16, 128))
+    small = SilhouetteFitEstimator(SCENE, use_skeleton=False, min_area_px=10, pad_px=20)
+    assert small.min_area_px == 10 and small.solver.pad_px == 20
