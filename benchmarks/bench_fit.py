@@ -93,6 +93,8 @@ def main():
         q, s = fit_result_arrays(res, 4)
         print(format_flex_table(summarize_flex(truth, q), title=f"-- fit, {label} --"))
         print(f"cold: {fmt_ms(ms)}")
+        counts = {st: sum(r.status == st for r in res) for st in dict.fromkeys(r.status for r in res)}
+        print("status: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
         frac = within_sigma(truth, q, s)
         print(
             "within 1 sigma (alpha beta gamma delta): " + " ".join(f"{100 * x:.0f}%" for x in frac)
@@ -141,7 +143,7 @@ def main():
         for f in frames:
             r = fit.estimate(FlexFrame(f.name, mask=f.mask), init=prev)
             out.append(r)
-            if r.ok:
+            if r.has_pose:  # an uncertain or poor-fit pose is still the best start there is
                 prev = r.pose
         times.append(1000 * (time.process_time() - t0) / T)
         if k == 0:
