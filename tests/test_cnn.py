@@ -273,9 +273,20 @@ def test_cli_train_estimate(tmp_path, capsys):
     lines = out.read_text().splitlines()
     assert lines[0] == "frame,q_1,q_2,q_3,ee_x,ee_y,ee_z,markers,status"
     assert len(lines) == 9 and all(line.endswith(",0,ok") for line in lines[1:])
+    # the MLPs refitted on the same frames, the CNNs kept, the file a quarter of the size
+    w2 = tmp_path / "w2.pt"
+    argv = ["train", "cnn", "--data", str(data), "--out", str(w2), "--refit-mlp", str(w)]
+    assert main([*argv, "--mlp-epochs", "3", "--storage", "int8", "--no-progress"]) == 0
+    from poseflex_classic.cnn.train import CNNModel
+
+    a, b = CNNModel.load(w), CNNModel.load(w2)
+    assert b.config["train"]["mlp_epochs"] == 3 and b.config["cnn_from"]["train"]["mlp_epochs"] == 2
+    assert w2.stat().st_size < 0.3 * w.stat().st_size
+    wa, wb = a.classifiers[0].head[0].weight.detach(), b.classifiers[0].head[0].weight.detach()
+    assert torch.allclose(wa, wb, atol=float(wa.abs().max()) / 254 + 1e-7)
     capsys.readouterr()
-    assert main(["estimate", "markers", str(data), "--method", "cnn"]) == 2
-    assert "--weights" in capsys.readouterr().err
+    assert main([*argv, "--step-deg", "10"]) == 2
+    assert "--step-deg" in capsys.readouterr().err
 
 
 def test_missing_torch_is_one_line_exit_2(monkeypatch, tmp_path, capsys):
@@ -299,3 +310,80 @@ def test_missing_torch_is_one_line_exit_2(monkeypatch, tmp_path, capsys):
 
     text = cnn_section(quick=True, progress=False).splitlines()
     assert len(text) == 2 and "skipped" in text[1] and "torch" in text[1]
+
+
+def test_augment_batch_perturbs_each_image_within_its_ranges():
+    from poseflex_classic.cnn.train import augment_batch
+
+    rng = np.random.default_rng(0)
+    x = torch.from_numpy(rng.uniform(60, 180, (8, 3, 32, 32)).astype(np.float32))
+    g = torch.Generator().manual_seed(0)
+    y = augment_batch(x, generator=g)
+    assert y.shape == x.shape and float(y.min()) >= 0 and float(y.max()) <= 255
+    # reproducible from the generator, different per image
+    assert torch.equal(y, augment_batch(x, generator=torch.Generator().manual_seed(0)))
+    d = (y - x).mean(dim=(1, 2, 3))
+    assert float(d.abs().max()) <= 20 + 3  # the brightness range, plus the shift's and blur's change of mean
+    assert len(set(np.round(d.numpy(), 3))) == 8
+    # with every range closed it is the identity
+    off = {"brightness": 0.0, "contrast": (1.0, 1.0), "noise": (0.0, 0.0), "blur_p": 0.0, "shift": 0}
+    assert torch.allclose(augment_batch(x, generator=g, ranges=off), x, atol=1e-4)
+    # a shift alone moves a bright square by at most 4 px and keeps it whole
+    sq = torch.zeros(1, 3, 32, 32)
+    sq[..., 12:20, 12:20] = 200.0
+    s = augment_batch(sq, generator=torch.Generator().manual_seed(3), ranges={**off, "shift": 4})
+    rows, cols = torch.nonzero(s[0, 0] > 100, as_tuple=True)
+    assert len(rows) == 64 and abs(int(rows.min()) - 12) <= 4 and abs(int(cols.min()) - 12) <= 4
+    # blur alone spreads the square's edge
+    b = augment_batch(sq, generator=g, ranges={**off, "blur_p": 1.0, "blur_sigma": (1.0, 1.0)})
+    assert 0 < float(b[0, 0, 16, 11]) < 100 and float(b[0, 0, 16, 16]) > 150
+
+
+def test_augmented_training_records_its_ranges(frames):
+    from poseflex_classic.cnn.train import AUGMENT, TrainConfig, train_cnn
+
+    robot, images, q = frames
+    model, hist = train_cnn(images, q, robot, TrainConfig(epochs=2, batch=4, mlp_epochs=2, augment=True, seed=0))
+    assert model.config["train"]["augment"] is True and model.config["augment_ranges"] == AUGMENT
+    assert all(np.isfinite(h).all() for h in hist["cnn_loss"])
+
+
+def test_int8_and_float16_storage_keep_the_predictions(tiny_model, frames, tmp_path):
+    from poseflex_classic.cnn.train import CNNModel
+
+    _, images, _ = frames
+    ref = tiny_model.predict(images[:6])
+    sizes = {}
+    for storage in ("float32", "float16", "int8"):
+        path = tiny_model.save(tmp_path / f"{storage}.pt", storage=storage)
+        sizes[storage] = path.stat().st_size
+        got = CNNModel.load(path).predict(images[:6])
+        assert np.abs(got["q"] - ref["q"]).max() < np.deg2rad(0.5), storage
+    assert sizes["int8"] < 0.3 * sizes["float32"] and sizes["float16"] < 0.55 * sizes["float32"]
+    with pytest.raises(ValueError, match="storage"):
+        tiny_model.save(tmp_path / "x.pt", storage="int4")
+
+
+def test_shipped_weights_load_and_predict_rendered_frames():
+    """The weights in the package: read with weights_only, and close on frames they never saw."""
+    from poseflex_classic.cnn.estimator import CNNEstimator, shipped_weights
+    from poseflex_classic.markers.dataset import trajectory
+    from poseflex_classic.markers.estimator import MarkerFrame
+    from poseflex_classic.markers.render import MarkerRenderer
+
+    path = shipped_weights()
+    assert path.stat().st_size < 5e6  # small enough for the wheel
+    robot = default_robot(10.0, 700.0, known_base=True)
+    renderer = MarkerRenderer(robot)
+    est = CNNEstimator(robot.replace(T_cam_base=None))
+    assert est.model.config["train"]["augment"] is True and est.model.config["train"]["epochs"] == 100
+    rng = np.random.default_rng(12345)
+    for j, exp in enumerate(("j1", "j2", "j3")):  # the paper's protocol: joint j swept, the others held
+        q = np.clip(trajectory(exp, 6, rng=rng), robot.q_min, robot.q_max)
+        frames = [MarkerFrame(str(k), renderer.render(qk, rng=rng, markers=k % 2 == 0)) for k, qk in enumerate(q)]
+        res = list(est.estimate_sequence(frames))
+        assert all(r.ok and r.markers == 0 for r in res)
+        err = np.rad2deg(np.abs(np.array([r.q for r in res]) - q))
+        # docs/cnn_bench.txt: 4.0 / 2.6 / 2.7 deg on 40 frames; a constant guess is off by ~20 here
+        assert err[:, j].mean() < 8.0, (exp, err)
+        assert err.max() < 25.0, (exp, err)
