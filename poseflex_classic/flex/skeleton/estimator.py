@@ -46,7 +46,7 @@ from ..mask import clean_mask, touches_border
 from ..model.arm import PCCPose, arm_frames, canonical_array
 from .bezier import BezierFit, fit_bezier
 from .graph import arc_length_px, skeleton_path
-from .judge import allowed_widths, render_split
+from .judge import allowed_widths, boundary_length_px, render_split
 from .lift import initial_pose, lift_curve, silhouette_contour
 from .scales import scene_scales
 from .tube import TubeFit, edge_field, fit_pcc_to_mask, grid_poses, grid_starts, lookup, mask_residuals, project
@@ -91,13 +91,16 @@ class SkeletonEstimator(FlexEstimator):
     noise gives up to about one per outline pixel) and render pixels off the mask (an occluder
     may hide them). ``poor-fit`` (with its pose): more than ``excess_px`` [1.25] of the first, or
     more than ``missing_px`` [40] of the second; where the second exceeds ``missing_ok_px``
-    [0.5] plus ``noise_ratio`` [1.5] times the first (more than the boundary noise explains),
+    [5.0] plus ``noise_ratio`` [1.5] times the first (more than the boundary noise explains),
     or the fitted distal end lies more than ``partial_px`` [3.0] off the mask, the distal bend
     is a guess: its sigma is at least its range over sqrt(12). ``uncertain`` (with its pose): a
     sigma exceeds ``max_bend_std`` [3 deg; applied to every parameter]; ``ok``: neither.
-    Thresholds calibrated on random scenes 1000-1007 with clean, ``mask-noise:0.5`` and
-    ``occlusion:0.5`` masks: the true pose's first count stayed below 1.15, its second below 32
-    (occluded) and 0.25 (clean). Without a pose: ``bad-frame: <name>: <problem>`` (no mask nor image, or a
+    On a clean mask (its outline's roughness, the pixels a 3x3 median flips per outline pixel,
+    below ``rough_clean`` [0.006]) the limits are ``clean_excess_px`` [0.75] and
+    ``clean_missing_ok_px`` [0.5]. Thresholds calibrated on random scenes 1000-1007 with clean,
+    ``mask-noise:0.5`` and ``occlusion:0.5`` masks: the true pose's first count stayed below
+    1.15, its second below 32 (occluded) and 0.25 (clean); roughness 0.000-0.004 clean,
+    0.014-0.06 noisy, 0.007-0.07 occluded. Without a pose: ``bad-frame: <name>: <problem>`` (no mask nor image, or a
     mask of the wrong size), ``empty-mask``, ``no-arm`` (skeleton shorter than
     ``min_length_px``); with ``refine=False`` also ``solver: no-depth`` (fewer than four axis
     points with an untruncated width on both sides, so no closed-form pose).
@@ -111,8 +114,9 @@ class SkeletonEstimator(FlexEstimator):
     converged], ``hop_iter`` and ``hop_coarse_iter`` [as ``max_iter`` and ``coarse_iter``] for
     the distal-bend restarts. Every start is iterated to the end (``pick_by_render`` [True])
     and, among them and between the closed-form, grid and hop fits, the one whose render fits
-    the mask best is kept: the mask pixels it leaves out plus ``missing_weight`` [0.5] times its
-    pixels off the mask (a tube cost is blind to a pose that leaves the view).
+    the mask best is kept: the mask pixels it leaves out plus ``missing_weight`` [0.5; 1 on a
+    clean mask] times its pixels off the mask (a tube cost is blind to a pose that leaves the
+    view).
 
     Notes
     -----
@@ -159,7 +163,10 @@ class SkeletonEstimator(FlexEstimator):
         "scan_tol": 4.0,
         "excess_px": 1.25,
         "missing_px": 40.0,
-        "missing_ok_px": 0.5,
+        "missing_ok_px": 5.0,
+        "rough_clean": 0.006,
+        "clean_excess_px": 0.75,
+        "clean_missing_ok_px": 0.5,
         "noise_ratio": 1.5,
         "missing_weight": 0.5,
         "pick_by_render": True,
@@ -206,6 +213,9 @@ class SkeletonEstimator(FlexEstimator):
         self.excess_px = float(o["excess_px"])
         self.missing_px = float(o["missing_px"])
         self.missing_ok_px = float(o["missing_ok_px"])
+        self.rough_clean = float(o["rough_clean"])
+        self.clean_excess_px = float(o["clean_excess_px"])
+        self.clean_missing_ok_px = float(o["clean_missing_ok_px"])
         self.noise_ratio = float(o["noise_ratio"])
         self.missing_weight = float(o["missing_weight"])
         self.pick_by_render = bool(o["pick_by_render"])
@@ -282,6 +292,13 @@ class SkeletonEstimator(FlexEstimator):
         seen = mask | pieces if pieces is not None else mask
         field, origin = edge_field(seen)
         cover = self._coverage_points(curve, contour, cborder, tip_px if tip_ok else None, pieces)
+        # the mask's own boundary roughness (pixels a 3x3 median flips, per outline pixel) tells
+        # a clean mask (smooth outline: tighter limits, and a render's pixels off the mask count
+        # fully in the pick) from a damaged one (noise or an occluder's edges)
+        L = max(boundary_length_px(seen), 1)
+        rough = np.count_nonzero(cv2.medianBlur(seen.view(np.uint8) * 255, 3).view(bool) ^ seen) / L
+        extras["roughness_px"] = rough
+        self._missing_w = 1.0 if rough < self.rough_clean else self.missing_weight
         fit, split = self._fit(field, origin, cover, bez, tip_px, tip_ok, path, starts, extras, seen)
         return self._result(fit, split, field, origin, cover, seen, extras)
 
@@ -390,7 +407,7 @@ class SkeletonEstimator(FlexEstimator):
         out count fully (nothing but the arm makes them), render pixels missing from the mask
         ``missing_weight`` (an occluder may hide them)."""
         e, m, L = self._split(q, seen)
-        return (e + self.missing_weight * m) / max(L, 1)
+        return (e + getattr(self, "_missing_w", self.missing_weight) * m) / max(L, 1)
 
     def _better(self, a: TubeFit, b: TubeFit, seen) -> TubeFit:
         """The fit whose render fits the mask better (:meth:`_score`; the lower cost on a tie)."""
@@ -467,12 +484,14 @@ class SkeletonEstimator(FlexEstimator):
             allowed_width=W, misfit_px=(excess + missing) / max(L, 1), misfit_xor=excess + missing,
             excess_px=excess_px, missing_px=missing_px,
         )  # fmt: skip
-        if tip_out > self.partial_px or missing_px - self.noise_ratio * excess_px > self.missing_ok_px:
+        clean = extras["roughness_px"] < self.rough_clean
+        missing_ok = self.clean_missing_ok_px if clean else self.missing_ok_px
+        if tip_out > self.partial_px or missing_px - self.noise_ratio * excess_px > missing_ok:
             # the fitted distal end lies off the mask, or more of the render than the boundary
             # noise explains: an occluder may hide that part, or the distal bend is wrong; it
             # is a guess over its range
             std[n - 1] = max(std[n - 1], 2.0 * arm.bend_limit / np.sqrt(12.0))
-        if excess_px > self.excess_px or missing_px > self.missing_px:
+        if excess_px > (self.clean_excess_px if clean else self.excess_px) or missing_px > self.missing_px:
             status = POOR_FIT
         elif not np.max(std) <= self.max_bend_std:
             status = UNCERTAIN
