@@ -110,7 +110,7 @@ def _fit_model(rgb, rg, intensity, metal, core=None) -> ColourModel | None:
     ref = metal if core is None or core.sum() < 20 else core
     pa, sa = _spread(rg[ref] @ w)
     pt, st = _spread(t @ w)
-    c_class = pa + max(4.0 * sa, _CLASS_SHARE * (pt - pa))
+    c_class = pa + min(max(4.0 * sa, _CLASS_SHARE * (pt - pa)), 0.5 * (pt - pa))
     # where a pixel half metal, half tissue falls: the score times R + G + B is linear in RGB
     # with the metal as dark as its silhouette's limb (its darker pixels), the tissue as it is
     ca_rgb, ct_rgb = rgb[ref].mean(0), rgb[~metal].mean(0)
@@ -160,7 +160,7 @@ def _colour_model(image, prior: ColourModel | None, entry_small) -> ColourModel 
     red = (rgb[:, 0] - rgb[:, 2]) / total
     if metal.sum() < 20 or (~metal).sum() < 20:
         return None
-    if np.median(red[metal]) > _MAX_METAL_RED * max(float(np.median(red[~metal])), 1e-6):
+    if np.percentile(red[metal], 25) > _MAX_METAL_RED * max(float(np.median(red[~metal])), 1e-6):
         return None  # two shades of tissue, no grey metal
     return model
 
