@@ -165,7 +165,11 @@ def main():
     ap.add_argument("--plot", default="docs/track.png")
     ap.add_argument("--random-scenes", type=int, default=0, help="K random scenes instead of the default one")
     ap.add_argument("--scene-seed", type=int, default=2000, help="first random scene's seed")
+    ap.add_argument("--save", default="", help="with --random-scenes: write the pooled rows to this .npz")
+    ap.add_argument("--pool", nargs="*", default=None, help="pool the lock statistics of saved .npz runs")
     args = parse_timing_args(ap)
+    if args.pool:
+        return pool_saved(args.pool)
     if args.random_scenes > 0:
         return random_main(args)
     scene = default_scene()
@@ -243,6 +247,19 @@ def main():
         print(lock_line(name, lock_stats(err["fit"], err[name], np.vstack(allsig[name]), ev, runs[name])))
 
 
+def pool_saved(paths):
+    """The lock statistics of several ``--save`` runs pooled."""
+    z = [np.load(p) for p in paths]
+    ev = np.concatenate([x["events"] for x in z])
+    e_fit = np.vstack([x["fit"] for x in z])
+    print(f"pooled {len(paths)} runs, {len(ev)} frames")
+    for j, name in enumerate(("track", "smoothed")):
+        e = np.vstack([x[name] for x in z])
+        st = lock_stats(e_fit, e, np.full_like(e, np.inf), ev, [int(r) for x in z for r in x["runs"][j]])
+        st["cover"] = float(np.nanmean(np.concatenate([x[name + "_sig"] for x in z])))
+        print(lock_line(name, st))
+
+
 def random_main(args):
     """The lock statistics on random scenes (``--random-scenes``)."""
     from poseflex_classic.flex.sim.random_scene import random_scene
@@ -259,7 +276,6 @@ def random_main(args):
         t0 = time.process_time()
         online = TrackingEstimator(scene)
         fit = online.fit  # its cold estimate is the per-frame fit (warm_accept_px only acts on warm starts)
-        smooth = TrackingEstimator(scene, smooth=True, fit=fit)
         setup = time.process_time() - t0
         for k in range(args.sequences):
             seed = args.seed + k
@@ -267,7 +283,8 @@ def random_main(args):
             frames = [FlexFrame(f.name, mask=f.mask) for f in simulate_sequence(scene, plan, seed=seed)]
             r_fit, t_fit = timed(lambda frames=frames, fit=fit: [fit.estimate(f) for f in frames])
             r_trk, t_trk = timed(lambda frames=frames, e=online: list(e.estimate_sequence(frames)))
-            r_smo, t_smo = timed(lambda frames=frames, e=smooth: list(e.estimate_sequence(frames)))
+            r_smo, t_smo = timed(lambda e=online: list(e.smoothed()))  # the same run's history, smoothed
+            t_smo += t_trk
             e_fit = flex_errors_deg(plan.poses, arrays(r_fit, d))
             out = []
             for name, r, t in (("track", r_trk, t_trk), ("smoothed", r_smo, t_smo)):
@@ -291,6 +308,14 @@ def random_main(args):
                 + f"; track {1000 * t_trk / len(frames):.1f} ms/frame (CPU)",
                 flush=True,
             )
+    if args.save:  # the pooled rows, for pooling runs made in parallel (see pool_saved)
+        np.savez(
+            args.save,
+            events=np.concatenate(pooled["events"]),
+            runs=np.array([runs[n] for n in names]),
+            **{k: np.vstack(pooled[k]) for k in ("fit", *names)},
+            **{n + "_sig": np.concatenate([c.ravel() for c in pooled[n + "_sig"]]) for n in names},
+        )
     ev = np.concatenate(pooled["events"])
     e_fit = np.vstack(pooled["fit"])
     n_seq = args.random_scenes * args.sequences

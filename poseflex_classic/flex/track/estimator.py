@@ -90,12 +90,14 @@ class TrackingEstimator(FlexEstimator):
         ``cold_after``).
     good_gate_scale : float
         Factor on the gate's threshold for a measurement whose misfit is below ``good_misfit``.
-    max_rms_px : float
-        A fit whose RMS residual exceeds this is not used as a measurement.
+    max_rms : float
+        A fit whose RMS residual exceeds this many projected radii is not used as a measurement.
     cold_after : int
         Frames in a row (with a mask) without a used measurement that fits the mask (misfit
         below ``bad_misfit``) after which the cold search runs again; its basins compete with
-        the running track on their misfit.
+        the running track on their misfit. A search after which the running track stays best
+        doubles the wait for the next (up to 16 times; a long occlusion), a well-fitting frame
+        resets it.
     unresolved_sigma_deg : float
         The cap of every measurement one-sigma (degrees), and the one-sigma of a parameter whose
         estimator reports no sigma. A parameter whose fit sigma is infinite (unresolved) is not
@@ -116,6 +118,10 @@ class TrackingEstimator(FlexEstimator):
         With the silhouette fit, the measurement sigma is its Gauss-Newton sigma times these
         factors per parameter (not the fit's own ``sigma_scale``, which is calibrated for single
         frames), then ``sigma_scale`` and the floor; tuned with the defaults above.
+    report_sigma_scale : float
+        Factor on the filter's one-sigma in the reported ``std`` (the filter itself is not
+        changed): the filter's sigma is overconfident by about this on the tuning sequences
+        (random scenes 1000-1001, sequence seed 900: 52-56 % of errors within one sigma).
     fit : FlexEstimator, optional
         The per-frame measurement (default: a new ``SilhouetteFitEstimator(scene, **fit_options)``).
         With the silhouette fit, the tracker computes each frame's distance image once (cropped to
@@ -148,7 +154,7 @@ class TrackingEstimator(FlexEstimator):
         good_misfit: float = 0.02,
         bad_misfit: float = 0.04,
         good_gate_scale: float = 4.0,
-        max_rms_px: float = 3.0,
+        max_rms: float = 0.12,
         cold_after: int = 2,
         unresolved_sigma_deg: float = 30.0,
         max_hypotheses: int = 3,
@@ -159,6 +165,7 @@ class TrackingEstimator(FlexEstimator):
         cold_starts: int = 6,
         cold_finish: int = 3,
         gn_sigma_scale=GN_SIGMA_SCALE,
+        report_sigma_scale: float = 1.3,
         fit=None,
         fit_options: dict | None = None,
     ) -> None:
@@ -171,7 +178,6 @@ class TrackingEstimator(FlexEstimator):
         self.smooth = bool(smooth)
         self.sigma_scale = float(sigma_scale)
         self.sigma_floor = np.radians(_per_param(sigma_floor_deg, self.d, "sigma_floor_deg"))
-        self.max_rms_px = float(max_rms_px)
         self.cold_after = int(cold_after)
         self.unresolved_sigma = np.radians(float(unresolved_sigma_deg))
         self.check_every = int(check_every)
@@ -184,6 +190,7 @@ class TrackingEstimator(FlexEstimator):
         self.reacquire_after = int(reacquire_after)
         scales = scene_scales(scene)
         self.radius_px = scales.radius_px
+        self.max_rms_px = float(max_rms) * self.radius_px  # 3.2 px on the default scene
         self.outline_px = 2.0 * scales.length_px + 2.0 * np.pi * scales.radius_px
         # a fit at its floor misfits by 0.1-0.2 px (the misfit's own render discretisation), a
         # 2 deg error in the first bend by about 0.02 radii: below that floor no radius is trusted
@@ -192,8 +199,10 @@ class TrackingEstimator(FlexEstimator):
         self.good_gate_scale = float(good_gate_scale)
         self._disagree = 0  # consecutive gated, well-fitting measurements of the best track
         self._unfit = 0  # consecutive frames without a used, well-fitting measurement
+        self._cold_wait = self.cold_after  # frames of those before the next cold search
         self._obs = None  # the current frame's cleaned mask
         self.gn_sigma_scale = _per_param(gn_sigma_scale, self.d, "gn_sigma_scale")
+        self.report_sigma_scale = float(report_sigma_scale)
         if fit is None:
             fit = SilhouetteFitEstimator(scene, **{"warm_accept_px": np.inf, **(fit_options or {})})
         self.fit = fit
@@ -217,6 +226,7 @@ class TrackingEstimator(FlexEstimator):
         self.bank.reset()
         self._last_check = 0
         self._disagree = self._unfit = 0
+        self._cold_wait = self.cold_after
 
     # ------------------------------------------------------------------ measurement
 
@@ -303,14 +313,19 @@ class TrackingEstimator(FlexEstimator):
             reason = solver_failed(str(exc)[:50] or type(exc).__name__)
             return Measurement(None, None, float("nan"), reason, FlexResult.failed(reason))
 
-    def _cold(self, frame, sdf) -> list[Measurement]:
-        """Distinct basins of the cold search, cheapest first, the fit's own pick leading."""
+    def _cold(self, frame, sdf, *, full: bool = True) -> list[Measurement]:
+        """Distinct basins of the cold search, cheapest first, the fit's own pick leading.
+
+        ``full=False`` (a re-acquisition, where the running track competes): without the
+        skeleton's starts (the dearest part); the bank tells the basins apart on their misfit.
+        """
         if self.solver is None:
             return [self.as_measurement(self._call_fit(frame, None))]
         solver = self.solver
         with np.errstate(invalid="ignore", divide="ignore"):
             starts = solver.grid_starts(sdf, self.cold_starts)
-        starts = self.fit.skeleton_starts(frame) + starts
+        if full:  # the skeleton's starts: the dearest part, only where no track competes
+            starts = self.fit.skeleton_starts(frame) + starts
         with np.errstate(invalid="ignore", divide="ignore"):
             finished = solver.refine_distinct(solver.short_runs(starts, sdf), sdf, n=self.cold_finish)
         out = sorted((self._scored(self._solution(f)) for f in finished), key=lambda m: m.score)
@@ -377,16 +392,21 @@ class TrackingEstimator(FlexEstimator):
             return self.as_measurement(self._call_fit(frame, PCCPose.from_array(q_pred)))
 
         tr = best.tracker if best is not None else None
-        if tr is None or self._unfit >= self.cold_after or tr.rejects >= self.max_rejects:
-            step = bank.start(self._cold(frame, sdf), warm(best) if best is not None else None)
+        if tr is None or self._unfit >= self._cold_wait or tr.rejects >= self.max_rejects:
+            step = bank.start(self._cold(frame, sdf, full=tr is None), warm(best) if best is not None else None)
             self._last_check = bank.k
             self._disagree = 0
-            self._unfit = 0 if step is not None and step.used else self._unfit + 1
+            # a search that changed nothing waits twice as long for the next (a long occlusion)
+            kept = best is not None and bank.best is best
+            self._cold_wait = min(2 * self._cold_wait, 16 * self.cold_after) if kept else self.cold_after
+            self._unfit = 0
         else:
             ms = [warm(h) for h in bank.hyps]
             step = bank.step(ms)
             step = self._reacquire(ms, step)
-            if direct and self.check_every and bank.k - self._last_check >= self.check_every:
+            b = bank.best
+            fits = b is not None and b.last_cost <= self.good_misfit_px  # the mask agrees: no check
+            if direct and self.check_every and not fits and bank.k - self._last_check >= self.check_every:
                 self._last_check = bank.k
                 m = self._check(sdf)
                 if m is not None:
@@ -413,17 +433,19 @@ class TrackingEstimator(FlexEstimator):
             self._disagree = 0
         well = step.used and m is not None and not m.misfit > self.bad_misfit_px  # NaN: no misfit, well
         self._unfit = 0 if well else self._unfit + 1
+        if well:
+            self._cold_wait = self.cold_after
         return step
 
     def _safe_step(self, frame: FlexFrame) -> tuple[TrackStep, FlexResult]:
         """:meth:`_step`, or on any exception the frame without a measurement (module notes)."""
         snap = self.bank.snapshot()
-        counters = (self._last_check, self._disagree, self._unfit)
+        counters = (self._last_check, self._disagree, self._unfit, self._cold_wait)
         try:
             return self._step(frame)
         except Exception as exc:  # one frame's failure must not end the sequence
             self.bank.restore(snap)
-            self._last_check, self._disagree, self._unfit = counters
+            self._last_check, self._disagree, self._unfit, self._cold_wait = counters
             self._unfit += 1
             reason = solver_failed(f"{type(exc).__name__}: {exc}"[:60])
             m = Measurement(None, None, reason=reason, result=FlexResult.failed(reason))
@@ -451,7 +473,7 @@ class TrackingEstimator(FlexEstimator):
             return FlexResult.failed(fr.status if fr.status != OK else solver_failed("no track"), **extras)
         pose = PCCPose.from_array(canonical_array(x[:d]))
         # never reported as more uncertain than the joint range (an unmeasured parameter's variance is huge)
-        std = np.minimum(np.sqrt(np.maximum(np.diag(P)[:d], 0.0)), self._prior_std)
+        std = np.minimum(self.report_sigma_scale * np.sqrt(np.maximum(np.diag(P)[:d], 0.0)), self._prior_std)
         extras["state"] = np.asarray(x).copy()
         if step.used:
             return FlexResult(pose, "ok", fr.cost, std, extras)
@@ -474,6 +496,14 @@ class TrackingEstimator(FlexEstimator):
             return
         for frame in frames:
             self._safe_step(frame)
+        yield from self.smoothed()
+
+    def smoothed(self) -> Iterator[FlexResult]:
+        """The RTS-smoothed rows of the frames tracked since the last :meth:`reset` (offline).
+
+        The surviving hypothesis's history, smoothed in stretches that restart at its
+        (re-)initialisations (:func:`~poseflex_classic.flex.track.kalman.smooth_states`).
+        """
         b = self.bank.best
         steps = b.steps if b is not None else self.bank.pre_steps
         fits = [
