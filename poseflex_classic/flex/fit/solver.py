@@ -236,10 +236,11 @@ class SilhouetteSolver:
         Distinct candidates (best after the short runs) that are refined to convergence.
     sigma_scale : float or (n + 2,) array_like
         Factor on the Gauss-Newton one-sigma per parameter (see
-        :mod:`poseflex_classic.flex.fit.estimator`). The default was fitted for the default scene's
-        two-segment arm on boundary-noise masks from held-out seeds
-        (``benchmarks/calibrate_sigma.py``: the 68th percentile of ``|error| / sigma``); for
-        another number of segments its median is used.
+        :mod:`poseflex_classic.flex.fit.estimator`). The default was fitted on two-segment random
+        scenes (1002 and 1003, 19 ``ok`` rows of boundary-noise masks;
+        ``benchmarks/calibrate_sigma.py --scene-seeds``: the 68th percentile of
+        ``|error| / sigma``; the default scene alone gave 5.35, 5.55, 3.18, 3.92); for another
+        number of segments its median is used.
     cover_margin_px : float
         A point counts as hidden by the model's own tube this far inside its silhouette.
     centre_weight, cap_weight : float
@@ -308,7 +309,7 @@ class SilhouetteSolver:
         "max_iter": 25,
         "n_starts": 4,
         "n_finish": 2,
-        "sigma_scale": (5.35, 5.55, 3.18, 3.92),
+        "sigma_scale": (4.30, 4.83, 4.19, 3.40),
         "cover_margin_px": 1.0,
         "centre_weight": 0.5,
         "cap_weight": 3.0,
@@ -922,6 +923,7 @@ class SilhouetteSolver:
         if self.n_escalate <= 0:
             return pick
         limit = min(self.escalate_misfit * obs.sum(), self.escalate_outline * boundary_pixels(obs))
+        poor = self.scales.radius_px**2 + 0.05 * boundary_pixels(obs)  # judge()'s poor-fit limit
         tried = [] if starts is None else list(starts[: self.n_starts])
         more = None if starts is None else starts[self.n_starts :]
         for _round in range(max(self.escalate_rounds, 1)):
@@ -940,8 +942,12 @@ class SilhouetteSolver:
             if not extra:
                 continue
             best = min(extra, key=lambda r: r.cost)
-            # the pick's own render is poor: the rendered masks judge, not the outline cost
-            pick = self._select([pick, *extra, *self._rescan_bends(best, sdf)], obs, ratio=np.inf)
+            # a pick whose render misses whole pieces of arm (beyond the noise band): the rendered
+            # masks judge, not the outline cost; otherwise (a noisy outline) the cost must be near
+            band = 1.5 + 2.0 * (pick.rms_px if np.isfinite(pick.rms_px) else 0.0)
+            gross = self.far_misfit(pick.q, obs, sdf, band) > 0.25 * poor
+            cands = [pick, *extra, *self._rescan_bends(best, sdf)]
+            pick = self._select(cands, obs, ratio=np.inf if gross else None)
         return pick
 
     def _rescan_bends(self, best: FitSolution, sdf) -> list[FitSolution]:
