@@ -118,6 +118,10 @@ def run_table4(
                     ests["fit"].safe_estimate(FlexFrame(f.name, mask=m)) for f, m in zip(frames, masks, strict=True)
                 ],
             }
+            for m, res in runs.items():
+                errors[label].setdefault(m, ([], []))
+                errors[label][m][0].extend(truth)
+                errors[label][m][1].extend(_pred(r, len(truth[0])) for r in res)
             if tracker is not None:
                 plan = plan_sequence(
                     2 * n, scene.arm.n_segments, seed=seed + 100 * si + k, lost=0.0, partial=0.0, blur=0.0
@@ -128,10 +132,6 @@ def run_table4(
                 errors[label].setdefault("track (seg. mask)", ([], []))
                 errors[label]["track (seg. mask)"][0].extend(f.pose.as_array() for f in seq)
                 errors[label]["track (seg. mask)"][1].extend(_pred(r, len(truth[0])) for r in res)
-            for m, res in runs.items():
-                errors[label].setdefault(m, ([], []))
-                errors[label][m][0].extend(truth)
-                errors[label][m][1].extend(_pred(r, len(truth[0])) for r in res)
             bar.update()
     bar.close()
     return {"errors": errors, "iou": ious, "ms": {"segment": seg_ms}, "scenes": [s for s, _ in scenes]}
