@@ -35,7 +35,14 @@ def inputs(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def client():
-    cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None)
+    import dask
+
+    # a loaded 2-core machine can take long to start two worker processes
+    with dask.config.set({"distributed.comm.timeouts.connect": "90s"}):
+        try:
+            cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None)
+        except RuntimeError:  # one more try: a start that timed out is not what these tests check
+            cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None)
     c = distributed.Client(cluster)
     yield c
     c.close()

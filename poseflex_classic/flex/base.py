@@ -120,7 +120,7 @@ class FlexResult:
         return cls(None, status=status, cost=cost, extras=extras)
 
 
-def observed_mask(frame: FlexFrame, camera, *, segment: bool = False, min_area_px: float = 0.0):
+def observed_mask(frame: FlexFrame, camera, *, segment: bool = False, min_area_px: float = 0.0, scene=None):
     """The frame's robot mask checked against the camera, or the failed result that says why.
 
     The one input check of every flexible-arm estimator (SPEC section 5 statuses).
@@ -134,6 +134,8 @@ def observed_mask(frame: FlexFrame, camera, *, segment: bool = False, min_area_p
         Segment ``frame.image`` when the frame has no mask.
     min_area_px : float
         Fewer robot pixels than this is ``no-arm``.
+    scene : Scene, optional
+        Given to the segmenter: where the arm enters the image and how thick it is there.
 
     Returns
     -------
@@ -147,7 +149,7 @@ def observed_mask(frame: FlexFrame, camera, *, segment: bool = False, min_area_p
     elif segment and frame.image is not None:
         from .segment import segment_arm
 
-        mask = segment_arm(frame.image)
+        mask = segment_arm(frame.image, scene)
     else:
         return FlexResult.failed(bad_frame(frame.name, "no mask" + (" or image" if segment else "")))
     if mask.shape[:2] != tuple(camera.shape):

@@ -80,7 +80,9 @@ class VideoSource:
             return FlexFrame(name, error=bad_frame(f"{self.path.name}#{name}", size))
         rgb = np.ascontiguousarray(bgr[..., ::-1])
         try:
-            mask = segment_arm(rgb, **self.segment_options)
+            # each frame on its own (no colour model carried over), so a range of frames is
+            # segmented exactly as a read from the start would (batches split videos by range)
+            mask = segment_arm(rgb, self.scene, **self.segment_options)
         except ValueError as exc:
             return FlexFrame(name, image=rgb, error=bad_frame(f"{self.path.name}#{name}", f"segmentation: {str(exc)[:60]}"))
         return FlexFrame(name, mask=np.asarray(mask, dtype=bool), image=rgb)

@@ -256,7 +256,7 @@ class SkeletonEstimator(FlexEstimator):
     # ------------------------------------------------------------------ the steps
 
     def estimate(self, frame: FlexFrame) -> FlexResult:
-        raw = observed_mask(frame, self.scene.camera, segment=True)
+        raw = observed_mask(frame, self.scene.camera, segment=True, scene=self.scene)
         if isinstance(raw, FlexResult):
             return raw
         mask = self._arm_mask(raw)
