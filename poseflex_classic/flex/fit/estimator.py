@@ -195,7 +195,7 @@ class SilhouetteFitEstimator(FlexEstimator):
 
     def estimate(self, frame: FlexFrame, init: PCCPose | None = None) -> FlexResult:
         """Fit the pose to ``frame.mask``; ``init`` (or ``self.init``) is a warm start."""
-        mask = observed_mask(frame, self.scene.camera, segment=True, min_area_px=self.min_area_px)
+        mask = observed_mask(frame, self.scene.camera, segment=True, min_area_px=self.min_area_px, scene=self.scene)
         if isinstance(mask, FlexResult):
             return mask
         try:
