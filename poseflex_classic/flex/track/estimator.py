@@ -231,8 +231,11 @@ class TrackingEstimator(FlexEstimator):
     # ------------------------------------------------------------------ measurement
 
     def as_measurement(self, r: FlexResult) -> Measurement:
-        """A fit result as a :class:`Measurement` (unusable when failed or poor)."""
-        if not r.ok:
+        """A fit result as a :class:`Measurement` (unusable when failed or poor).
+
+        An ``uncertain`` fit is a measurement: its sigma already spans what the mask allows.
+        """
+        if not r.has_pose or r.status == POOR_FIT:
             return Measurement(None, None, r.cost, r.status, r)
         if not r.extras.get("rms_px", 0.0) <= self.max_rms_px:  # NaN too
             return Measurement(None, None, r.cost, POOR_FIT, FlexResult(r.pose, POOR_FIT, r.cost, r.std, r.extras))
@@ -266,7 +269,7 @@ class TrackingEstimator(FlexEstimator):
     def _prepare(self, frame: FlexFrame):
         """The frame's distance image for warm solves, or ``(None, status)`` (the one input check)."""
         self._obs = None  # the cleaned mask of this frame only
-        mask = observed_mask(frame, self.scene.camera, segment=True, min_area_px=self.fit.min_area_px)
+        mask = observed_mask(frame, self.scene.camera, segment=True, min_area_px=self.fit.min_area_px, scene=self.scene)
         if isinstance(mask, FlexResult):
             return None, mask.status
         self._obs = clean_mask(mask)
