@@ -61,9 +61,15 @@ def speed(args) -> None:
     serial = time.perf_counter() - t0
     # the set-up alone: one frame on a fresh process
     c, client, start = cluster(args.workers)
-    one = [Job("flex", str(inputs[0]), args.method)]
+    one = root / "one_frame"  # the first input's first frame alone
+    if not one.exists():
+        (one / "masks").mkdir(parents=True)
+        for f in ("scene.yaml", "camera.yaml"):
+            shutil.copy(inputs[0] / f, one)
+        mask = sorted((inputs[0] / "masks").glob("*.png"))[0]
+        shutil.copy(mask, one / "masks" / mask.name)
     t0 = time.perf_counter()
-    run_batch(one, root / "one", client=client, chunk=1, window=1)
+    run_batch([Job("flex", str(one), args.method)], root / "one", client=client)
     first = time.perf_counter() - t0
     client.close()
     c.close()
