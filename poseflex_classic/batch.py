@@ -138,11 +138,14 @@ def plan_job(index: int, job: Job, *, chunk: int = CHUNK_FRAMES) -> list[Task]:
     return [Task(index, a, min(a + chunk, n), min(a + chunk, n) - a) for a in range(0, n, chunk)]
 
 
-def _scene_key(scene) -> str:
-    return hashlib.sha256(pickle.dumps(scene)).hexdigest()
+_SCENES: dict[str, object] = {}  # this process's scenes and robots, by content hash
 
 
-_SCENES: dict[str, object] = {}
+def _register(obj) -> str:
+    """Keep a scene (or robot) under the hash of its contents; the key of :func:`_estimator`."""
+    key = hashlib.sha256(pickle.dumps(obj)).hexdigest()
+    _SCENES[key] = obj
+    return key
 
 
 @lru_cache(maxsize=4)
@@ -158,9 +161,8 @@ def _estimator(kind: str, method: str, options_json: str, key: str):
 
 
 def _build(job: Job, scene):
-    key = _scene_key(scene)
-    _SCENES[key] = scene
-    return _estimator(job.kind, job.method, json.dumps(job.options, sort_keys=True), key)
+    """This worker's estimator of ``job`` for ``scene`` (a scene or, for markers, a robot)."""
+    return _estimator(job.kind, job.method, json.dumps(job.options, sort_keys=True), _register(scene))
 
 
 def run_task(job: Job, task: Task) -> tuple[str, str]:
@@ -183,7 +185,7 @@ def _run_task(job: Job, task: Task) -> tuple[str, str]:
 
         robot = read_robot(Path(job.path))
         names, frames = iter_frames(job.path)
-        est = _estimator("markers", job.method, json.dumps(job.options, sort_keys=True), _register(robot))
+        est = _build(job, robot)
         results = list(est.estimate_sequence(frames))
         buf = io.StringIO()
         write_estimate_csv(buf, names, results, robot.n_joints)
@@ -205,10 +207,6 @@ def _run_task(job: Job, task: Task) -> tuple[str, str]:
     return _split(write_pose_csv(None, names, results, n_segments=scene.arm.n_segments, estimate=True))
 
 
-def _register(obj) -> str:
-    key = _scene_key(obj)
-    _SCENES[key] = obj
-    return key
 
 
 def _reason(exc: BaseException) -> str:
