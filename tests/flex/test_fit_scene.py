@@ -98,7 +98,7 @@ def test_a_colour_frame_without_mask_is_segmented(est):
 
 
 def test_scene_scales_set_the_pixel_thresholds(est):
-    r_px = est.solver.scales.radius_px
+    r_px = est.solver.scales.straight_radius_px
     assert est.min_area_px == pytest.approx(0.25 * r_px**2)
     assert est.solver.pad_px == int(np.clip(2 * r_px, 16, 128))
     small = SilhouetteFitEstimator(SCENE, use_skeleton=False, min_area_px=10, pad_px=20)

@@ -15,11 +15,11 @@ from poseflex_classic.estimators import FlexFrame
 from poseflex_classic.flex.base import OK, POOR_FIT, UNCERTAIN, FlexResult
 from poseflex_classic.flex.eval.metrics import flex_errors_deg
 from poseflex_classic.flex.io.dataset import read_pose_csv, write_pose_csv
+from poseflex_classic.flex.model.scales import scene_scales
 from poseflex_classic.flex.sim.corrupt import _mask_noise
 from poseflex_classic.flex.sim.random_scene import random_scene
 from poseflex_classic.flex.sim.render import render_mask
 from poseflex_classic.flex.skeleton.estimator import SkeletonEstimator
-from poseflex_classic.flex.skeleton.scales import scene_scales
 from poseflex_classic.flex.skeleton.tube import grid_poses
 
 SCENE = random_scene(1002)  # two segments, f 375 px, 736x552

@@ -99,7 +99,7 @@ class SilhouetteFitEstimator(FlexEstimator):
     scene : Scene
     min_area_px : float, optional
         Masks with fewer pixels fail with ``no-arm`` (``empty-mask`` for none); None: a quarter
-        of the square of the arm's projected radius (``solver.scales.radius_px``; 149 px on
+        of the square of the arm's projected radius (``solver.scales.straight_radius_px``; 149 px on
         the default scene).
     use_skeleton : bool
         Use the registered skeleton estimator for cold starts when there is one
@@ -148,7 +148,7 @@ class SilhouetteFitEstimator(FlexEstimator):
         self.init = o["init"]
         #: the model and the solver (public: a tracker composes its steps)
         self.solver = SilhouetteSolver(scene, **{k: o[k] for k in SilhouetteSolver.DEFAULTS})
-        r_px = self.solver.scales.radius_px
+        r_px = self.solver.scales.straight_radius_px
         self.min_area_px = float(0.25 * r_px**2 if o["min_area_px"] is None else o["min_area_px"])
         self.warm_accept_px = float(0.1 * r_px if o["warm_accept_px"] is None else o["warm_accept_px"])
         self._judge = {k: float(o[k]) for k in ("poor_fit_misfit", "probe_sigma", "spread_min")}

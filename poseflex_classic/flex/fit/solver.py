@@ -39,10 +39,10 @@ from ..._cache import cache_dir, cache_key, trusted_file
 from ..base import OK, POOR_FIT, UNCERTAIN, solver_failed
 from ..mask import _mask_box, mask_signed_distance, signed_distance_crop, smooth_distance
 from ..model.arm import PCCPose
+from ..model.scales import scene_scales
 from ..sim.render import _NEAR_MM, render_coverage_box
 from . import _kernel as _k
 from .casadi_model import build_rim_model, build_silhouette_model
-from .scales import scene_pixel_scales
 
 __all__ = [
     "HULL_TOL_PX",
@@ -251,7 +251,7 @@ class SilhouetteSolver:
     skip_grid_px : float, optional
         Without ``grid_first``: when the fit from the extra (skeleton) starts has an RMS residual
         below this, the coarse grid of starts is skipped (0: never; None: ``0.025 radius_px``,
-        the scene's projected radius, :func:`~poseflex_classic.flex.fit.scales.scene_pixel_scales`).
+        the scene's projected radius, :func:`~poseflex_classic.flex.model.scales.scene_scales`, ``straight_radius_px``).
     exact_cover : bool
         Decide which edge points the model's own tube hides from the model's silhouette
         (:meth:`covered`) rather than from capsules around the backbone.
@@ -344,7 +344,7 @@ class SilhouetteSolver:
         self.n = scene.arm.n_segments
         self._nq = self.n + 2
         #: the scene's pixel scales (every pixel threshold is a multiple of these)
-        self.scales = scene_pixel_scales(scene)
+        self.scales = scene_scales(scene)
         self._set_search(o)
         self._build_model(o)
         self._build_cover_tests()
@@ -371,7 +371,7 @@ class SilhouetteSolver:
             scale = np.full(self._nq, float(np.median(scale)))
         self.sigma_scale = np.broadcast_to(scale, (self._nq,)).copy()
         self.cover_margin_px = float(o["cover_margin_px"])
-        r_px = self.scales.radius_px
+        r_px = self.scales.straight_radius_px
         arm = self.scene.arm
         rescan = o["rescan_bends"]
         if rescan is None:
@@ -814,7 +814,7 @@ class SilhouetteSolver:
     def local_distance_image(self, obs) -> np.ndarray:
         """The distance image of ``obs`` cropped to the mask and smoothed (``sdf_smooth_px``):
         exact near the mask, where a warm solve stays."""
-        margin = max(4, round(self.scales.radius_px))
+        margin = max(4, round(self.scales.straight_radius_px))
         return signed_distance_crop(obs, pad=self.pad_px, margin=margin, smooth_px=self.sdf_smooth_px)
 
     def refine(self, sol: FitSolution, sdf) -> FitSolution:
@@ -923,7 +923,7 @@ class SilhouetteSolver:
         if self.n_escalate <= 0:
             return pick
         limit = min(self.escalate_misfit * obs.sum(), self.escalate_outline * boundary_pixels(obs))
-        poor = self.scales.radius_px**2 + 0.05 * boundary_pixels(obs)  # judge()'s poor-fit limit
+        poor = self.scales.straight_radius_px**2 + 0.05 * boundary_pixels(obs)  # judge()'s poor-fit limit
         tried = [] if starts is None else list(starts[: self.n_starts])
         more = None if starts is None else starts[self.n_starts :]
         for _round in range(max(self.escalate_rounds, 1)):
@@ -1095,7 +1095,7 @@ class SilhouetteSolver:
         std = sigma.copy()
         band = 1.5 + 2.0 * (sol.rms_px if np.isfinite(sol.rms_px) else 0.0)
         misfit = self.far_misfit(sol.q, obs, sdf, band)
-        tol = poor_fit_misfit * (self.scales.radius_px**2 + 0.05 * boundary_pixels(obs))
+        tol = poor_fit_misfit * (self.scales.straight_radius_px**2 + 0.05 * boundary_pixels(obs))
         spread = np.zeros(self._nq)
         loose = False
         probe = [j for j in range(self._nq) if not (np.isfinite(sigma[j]) and sigma[j] <= probe_sigma)]

@@ -8,7 +8,6 @@ Modules, in the order a frame goes through them:
 - :mod:`.lift`: depth from the silhouette's width, and the closed-form PCC pose it gives;
 - :mod:`.tube`: the tube fit of the pose to the mask's outline (the numpy reference);
 - :mod:`._kernel`: its compiled twins (numba);
-- :mod:`.scales`: the scene's pixel scales (projected radius and length), measured once;
 - :mod:`.judge`: the values the mask allows and the render check, behind the statuses;
 - :mod:`.estimator`: the estimator that runs the steps and names the outcome.
 """

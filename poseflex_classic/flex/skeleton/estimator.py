@@ -18,7 +18,7 @@ network. Each step is its own module:
 6. **Judgement** (:mod:`.judge`): the values of each parameter the mask allows widen its sigma,
    the answer's render against the mask gives ``poor-fit``; the status follows (SPEC section 5).
 
-Every pixel threshold is a multiple of the scene's own scales (:mod:`.scales`), the grid spans
+Every pixel threshold is a multiple of the scene's own scales (:mod:`poseflex_classic.flex.model.scales`), the grid spans
 the arm's joint limits.
 """
 
@@ -44,11 +44,11 @@ from ..base import (
 )
 from ..mask import clean_mask, touches_border
 from ..model.arm import PCCPose, arm_frames, canonical_array
+from ..model.scales import scene_scales
 from .bezier import BezierFit, fit_bezier
 from .graph import arc_length_px, skeleton_path
 from .judge import allowed_widths, boundary_length_px, render_split
 from .lift import initial_pose, lift_curve, silhouette_contour
-from .scales import scene_scales
 from .tube import TubeFit, edge_field, fit_pcc_to_mask, grid_poses, grid_starts, lookup, mask_residuals, project
 
 __all__ = ["SkeletonEstimator"]
@@ -71,10 +71,10 @@ class SkeletonEstimator(FlexEstimator):
         Refine the closed-form pose by the tube fit (default True).
     min_length_px : float, optional
         Shorter skeleton paths fail with status ``no-arm`` (default None: 0.6 of the scene's
-        projected tube radius, :mod:`.scales`; 15.9 px on the default scene).
+        projected tube radius, :mod:`poseflex_classic.flex.model.scales`; 15.9 px on the default scene).
 
     Every pixel scale comes from the scene (SPEC section 5; an option left at None is measured
-    once at construction by :func:`.scales.scene_scales`): ``min_piece_px`` [None: (0.75
+    once at construction by :func:`~poseflex_classic.flex.model.scales.scene_scales`): ``min_piece_px`` [None: (0.75
     radius_px)^2, the area of an arm piece cut off by an occluder that joins the outline],
     ``max_pixels`` [None: a tenth of the image's pixels, the thinning budget], the tip search
     [the image diagonal]; ``grid_shape`` [None: enough points for spacings ``grid_step``

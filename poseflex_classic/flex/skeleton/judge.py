@@ -105,7 +105,7 @@ def render_misfit(scene, q, mask, *, radius_px: float = 20.0) -> tuple[int, int]
     """Pixels where the pose's render and the mask differ, and the mask's outline length (px).
 
     The rims are polygons of enough sides to stay within a quarter pixel of a circle of
-    ``radius_px`` (the scene's projected radius, :mod:`.scales`).
+    ``radius_px`` (the scene's projected radius, :mod:`poseflex_classic.flex.model.scales`).
     """
     n_rim = int(max(16, np.ceil(np.pi * np.sqrt(2.0 * radius_px))))
     ren = render_mask_coarse(scene, q, n_rim=n_rim, step_mm=0.5 * scene.arm.radius)

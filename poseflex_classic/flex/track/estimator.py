@@ -11,7 +11,7 @@ notes (angles, gating, smoothing) hold here.
 Re-acquisition (issue 19). Each measurement carries its mask misfit: the pixels where the mask
 rendered at its pose and the observed one disagree (``solver.pixel_misfit``), per pixel of the
 arm's projected outline (``2 length_px + 2 pi radius_px`` of
-:func:`~poseflex_classic.flex.skeleton.scales.scene_scales`), so it reads as a mean outline offset
+:func:`~poseflex_classic.flex.model.scales.scene_scales`), so it reads as a mean outline offset
 in px on every scene; the thresholds on it are fractions of the projected radius. A measurement
 the Mahalanobis gate rejects is not dropped when its misfit is low (``good_misfit`` radii): after
 ``reacquire_after`` such frames in a row the track re-initialises on the latest (the mask says
@@ -36,7 +36,7 @@ from ..fit.estimator import SilhouetteFitEstimator
 from ..fit.solver import FitSolution, poses_close
 from ..mask import clean_mask
 from ..model.arm import PCCPose, canonical_array
-from ..skeleton.scales import scene_scales
+from ..model.scales import scene_scales
 from .branches import BranchTracker, Measurement
 from .kalman import ACCEL_STD, GN_SIGMA_SCALE, SIGMA_FLOOR_DEG, TrackStep, _equivalent, _per_param, smooth_states
 
