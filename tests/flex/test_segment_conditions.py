@@ -95,3 +95,26 @@ def test_looks_vary_but_geometry_does_not():
     assert np.all(tissue[:, 0] > 1.4 * tissue[:, 2])  # reddish tissue
     assert np.all(np.ptp(metal, axis=1) < 0.15 * metal.mean(axis=1) + 0.05)  # greyish metal
     assert np.ptp(tissue[:, 1] / tissue[:, 0]) > 0.1 and np.ptp(metal.mean(axis=1)) > 0.2  # they vary
+
+
+def test_prior_mask_helps_under_water_and_never_overrides_the_image(frames):
+    from poseflex_classic.flex.sim.render import render_mask
+
+    got, base = [], []
+    for i, f in enumerate(frames):
+        img, _ = corrupt_frame(f, [("occlusion", 0.5)], rng=i, camera=SCENE.camera)
+        near = render_mask(SCENE, np.add(POSES[i], (0.05, -0.05, 0.03, 0.05)))  # a tracker's small miss
+        got.append(iou(segment_arm(img, SCENE, prior=near), f.mask))
+        base.append(iou(segment_arm(img, SCENE), f.mask))
+        # a prior of another pose (IoU with the truth about 0.5) on a clean frame: the image wins
+        wrong = render_mask(SCENE, POSES[(i + 1) % len(POSES)])
+        assert iou(wrong, f.mask) < 0.7
+        assert iou(segment_arm(f.image, SCENE, prior=wrong), f.mask) > 0.95
+    assert np.median(got) >= np.median(base) - 0.01 and np.median(got) > 0.85, (got, base)
+    seg = ArmSegmenter(SCENE)
+    assert iou(seg(frames[0].image, prior=frames[0].mask).mask, frames[0].mask) > 0.95
+    assert np.array_equal(
+        segment_arm(frames[0].image, SCENE, prior=np.zeros((480, 640), bool)), segment_arm(frames[0].image, SCENE)
+    )
+    with pytest.raises(ValueError, match="prior"):
+        segment_arm(frames[0].image, SCENE, prior=np.zeros((10, 10), bool))

@@ -34,7 +34,7 @@ import numpy as np
 from ._chroma import otsu_threshold
 from ._entry import ArmEntry, arm_entry
 
-__all__ = ["ArmSegmenter", "ColourModel", "segment_arm", "segment_image"]
+__all__ = ["ArmSegmenter", "ColourModel", "prior_band_px", "segment_arm", "segment_image"]
 
 _SMALL_WIDTH = 128  # px: the colour model's copy of the image (at least)
 _MIN_FISHER = 2.0  # squared class separation over summed variances: below it, no arm
@@ -42,6 +42,7 @@ _BRIGHT = 1.6  # set aside grey pixels brighter than this times the metal's medi
 _MAX_METAL_RED = 0.4  # the metal's redness (R - B) / (R + G + B) is below this share of the tissue's
 _LIMB_PERCENTILE = 10.0  # the metal's brightness at its silhouette: this percentile of its pixels
 _CLASS_SHARE = 0.22  # a pixel is metal within this share of the way from the metal to the tissue
+_PRIOR_BRIGHT = 1.25  # away from a predicted mask, grey pixels brighter than this times the metal's level are out
 
 
 @dataclass(frozen=True)
@@ -69,11 +70,19 @@ class ColourModel:
     c_edge: float
     metal_level: float
     separation: float
+    w_mean: np.ndarray | None = None
+    c_mean: float = 0.0
 
     def rgb_coefficients(self) -> np.ndarray:
-        """``(2, 3)`` weights of R, G, B: the scores (labelling, boundary) times ``R + G + B``."""
-        c = np.array([[self.c], [self.c_edge]])
-        return np.hstack([self.w[None, :] - c, -c]).astype(np.float32)
+        """``(3, 3)`` weights of R, G, B: the scores (labelling, boundary, beyond the metal) times ``R + G + B``.
+
+        The third score is along the line from the metal's mean to the tissue's (no covariance),
+        negative on the far side of the metal's median from the tissue: a tint the discriminant
+        never saw (a greenish veil over the arm) is no closer to the tissue for it.
+        """
+        w = np.stack([self.w, self.w, self.w if self.w_mean is None else self.w_mean])
+        c = np.array([[self.c], [self.c_edge], [self.c if self.w_mean is None else self.c_mean]])
+        return np.hstack([w - c, -c]).astype(np.float32)
 
 
 @dataclass(frozen=True, eq=False)
@@ -118,18 +127,30 @@ def _fit_model(rgb, rg, intensity, metal, core=None) -> ColourModel | None:
     c_edge = float(w @ (ca_rgb[:2] + ct_rgb[:2])) / float(ca_rgb.sum() + ct_rgb.sum())
     c_edge = float(np.clip(c_edge, c_class, pa + 0.85 * (pt - pa)))
     fisher = (pt - pa) ** 2 / (sa * sa + st * st)
+    w_mean = t.mean(0) - a.mean(0)
+    c_mean = float(np.median(rg[ref] @ w_mean))
     # the metal's level: where the arm enters, its median; without a scene, a low percentile of
     # every grey pixel, since water and bubbles there are grey too, and brighter
     level = float(np.median(intensity[ref]) if core is not None and ref is core else np.percentile(intensity[ref], 25))
-    return ColourModel(w=w, c=c_class, c_edge=c_edge, metal_level=level, separation=fisher)
+    return ColourModel(
+        w=w, c=c_class, c_edge=c_edge, metal_level=level, separation=fisher, w_mean=w_mean, c_mean=c_mean
+    )
 
 
-def _colour_model(image, prior: ColourModel | None, entry_small) -> ColourModel | None:
+def _colour_model(image, prior: ColourModel | None, entry_small, prior_mask=None) -> ColourModel | None:
     H, W = image.shape[:2]
     k = max(1, W // _SMALL_WIDTH)
     small = cv2.resize(image, (W // k, H // k), interpolation=cv2.INTER_AREA).astype(np.float32)
     ws = small.shape[1]
     small = small.reshape(-1, 3)
+    seeds = None
+    if prior_mask is not None:  # the predicted arm's inside and the tissue clear of it
+        share = cv2.resize(prior_mask.view(np.uint8) * np.float32(1.0), (W // k, H // k), interpolation=cv2.INTER_AREA)
+        ring = np.ones((3, 3), np.uint8)
+        inner = cv2.erode((share > 0.99).view(np.uint8), ring).reshape(-1).view(bool)
+        outer = cv2.dilate((share > 0.0).view(np.uint8), ring).reshape(-1).view(bool)
+        if inner.sum() >= 20 and (~outer).sum() >= 20:
+            seeds = (inner, ~outer)
     total = small.sum(1) + 3.0
     intensity = total / 3.0
     floor = max(3.0, 0.03 * float(np.percentile(intensity, 99)))
@@ -138,7 +159,11 @@ def _colour_model(image, prior: ColourModel | None, entry_small) -> ColourModel 
         return None
     rgb, total, intensity = small[valid], total[valid], intensity[valid]
     rg = rgb[:, :2] / total[:, None]
-    if prior is not None:
+    if seeds is not None:
+        inner, outer = seeds[0][valid], seeds[1][valid]
+        first = _fit_model(rgb[inner | outer], rg[inner | outer], intensity[inner | outer], inner[inner | outer])
+        metal = rg @ first.w < first.c if first is not None else inner
+    elif prior is not None:
         metal = rg @ prior.w < prior.c
     else:
         red = (rgb[:, 0] - rgb[:, 2]) / total
@@ -148,6 +173,8 @@ def _colour_model(image, prior: ColourModel | None, entry_small) -> ColourModel 
         (u, v), rad = entry_small
         ys, xs = np.divmod(np.nonzero(valid)[0], ws)
         core = (xs - u) ** 2 + (ys - v) ** 2 <= rad * rad
+    if seeds is not None:
+        core = seeds[0][valid] if core is None else core | seeds[0][valid]
     model = None
     for _ in range(2):
         m = _fit_model(rgb, rg, intensity, metal, None if core is None else core & metal)
@@ -208,7 +235,8 @@ def segment_image(
     scene=None,
     *,
     root_uv=None,
-    prior: ColourModel | None = None,
+    prior=None,
+    model: ColourModel | None = None,
     entry: ArmEntry | None = None,
     _guess: bool = True,
 ) -> Segmentation:
@@ -224,7 +252,17 @@ def segment_image(
         and sizes follow the image width.
     root_uv : (2,) array_like, optional
         Without a scene: a pixel where the arm enters the view.
-    prior : ColourModel, optional
+    prior : (H, W) bool array_like, optional
+        The arm's mask predicted for this frame (a tracker's render of its predicted pose). A
+        soft prior: its inside and the tissue clear of it seed the colour model; inside it the
+        half-coverage boundary test and grey pixels brighter than the metal (highlights,
+        bubbles, veil over the arm) count as arm; pieces of metal lying mostly within
+        :func:`prior_band_px` of it are kept even when a bubble cuts them off the arm; beyond
+        that band a grey pixel must be no brighter than about the metal to join. Clear image
+        evidence wins either way: red tissue inside the prediction stays out, metal connected
+        to the arm outside it stays in. An empty prior is no prior. A :class:`ColourModel`
+        passed here is taken as ``model``.
+    model : ColourModel, optional
         A model from an earlier frame of the same video: it labels the pixels the model is
         refitted on, in place of the Otsu split.
     entry : ArmEntry, optional
@@ -239,6 +277,15 @@ def segment_image(
     if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
         raise ValueError(f"image must be an (H, W, 3) uint8 array, got {img.shape} {img.dtype}")
     H, W = img.shape[:2]
+    if isinstance(prior, ColourModel):
+        prior, model = None, prior
+    if prior is not None:
+        prior = np.asarray(prior)
+        if prior.shape != (H, W):
+            raise ValueError(f"prior must be an (H, W) = {(H, W)} mask, got {prior.shape}")
+        prior = prior.astype(bool, copy=False)
+        if not prior.any():
+            prior = None
     if entry is None and scene is not None:
         entry = arm_entry(scene)
     scale = W / 640.0
@@ -251,25 +298,37 @@ def segment_image(
     if entry is not None:
         entry_small = (entry.uv_px / k, max(0.7 * radius / k, 2.0))
     empty = np.zeros((H, W), bool)
-    model = _colour_model(img, prior, entry_small)
+    carried = model
+    model = _colour_model(img, carried, entry_small, prior)
+    if model is None and prior is not None:
+        model = _colour_model(img, carried, entry_small)
     if model is None:
         return Segmentation(empty, None, "no-arm")
     sigma = max(0.8, 0.08 * far, scale)
     blurred = cv2.GaussianBlur(img, (0, 0), sigma)
     fb = blurred.astype(np.float32)
-    coef = model.rgb_coefficients()
-    score_class = cv2.transform(fb, coef[:1])
-    score_edge = cv2.transform(fb, coef[1:])
+    scores = cv2.transform(fb, model.rgb_coefficients()) < 0
     grey = cv2.cvtColor(blurred, cv2.COLOR_RGB2GRAY)
     floor = max(3.0, 0.03 * float(np.percentile(grey[::4, ::4], 99)))
     lit = grey > floor
-    metal = (score_class < 0) & lit
-    edge_metal = (score_edge < 0) & lit
+    beyond = scores[..., 2]
+    metal = (scores[..., 0] | beyond) & lit
+    edge_metal = (scores[..., 1] | beyond) & lit
     bright_level = _BRIGHT * model.metal_level
     aside = np.zeros((H, W), bool)
     if bright_level < 250:
         aside = metal & (grey > bright_level)
         metal &= ~aside
+    near = None
+    if prior is not None:
+        band = prior_band_px(entry, W)
+        disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * round(band) + 1,) * 2)
+        near = cv2.dilate(prior.view(np.uint8), disc).view(bool)
+        # inside the prediction: the boundary test and bright grey (arm under bubbles and veil);
+        # outside its band: grey no brighter than about the metal
+        metal = metal | ((edge_metal | aside) & prior)
+        metal &= near | (grey <= _PRIOR_BRIGHT * model.metal_level)
+        aside &= ~prior
     kern = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (_odd(max(3.0, 0.35 * far)),) * 2)
     m8 = cv2.morphologyEx(metal.view(np.uint8), cv2.MORPH_OPEN, kern)
     min_area = max(20.0, 0.5 * np.pi * far * far)
@@ -284,16 +343,23 @@ def segment_image(
         small, ent, ruv, asd = m8.view(bool), entry, root_uv, aside
     n, labels, stats, _ = cv2.connectedComponentsWithStats(small.view(np.uint8), connectivity=8)
     best = _pick_component(labels, stats, n, ent, ruv, min_area / (f * f), asd)
-    if best == 0:
+    keep = np.zeros(n, bool)
+    keep[best] = best > 0
+    if near is not None:  # pieces of metal mostly inside the prediction's band (cut off by bubbles)
+        near_s = cv2.resize(near.view(np.uint8), (W // f, H // f), interpolation=cv2.INTER_NEAREST) if f > 1 else near
+        inside = np.bincount(labels[near_s.view(bool)], minlength=n)
+        keep |= (inside >= 0.5 * stats[:, cv2.CC_STAT_AREA]) & (stats[:, cv2.CC_STAT_AREA] >= 0.25 * min_area / (f * f))
+        keep[0] = False
+    if not keep.any():
         return Segmentation(empty, model, "no-arm")
-    arm = labels == best
+    arm = keep[labels]
     if f > 1:
         grown = cv2.dilate(arm.view(np.uint8), np.ones((3, 3), np.uint8))
         arm = cv2.resize(grown, (W, H), interpolation=cv2.INTER_NEAREST).view(bool) & m8.view(bool)
     if entry is None and root_uv is None and _guess:
         guessed = _entry_from_border(arm)
         if guessed is not None:  # once more, as if the scene had said where the arm enters
-            return segment_image(img, entry=guessed, prior=prior, _guess=False)
+            return segment_image(img, entry=guessed, prior=prior, model=carried, _guess=False)
     grow = int(np.ceil(2 * sigma))
     arm |= cv2.dilate(arm.view(np.uint8), np.ones((2 * grow + 1,) * 2, np.uint8)).view(bool) & edge_metal
     if aside.any():
@@ -303,6 +369,18 @@ def segment_image(
     out = np.zeros((H, W), np.uint8)
     cv2.drawContours(out, contours, -1, 1, thickness=-1)
     return Segmentation(out.astype(bool), model, "")
+
+
+def prior_band_px(entry: ArmEntry | None, width: int) -> float:
+    """How far (px) from a predicted mask its soft prior reaches: the prediction's allowed error.
+
+    Half the thinnest radius the scene expects (``entry.far_radius_px``), at least 2 px per
+    640 px of image width; without a scene, 5 px per 640.
+    """
+    scale = width / 640.0
+    if entry is None:
+        return 5.0 * scale
+    return max(2.0 * scale, 0.5 * entry.far_radius_px)
 
 
 def _entry_from_border(arm) -> ArmEntry | None:
@@ -343,7 +421,7 @@ def _shown_through(arm, aside) -> np.ndarray:
     return keep[lab]
 
 
-def segment_arm(image, scene=None, *, root_uv=None, prior: ColourModel | None = None) -> np.ndarray:
+def segment_arm(image, scene=None, *, root_uv=None, prior=None, model: ColourModel | None = None) -> np.ndarray:
     """Binary mask of the grey arm in an endoscopic colour image (see :func:`segment_image`).
 
     Parameters
@@ -354,7 +432,9 @@ def segment_arm(image, scene=None, *, root_uv=None, prior: ColourModel | None = 
         Where the arm enters and how thick it is; without it, the border component is the arm.
     root_uv : (2,) array_like, optional
         Without a scene: a pixel where the arm enters the view.
-    prior : ColourModel, optional
+    prior : (H, W) bool array_like, optional
+        The mask predicted for this frame, a soft prior (see :func:`segment_image`).
+    model : ColourModel, optional
         An earlier frame's colour model (a video).
 
     Returns
@@ -362,7 +442,7 @@ def segment_arm(image, scene=None, *, root_uv=None, prior: ColourModel | None = 
     mask : (H, W) bool ndarray
         Empty when no arm is found.
     """
-    return segment_image(image, scene, root_uv=root_uv, prior=prior).mask
+    return segment_image(image, scene, root_uv=root_uv, prior=prior, model=model).mask
 
 
 class ArmSegmenter:
@@ -389,10 +469,11 @@ class ArmSegmenter:
         self.entry = arm_entry(scene) if scene is not None else None
         self.model: ColourModel | None = None
 
-    def __call__(self, image) -> Segmentation:
-        res = segment_image(image, self.scene, prior=self.model, entry=self.entry)
-        if res.model is None and self.model is not None:  # the prior may have misled: start afresh
-            res = segment_image(image, self.scene, entry=self.entry)
+    def __call__(self, image, prior=None) -> Segmentation:
+        """Segment the next frame; ``prior``: its predicted (H, W) bool mask, a soft prior."""
+        res = segment_image(image, self.scene, prior=prior, model=self.model, entry=self.entry)
+        if res.model is None and self.model is not None:  # the carried model may have misled: start afresh
+            res = segment_image(image, self.scene, prior=prior, entry=self.entry)
         if res.model is not None and res.mask.any():
             self.model = res.model
         return res
