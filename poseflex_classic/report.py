@@ -33,13 +33,14 @@ from ._version import __version__
 __all__ = ["write_report"]
 
 
-def _fig(path: Path):
+def _pyplot():
+    """matplotlib's pyplot on the Agg backend (files only, no display)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    return plt, path
+    return plt
 
 
 def _flex_default(out: Path, n: int, seed: int, progress: bool) -> tuple[str, list[str]]:
@@ -50,7 +51,7 @@ def _flex_default(out: Path, n: int, seed: int, progress: bool) -> tuple[str, li
     res = run_flex_bench(n=n, seed=seed, progress=progress, setup=setup, errors=errors)
     text = format_flex_bench(res, setup)
     figs = []
-    plt, _ = _fig(out)
+    plt = _pyplot()
     for label, per in errors.items():
         methods = [m for m in per if m != "truth"]
         d = per[methods[0]].shape[1]
@@ -78,7 +79,7 @@ def _observability(out: Path, n: int, seed: int) -> tuple[str, list[str]]:
     frames = list(simulate_frames(scene, group="G3", n=n, seed=seed + 100))
     truth = np.array([f.pose.as_array() for f in frames])
     det = determined_parameters(scene, truth)
-    plt, _ = _fig(out)
+    plt = _pyplot()
     from .estimators import get_flex
 
     methods = [m for m in available("flex") if not get_flex(m).temporal]
@@ -132,7 +133,7 @@ def _track_timeline(out: Path, n: int, seed: int) -> tuple[str, list[str]]:
     truth = np.array([f.pose.as_array() for f in frames])
     track = list(make_flex("track", scene).estimate_sequence(inputs))
     fitres = list(make_flex("fit", scene).estimate_sequence(inputs))
-    plt, _ = _fig(out)
+    plt = _pyplot()
     d = truth.shape[1]
     fig, axes = plt.subplots(d, 1, figsize=(9, 1.8 * d), sharex=True)
     t = np.arange(T)
@@ -198,6 +199,7 @@ def write_report(
     scenes: int = 3,
     progress: bool = True,
     parts=PARTS,
+    weights=None,
 ) -> Path:
     """Run the benchmark parts and write ``out_dir/index.html`` with their tables and figures.
 
@@ -210,6 +212,8 @@ def write_report(
         Random scenes of the per-scene part (0 leaves it out).
     parts : sequence of str
         Which parts, of :data:`PARTS`.
+    weights : path, optional
+        The CNN+MLP weights of the ``cnn`` part (default: the shipped ones).
 
     Returns
     -------
@@ -235,7 +239,8 @@ def write_report(
         "table4": ("The paper's Table 4 conditions", text_of(BENCH_SECTIONS.get("table4", ""), n=n, quick=quick)),
         "track": ("A tracked sequence", lambda: _track_timeline(out, n, seed)),
         "markers": ("Serial arm: marker methods", text_of(BENCH_SECTIONS["markers"], n=None, quick=quick)),
-        "cnn": ("Serial arm: the CNN+MLP baseline beside them", text_of(BENCH_SECTIONS["cnn"], n=None, quick=quick)),
+        "cnn": ("Serial arm: the CNN+MLP baseline beside them", text_of(BENCH_SECTIONS["cnn"], n=None, quick=quick,
+                                                                                **({"weights": weights} if weights else {}))),
         "calib": ("Calibration of synthetic chessboard views", lambda: _calibration(out, seed)),
     }
     skip = {"scenes"} if scenes < 1 else set()

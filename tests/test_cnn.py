@@ -211,7 +211,7 @@ def test_cnn_estimator_writes_spec_rows(tiny_model, frames):
     assert np.allclose(single.q, res[0].q, atol=1e-6)
 
 
-def test_cli_train_estimate(tmp_path, capsys):
+def test_cli_train_estimate(tmp_path, capsys, monkeypatch):
     from poseflex_classic.cli import main
 
     data = tmp_path / "d"
@@ -273,6 +273,22 @@ def test_cli_train_estimate(tmp_path, capsys):
     lines = out.read_text().splitlines()
     assert lines[0] == "frame,q_1,q_2,q_3,ee_x,ee_y,ee_z,markers,status"
     assert len(lines) == 9 and all(line.endswith(",0,ok") for line in lines[1:])
+    # without --weights: the shipped weights
+    d = tmp_path / "d.csv"
+    assert main(["estimate", "markers", str(data), "--method", "cnn", "--out", str(d), "--no-progress"]) == 0
+    shipped = d.read_text().splitlines()
+    assert len(shipped) == 9 and all(line.endswith(",0,ok") for line in shipped[1:]) and shipped != lines
+    # poseflex bench --weights hands the file to the cnn section
+    import poseflex_classic.cnn.bench as cnn_bench
+
+    seen = {}
+    monkeypatch.setattr(cnn_bench, "cnn_section", lambda **kw: seen.update(kw) or "cnn")
+    assert main(["bench", "--only", "cnn", "--weights", str(w), "--no-progress"]) == 0
+    assert seen["weights"] == str(w)
+    capsys.readouterr()
+    assert main(["bench", "--only", "cnn", "--weights", str(tmp_path / "none.pt")]) == 2
+    assert main(["bench", "--only", "markers", "--weights", str(w)]) == 2
+    assert "--weights" in capsys.readouterr().err
     # the MLPs refitted on the same frames, the CNNs kept, the file a quarter of the size
     w2 = tmp_path / "w2.pt"
     argv = ["train", "cnn", "--data", str(data), "--out", str(w2), "--refit-mlp", str(w)]

@@ -59,6 +59,13 @@ def register(top, groups) -> None:
         help="with --scenes: leave out the temporal methods (track) and their 30 fps sequences",
     )
     p.add_argument(
+        "--weights",
+        default=None,
+        metavar="FILE",
+        help="cnn: the CNN+MLP weights to compare (from 'poseflex train cnn'; default: the weights "
+        "shipped with the package)",
+    )
+    p.add_argument(
         "--report",
         default=None,
         metavar="DIR",
@@ -79,11 +86,19 @@ def run(args) -> int:
         raise UsageError(f"--n must be >= 1, got {args.n}")
     if args.scenes is not None and args.scenes < 1:
         raise UsageError(f"--scenes must be >= 1, got {args.scenes}")
+    if args.weights is not None:
+        from pathlib import Path
+
+        if not Path(args.weights).is_file():
+            raise UsageError(f"--weights {args.weights}: no such file")
+        if args.report is None and "cnn" not in names:
+            raise UsageError("--weights is used by the cnn section, which --only leaves out")
     if args.report is not None:
         from ..report import write_report
 
         scenes = args.scenes if args.scenes is not None else (1 if args.quick else 3)
-        page = write_report(args.report, n=args.n, seed=args.seed, quick=args.quick, scenes=scenes, progress=not args.no_progress)
+        page = write_report(args.report, n=args.n, seed=args.seed, quick=args.quick, scenes=scenes,
+                            progress=not args.no_progress, weights=args.weights)
         print(f"wrote {page}", file=sys.stderr)
         return 0
     for name in names:
@@ -91,6 +106,8 @@ def run(args) -> int:
         if name == "flex" and args.scenes is not None:
             target = SCENES_SECTION
             kwargs = {"scenes": args.scenes, "scene_seed": args.scene_seed, "sequences": not args.no_sequences}
+        if name == "cnn" and args.weights is not None:
+            kwargs = {"weights": args.weights}
         module, _, attr = target.partition(":")
         fn = getattr(importlib.import_module(module), attr)
         t0 = time.perf_counter()
