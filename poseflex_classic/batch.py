@@ -12,7 +12,7 @@ Tasks run here, one after the other (no scheduler), or on a Dask cluster: a loca
 ``workers`` processes, or a running ``dask scheduler`` at ``scheduler``. Dask re-runs the tasks
 of a worker that is lost, and the tasks are pure functions of their input, so a lost worker
 loses no frame and changes no value. Each worker builds an estimator once per (method, scene,
-options) and reuses it (:func:`_estimator`). The client keeps at most a window of tasks in
+options) and reuses it (:func:`_estimator`, the last :data:`ESTIMATORS_KEPT` of them). The client keeps at most a window of tasks in
 flight and writes each input's rows in order as they arrive, so its memory does not grow with
 the number of frames.
 
@@ -26,10 +26,12 @@ import datetime as _dt
 import hashlib
 import io
 import json
+import os
 import pickle
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from functools import lru_cache
+from itertools import pairwise
 from pathlib import Path
 
 from ._version import __version__
@@ -135,45 +137,96 @@ def plan_job(index: int, job: Job, *, chunk: int = CHUNK_FRAMES) -> list[Task]:
     n = len(source)
     if _is_temporal(job) or n <= 0:
         return [Task(index, 0, None, max(n, 0))]
-    return [Task(index, a, min(a + chunk, n), min(a + chunk, n) - a) for a in range(0, n, chunk)]
+    k = -(-n // chunk)  # tasks of at most ``chunk`` frames, as even as can be (none a small rest)
+    cuts = [round(i * n / k) for i in range(k + 1)]
+    return [Task(index, a, b, b - a) for a, b in pairwise(cuts)]
 
 
-_SCENES: dict[str, object] = {}  # this process's scenes and robots, by content hash
+class _Keyed:
+    """A scene (or robot) that hashes and compares by the hash of its contents.
+
+    Tasks unpickle their own copy of a scene, so the estimator cache (:func:`_estimator`) is
+    keyed by content, not identity; it holds the scene only as long as it holds its estimator.
+    """
+
+    __slots__ = ("key", "obj")
+
+    def __init__(self, obj) -> None:
+        self.obj = obj
+        self.key = hashlib.sha256(pickle.dumps(obj)).hexdigest()
+
+    def __hash__(self) -> int:
+        return hash(self.key)
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, _Keyed) and other.key == self.key
 
 
-def _register(obj) -> str:
-    """Keep a scene (or robot) under the hash of its contents; the key of :func:`_estimator`."""
-    key = hashlib.sha256(pickle.dumps(obj)).hexdigest()
-    _SCENES[key] = obj
-    return key
+#: estimators kept per process (with their scenes); the least recently used is dropped first
+ESTIMATORS_KEPT = 4
 
 
-@lru_cache(maxsize=4)
-def _estimator(kind: str, method: str, options_json: str, key: str):
+@lru_cache(maxsize=ESTIMATORS_KEPT)
+def _estimator(kind: str, method: str, options_json: str, scene: _Keyed):
     """One estimator per (method, options, scene) in this process, built on first use."""
     from .estimators import get_markers, make_flex
 
     options = json.loads(options_json)
-    scene = _SCENES[key]
     if kind == "markers":
-        return get_markers(method)(scene, **options)
-    return make_flex(method, scene, **options)
+        return get_markers(method)(scene.obj, **options)
+    return make_flex(method, scene.obj, **options)
 
 
 def _build(job: Job, scene):
     """This worker's estimator of ``job`` for ``scene`` (a scene or, for markers, a robot)."""
-    return _estimator(job.kind, job.method, json.dumps(job.options, sort_keys=True), _register(scene))
+    return _estimator(job.kind, job.method, json.dumps(job.options, sort_keys=True), _Keyed(scene))
+
+
+_MALLOC_DONE = False
+#: glibc's mallopt parameters and the values its dynamic thresholds reach (malloc/malloc.c)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_MMAP_MAX, _TRIM_MAX = 32 * 2**20, 64 * 2**20
+
+
+def _untrim_malloc() -> bool:
+    """Undo a Dask worker's ``MALLOC_TRIM_THRESHOLD_`` in this process (glibc); True if done.
+
+    Dask's nanny starts every worker with ``MALLOC_TRIM_THRESHOLD_=65536`` (to give freed memory
+    back to the system). Setting any malloc threshold turns off glibc's dynamic ones, so every
+    array above 128 KiB is then a fresh ``mmap`` and every free an ``munmap``: the fit paid about
+    40 % more CPU time for it (2 million page faults instead of 57 thousand over 320 frames,
+    docs/batch_bench.txt), which was most of what two workers lost against one process. Here the
+    two thresholds are set where the dynamic ones end up (32 MiB for ``mmap``, twice that for
+    trimming). Nothing changes without that variable, off glibc, or on a second call.
+    """
+    global _MALLOC_DONE
+    if _MALLOC_DONE:
+        return False
+    _MALLOC_DONE = True
+    if "MALLOC_TRIM_THRESHOLD_" not in os.environ:
+        return False
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # not glibc
+        return False
+    return bool(mallopt(_M_MMAP_THRESHOLD, _MMAP_MAX)) and bool(mallopt(_M_TRIM_THRESHOLD, _TRIM_MAX))
 
 
 def run_task(job: Job, task: Task) -> tuple[str, str]:
     """Estimate one task's frames; returns ``(header, rows)`` of the SPEC CSV (text).
 
     Runs on a worker, on one BLAS thread as every estimation run does
-    (:mod:`poseflex_classic._threads`). A frame that fails is a row with its status; only an
-    input that cannot be read raises (:class:`~poseflex_classic.errors.InputError`).
+    (:mod:`poseflex_classic._threads`), with glibc's own malloc thresholds
+    (:func:`_untrim_malloc`). A frame that fails is a row with its status; only an input that
+    cannot be read raises (:class:`~poseflex_classic.errors.InputError`).
     """
     from ._threads import one_thread
 
+    _untrim_malloc()
     with one_thread():
         return _run_task(job, task)
 

@@ -74,8 +74,12 @@ def expected(inputs):
 
 def test_chunks_cover_every_frame_and_a_temporal_method_gets_whole_inputs(inputs):
     tasks = plan_job(0, Job("flex", str(inputs / "ds1"), "skeleton"), chunk=3)
-    assert [(t.start, t.stop) for t in tasks] == [(0, 3), (3, 6), (6, 7)]
+    assert [(t.start, t.stop) for t in tasks] == [(0, 2), (2, 5), (5, 7)]  # even, at most 3 each
     assert sum(t.n_frames for t in tasks) == 7
+    for chunk in range(1, 9):
+        sizes = [t.n_frames for t in plan_job(0, Job("flex", str(inputs / "ds1"), "skeleton"), chunk=chunk)]
+        assert sum(sizes) == 7 and max(sizes) <= chunk and max(sizes) - min(sizes) <= 1
+        assert len(sizes) == -(-7 // chunk)
     (whole,) = plan_job(0, Job("flex", str(inputs / "ds1"), "track"), chunk=3)
     assert (whole.start, whole.stop, whole.n_frames) == (0, None, 7)
 
@@ -150,3 +154,67 @@ def test_markers_inputs_in_a_batch(tmp_path, capsys):
     assert main(["estimate", "markers", str(ds), "--out-dir", str(tmp_path / "many"), "--no-progress"]) == 0
     capsys.readouterr()
     assert (tmp_path / "many" / "m.csv").read_text() == one.read_text()
+
+
+class _Thing:
+    """A picklable stand-in for a scene."""
+
+    def __init__(self, k):
+        self.k = k
+
+
+def test_estimator_cache_is_bounded_and_keyed_by_content(monkeypatch):
+    import gc
+    import weakref
+
+    from poseflex_classic import batch, estimators
+
+    built = []
+    monkeypatch.setattr(estimators, "make_flex", lambda method, scene, **o: built.append(scene.k) or ("est", scene.k))
+    batch._estimator.cache_clear()
+    try:
+        things = [_Thing(k) for k in range(batch.ESTIMATORS_KEPT + 2)]
+        refs = [weakref.ref(t) for t in things]
+        job = Job("flex", "unused", "fit")
+        assert [batch._build(job, t) for t in things] == [("est", k) for k in range(len(things))]
+        assert batch._build(job, _Thing(len(things) - 1)) == ("est", len(things) - 1)  # a copy: no new build
+        assert built == list(range(len(things)))
+        del things
+        gc.collect()
+        alive = [r() is not None for r in refs]
+        assert alive == [False] * 2 + [True] * batch.ESTIMATORS_KEPT  # the oldest scenes are let go
+        batch._build(job, _Thing(0))  # dropped: built again
+        assert built[-1] == 0 and len(built) == len(refs) + 1
+        assert batch._estimator.cache_info().currsize == batch.ESTIMATORS_KEPT
+    finally:
+        batch._estimator.cache_clear()
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/stat"), reason="glibc/Linux page-fault counts")
+def test_untrim_malloc_stops_a_page_fault_per_array():
+    """Under Dask's MALLOC_TRIM_THRESHOLD_ every 1 MiB array faults its pages in afresh; not after."""
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent(
+        """
+        import resource, numpy as np
+        from poseflex_classic import batch
+        def faults():
+            f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+            for _ in range(200):
+                np.ones(2**17).sum()  # 1 MiB, written then freed
+            return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0
+        before = faults()
+        done = batch._untrim_malloc()
+        print(before, faults(), done, batch._untrim_malloc())
+        """
+    )
+    env = {**os.environ, "MALLOC_TRIM_THRESHOLD_": "65536"}
+    before, after, done, second = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+    ).stdout.split()
+    if done != "True":
+        pytest.skip("not glibc")
+    assert int(before) > 200 * 200 and int(after) < int(before) // 20 and second == "False"

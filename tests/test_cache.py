@@ -140,3 +140,38 @@ def test_trusted_file(tmp_path):
     (tmp_path / "l.so").symlink_to(f)
     assert not trusted_file(tmp_path / "l.so")
     assert not trusted_file(tmp_path / "missing.so") and not trusted_file(tmp_path)
+
+
+@posix
+def test_compiled_model_loads_from_the_cache_without_a_symbolic_build(tmp_path, monkeypatch):
+    """A scene built once loads its compiled rims unbuilt; another scene or setting builds anew."""
+    import numpy as np
+
+    from poseflex_classic.flex.fit import casadi_model as cm
+    from poseflex_classic.flex.model.scene import default_scene
+
+    if cm._compiler() is None:
+        pytest.skip("no C compiler")
+    monkeypatch.setenv("POSEFLEX_CACHE", str(tmp_path / "c"))
+    scene = default_scene()
+    kw = {"n_rim": 4, "step_mm": 12.0}  # a few discs: a fast compile
+    built = []
+    real = cm.arm_points_symbolic
+    monkeypatch.setattr(cm, "arm_points_symbolic", lambda *a: built.append(1) or real(*a))
+    first, K = cm.build_rim_model(scene, **kw)
+    assert built == [1] and len(list((tmp_path / "c" / "casadi").glob("rims_*.so"))) == 1
+    again, K2 = cm.build_rim_model(scene, **kw)
+    assert built == [1] and K2 == K  # loaded, nothing built
+    plain, _ = cm.build_rim_model(scene, compile=False, **kw)
+    q = np.array([0.4, -0.3, 0.05, 1.1])
+    for fn in (first, again):
+        assert np.allclose(np.asarray(fn(q)), np.asarray(plain(q)), rtol=1e-12, atol=1e-9)
+    cm.build_rim_model(scene, n_rim=5, step_mm=12.0)  # another setting: another library
+    other = scene.replace(arm=scene.arm.replace(radius=scene.arm.radius * 1.1))
+    cm.build_rim_model(other, **kw)  # another arm: another library
+    assert len(built) == 4 and len(list((tmp_path / "c" / "casadi").glob("rims_*.so"))) == 3
+    # a library that is not trusted (others can write it) is built again, never loaded
+    for f in (tmp_path / "c" / "casadi").glob("rims_*.so"):
+        os.chmod(f, 0o666)
+    cm.build_rim_model(scene, **kw)
+    assert len(built) == 5

@@ -46,6 +46,8 @@ __all__ = [
 ]
 
 _SINC_SWITCH = 1e-3
+#: this module's source: part of a compiled model's cache key (:func:`_recipe_key`)
+_SOURCE = Path(__file__).read_bytes()
 
 
 def ca_sinc(x):
@@ -191,17 +193,65 @@ def _cache_dir() -> Path | None:
     return cache_dir("casadi")
 
 
-def compiled(fn: ca.Function) -> ca.Function:
-    """``fn`` as C code compiled with the system compiler and cached on disk by its hash.
+def _compiler() -> str | None:
+    return shutil.which("gcc") or shutil.which("cc")
+
+
+def _recipe_key(kind: str, scene: Scene, *numbers: float) -> str | None:
+    """The cache key of a model from what it is built from, or None without a C compiler.
+
+    Everything the symbolic build reads: this module's source, the numbers it takes from the
+    scene (camera matrix, distortion, the lens model's valid radius, image size, the camera's
+    placement, the arm's parts and radius), the build's own settings and CasADi's and the
+    compiler's versions. A cached scene's model then loads without being rebuilt symbolically
+    (the build of the rim model alone takes seconds) or generated as C.
+    """
+    cc = _compiler()
+    if cc is None:
+        return None
+    arm, cam = scene.arm, scene.camera
+    parts = [
+        np.asarray(cam.K, float),
+        np.asarray(cam.dist, float).ravel(),
+        np.array([cam.max_valid_radius(), *cam.shape], float),
+        np.asarray(scene.T_cam_robot, float),
+        np.array([arm.n_segments, arm.radius, arm.length], float),
+        np.asarray(arm.part_lengths, float),
+        np.asarray(arm.part_starts, float),
+        np.asarray(numbers, float),
+    ]
+    return cache_key(kind, _SOURCE, *(a.tobytes() for a in parts), versions=(ca.__version__, cc))
+
+
+def _load_cached(name: str, key: str | None) -> ca.Function | None:
+    """The cached library of ``name`` under ``key`` when it is there and ours, else None."""
+    if key is None:
+        return None
+    cache = _cache_dir()
+    if cache is None:
+        return None
+    lib = cache / f"{name}_{key}.so"
+    if not trusted_file(lib):
+        return None
+    try:
+        return ca.external(name, str(lib))
+    except RuntimeError:  # a truncated or foreign file: build it again
+        return None
+
+
+def compiled(fn: ca.Function, key: str | None = None) -> ca.Function:
+    """``fn`` as C code compiled with the system compiler and cached on disk.
 
     The compiled function is about ten times faster than CasADi's virtual machine; the first
     build of a scene's model takes several seconds, later ones load the cached library from the
-    user's private cache folder (keyed by the code, CasADi's and this package's versions; a
-    library there that is not the user's own is compiled again). Without a private cache folder
-    the library is built in a private temporary folder for this process only. Without a C
-    compiler, or if compiling fails, ``fn`` is returned unchanged.
+    user's private cache folder. The library's name holds ``key`` (:func:`_recipe_key`, so that
+    a later run can load it before building anything, :func:`_load_cached`) or, without one, a
+    hash of the generated code with CasADi's and this package's versions; a library there that
+    is not the user's own is compiled again. Without a private cache folder the library is built
+    in a private temporary folder for this process only. Without a C compiler, or if compiling
+    fails, ``fn`` is returned unchanged.
     """
-    cc = shutil.which("gcc") or shutil.which("cc")
+    cc = _compiler()
     if cc is None:
         return fn
     tmp = Path(tempfile.mkdtemp(prefix="poseflex-cg-"))
@@ -209,8 +259,9 @@ def compiled(fn: ca.Function) -> ca.Function:
         cg = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False})
         cg.add(fn)
         cg.generate(str(tmp) + os.sep)
-        code = (tmp / f"{fn.name()}.c").read_bytes()
-        key = cache_key(code, versions=(ca.__version__, cc))
+        if key is None:
+            code = (tmp / f"{fn.name()}.c").read_bytes()
+            key = cache_key(code, versions=(ca.__version__, cc))
         cache = _cache_dir() or tmp  # tmp: mkdtemp's folder is private (0o700), gone afterwards
         lib = cache / f"{fn.name()}_{key}.so"
         if not trusted_file(lib):
@@ -240,7 +291,7 @@ def compiled(fn: ca.Function) -> ca.Function:
 def build_silhouette_model(
     scene: Scene, *, n_samples: int = 40, n_batch: int = 64, compile: bool = True
 ) -> SilhouetteModel:
-    """Build the symbolic silhouette model of a scene once (about a second).
+    """Build the symbolic silhouette model of a scene once (seconds), or load its cached build.
 
     Parameters
     ----------
@@ -251,13 +302,20 @@ def build_silhouette_model(
         Width of the batched residual function used to score coarse starts.
     compile : bool
         Compile the Jacobian function and the batched one to C (cached on disk, see
-        :func:`compiled`).
+        :func:`compiled`); a scene built before loads from the cache without a symbolic build
+        (:func:`_recipe_key`).
     """
     if n_samples < 4:
         raise ValueError(f"n_samples must be >= 4, got {n_samples}")
     arm, cam = scene.arm, scene.camera
     n = arm.n_segments
     s = np.linspace(0.0, arm.length, n_samples)
+    n_points = 3 * n_samples + 1  # centres, left and right edges, the tip cap
+    names = ("silhouette", f"map{int(n_batch)}_silhouette_b")
+    key = _recipe_key("silhouette", scene, n_samples, n_batch) if compile else None
+    loaded = [_load_cached(name, key) for name in names]
+    if all(f is not None for f in loaded):
+        return SilhouetteModel(s, n_samples, n_points, loaded[0], loaded[1], n_batch)
     q = ca.SX.sym("q", n + 2)
     pts, tans = arm_points_symbolic(arm, q, s)
     Rc = ca.DM(scene.T_cam_robot[:3, :3])
@@ -313,9 +371,9 @@ def build_silhouette_model(
     flat = ca.cse(ca.vertcat(*[ca.vec(o) for o in outs]))  # one output: one conversion per call
     with_jac = ca.Function("silhouette", [q], [flat], ["q"], ["packed"])
     batch = ca.Function("silhouette_b", [q_b], [ca.vec(uv_b), half_b]).map(n_batch, "serial")
-    if compile:
-        with_jac = compiled(with_jac)
-        batch = compiled(batch)
+    if compile:  # under the recipe's key when CasADi names them as expected, else the code's
+        with_jac = compiled(with_jac, key if with_jac.name() == names[0] else None)
+        batch = compiled(batch, key if batch.name() == names[1] else None)
     return SilhouetteModel(s, n_samples, len(points3), with_jac, batch, n_batch)
 
 
@@ -338,6 +396,10 @@ def build_rim_model(scene: Scene, *, n_rim: int = 16, step_mm: float = 1.0, comp
     arm, cam = scene.arm, scene.camera
     n = arm.n_segments
     K = max(int(np.ceil(arm.length / step_mm)) + 1, 2)
+    key = _recipe_key("rims", scene, n_rim, step_mm) if compile else None
+    loaded = _load_cached("rims", key)
+    if loaded is not None:
+        return loaded, K
     s = np.linspace(0.0, arm.length, K)
     q = ca.SX.sym("q", n + 2)
     pts, tans = arm_points_symbolic(arm, q, s)
@@ -358,4 +420,4 @@ def build_rim_model(scene: Scene, *, n_rim: int = 16, step_mm: float = 1.0, comp
             zs.append(z)
     flat = ca.cse(ca.vertcat(*us, *vs, *r2s, *zs))
     fn = ca.Function("rims", [q], [flat], ["q"], ["packed"])
-    return (compiled(fn) if compile else fn), K
+    return (compiled(fn, key) if compile else fn), K
