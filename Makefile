@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 PIP := $(VENV)/bin/pip
 
-.PHONY: demo test lint clean
+.PHONY: demo figures test lint clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -24,6 +24,16 @@ $(VENV)/.installed-test: $(PY) setup.cfg pyproject.toml
 
 demo: $(VENV)/.installed-demo
 	$(VENV)/bin/poseflex bench
+
+# the README's figures are the report's: `poseflex bench --report` on small settings, its PNGs copied
+FIGURES_DIR := build/report
+FIGURES_ARGS ?= --n 10 --scenes 2
+FIGURES := frame.png cdf_G3.png cdf_G3_plus_occlusion.png observability.png track_timeline.png serial_arm.png calib_uncertainty.png
+figures: $(VENV)/.installed-demo
+	$(VENV)/bin/poseflex bench --report $(FIGURES_DIR) $(FIGURES_ARGS) --no-progress
+	mkdir -p docs/figures
+	cd $(FIGURES_DIR) && cp $(FIGURES) ../../docs/figures/
+	cp $(FIGURES_DIR)/frame.png docs/demo.png
 
 test: $(VENV)/.installed-test
 	$(VENV)/bin/ruff check .

@@ -2,6 +2,7 @@
 
 ``DIR/index.html`` (plain HTML, PNG figures beside it, no script, no server, no network) holds:
 
+- a rendered frame of the default scene and the estimates on its mask (the README's picture);
 - the flexible arm on the default scene: the paper-style tables of every method and their error
   CDFs per condition and parameter (as the flexible-arm paper's Fig. 6);
 - errors against observability: on G3 frames, each parameter's error where the mask determines
@@ -10,11 +11,13 @@
 - the paper's Table 4 layout, when that bench section is registered;
 - a tracked sequence's timeline: truth, the per-frame fit and the track, lost and occluded
   frames shaded;
-- the serial arm's tables (marker methods and the CNN+MLP baseline);
+- the serial arm's tables (marker methods and the CNN+MLP baseline) and the CNN+MLP's per-joint
+  errors beside the marker methods' and the paper's, with their CDF (``serial_arm.png``);
 - a calibration of synthetic chessboard views: residuals, coverage and the projection
   uncertainty map.
 
 Each part that fails is reported in its place with its reason; the page is written anyway.
+``make figures`` copies the page's figures to ``docs/figures/`` (the README's pictures).
 """
 
 from __future__ import annotations
@@ -41,6 +44,35 @@ def _pyplot():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def _frame(out: Path, seed: int) -> tuple[str, list[str]]:
+    """The README picture: a rendered G3 frame of the default scene, its mask with the true and
+    every per-frame method's backbone (``frame.png``)."""
+    from .estimators import available, get_flex
+    from .flex.eval.pipeline import frames_from_arrays
+    from .flex.eval.plotting import plot_frame
+    from .flex.model.scene import default_scene
+    from .flex.sim.simulate import simulate_frames
+
+    plt = _pyplot()
+    scene = default_scene()
+    f = next(iter(simulate_frames(scene, group="G3", n=1, seed=seed + 4)))
+    frame = frames_from_arrays([f.name], [f.mask], [f.image])[0]
+    poses, lines = {"truth": f.pose}, []
+    for m in available("flex"):
+        if get_flex(m).temporal:
+            continue
+        r = get_flex(m)(scene).estimate(frame)
+        poses[m] = r.pose
+        lines.append(f"{m}: {r.status}")
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.9))
+    plot_frame(scene, f.image, {}, ax=axes[0], title="rendered endoscope frame (synthetic, exact)")
+    plot_frame(scene, f.mask, poses, ax=axes[1], title="mask with true and estimated backbones")
+    fig.tight_layout()
+    fig.savefig(out / "frame.png", dpi=90)
+    plt.close(fig)
+    return f"default scene, one G3 frame (seed {seed + 4}); " + ", ".join(lines), ["frame.png"]
 
 
 def _flex_default(out: Path, n: int, seed: int, progress: bool) -> tuple[str, list[str]]:
@@ -182,12 +214,24 @@ def _calibration(out: Path, seed: int) -> tuple[str, list[str]]:
     return calib.format_report(cal, next_view=False), [p.name for p in paths]
 
 
+def _cnn(out: Path, seed: int, quick: bool, progress: bool, weights) -> tuple[str, list[str]]:
+    from .cnn.bench import cnn_section, plot_protocol
+
+    run: dict = {}
+    text = cnn_section(seed=seed, quick=quick, progress=progress, weights=weights, keep=run)
+    if not run:  # skipped (no torch, unreadable weights): the text says why
+        return text, []
+    _pyplot()
+    plot_protocol(run, out / "serial_arm.png")
+    return text, ["serial_arm.png"]
+
+
 def _section_text(spec: str, **kw) -> str:
     module, _, attr = spec.partition(":")
     return getattr(importlib.import_module(module), attr)(**kw)
 
 
-PARTS = ("flex", "observability", "scenes", "table4", "track", "markers", "cnn", "calib")
+PARTS = ("frame", "flex", "observability", "scenes", "table4", "track", "markers", "cnn", "calib")
 
 
 def write_report(
@@ -233,14 +277,14 @@ def write_report(
         return lambda: (_section_text(section, seed=seed, progress=progress, **kw), [])
 
     every = {
+        "frame": ("A rendered frame and the estimates", lambda: _frame(out, seed)),
         "flex": ("Flexible arm, default scene", lambda: _flex_default(out, n, seed, progress)),
         "observability": ("Errors against observability", lambda: _observability(out, n, seed)),
         "scenes": ("Random scenes", text_of("poseflex_classic.flex.eval.scenes:scenes_section", n=max(3, n // 2), scenes=scenes)),
         "table4": ("The paper's Table 4 conditions", text_of(BENCH_SECTIONS.get("table4", ""), n=n, quick=quick)),
         "track": ("A tracked sequence", lambda: _track_timeline(out, n, seed)),
         "markers": ("Serial arm: marker methods", text_of(BENCH_SECTIONS["markers"], n=None, quick=quick)),
-        "cnn": ("Serial arm: the CNN+MLP baseline beside them", text_of(BENCH_SECTIONS["cnn"], n=None, quick=quick,
-                                                                                **({"weights": weights} if weights else {}))),
+        "cnn": ("Serial arm: the CNN+MLP baseline beside them", lambda: _cnn(out, seed, quick, progress, weights)),
         "calib": ("Calibration of synthetic chessboard views", lambda: _calibration(out, seed)),
     }
     skip = {"scenes"} if scenes < 1 else set()

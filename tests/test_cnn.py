@@ -403,3 +403,23 @@ def test_shipped_weights_load_and_predict_rendered_frames():
         # docs/cnn_bench.txt: 4.0 / 2.6 / 2.7 deg on 40 frames; a constant guess is off by ~20 here
         assert err[:, j].mean() < 8.0, (exp, err)
         assert err.max() < 25.0, (exp, err)
+
+
+def test_bench_run_tables_and_figure_on_the_same_frames(tmp_path):
+    from poseflex_classic.cnn.bench import format_cnn_bench, plot_protocol, protocol_errors, run_cnn_bench
+
+    run = run_cnn_bench(n=2, seed=1, progress=False, methods=("chain fit", "CNN+MLP"))
+    assert set(run["data"]) == {"j1", "j2", "j3", "random"} and run["model"] is not None
+    errs = protocol_errors(run)
+    assert set(errs) == {"chain fit", "CNN+MLP"}
+    assert list(errs["CNN+MLP"])[:3] == ["q_1 (j1)", "q_2 (j2)", "q_3 (j3)"]
+    # the errors are those of the tables: joint j's MAE in experiment j
+    m = run["results"]["j2"]["CNN+MLP"][0]["joints"][1]["mae_deg"]
+    assert np.isclose(np.nanmean(errs["CNN+MLP"]["q_2 (j2)"]), m)
+    text = format_cnn_bench(run)
+    assert "the paper's protocol" in text and "classifier q_3" in text and "per-marker" not in text
+    plot_protocol(run, tmp_path / "s.png")
+    assert (tmp_path / "s.png").stat().st_size > 10_000
+    # without the CNN+MLP no model is loaded
+    run = run_cnn_bench(n=1, progress=False, methods=("chain fit",))
+    assert run["model"] is None and "classifier" not in format_cnn_bench(run)

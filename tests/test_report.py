@@ -55,3 +55,17 @@ def test_a_failing_part_is_shown_in_its_place(tmp_path, monkeypatch):
     _check(page)
     with pytest.raises(ValueError, match="unknown report part"):
         report.write_report(tmp_path, parts=("nope",))
+
+
+@pytest.mark.slow
+def test_cli_report_parts_and_the_readme_picture(tmp_path, capsys):
+    from poseflex_classic.cli import main
+
+    out = tmp_path / "r"
+    assert main(["bench", "--report", str(out), "--only", "frame", "--no-progress"]) == 0
+    p = _check(out / "index.html")
+    assert {r for r in p.refs if r.endswith(".png")} == {"frame.png"}
+    assert "This part failed" not in (out / "index.html").read_text()
+    capsys.readouterr()
+    assert main(["bench", "--report", str(out), "--only", "frame,nope"]) == 2
+    assert "unknown report part" in capsys.readouterr().err

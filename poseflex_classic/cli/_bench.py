@@ -33,7 +33,12 @@ def register(top, groups) -> None:
         description="Run every registered estimator on built-in synthetic data (G1, G2, G3 for "
         "the flexible arm; the marker experiments for the serial arm) and print paper-style tables.",
     )
-    p.add_argument("--only", default=",".join(BENCH_SECTIONS), help="comma-separated sections (default: all)")
+    p.add_argument(
+        "--only",
+        default=None,
+        help=f"comma-separated sections (default: all: {','.join(BENCH_SECTIONS)}); with --report, parts of "
+        "the page (default: all: frame,flex,observability,scenes,table4,track,markers,cnn,calib)",
+    )
     p.add_argument("--n", type=int, default=None, help="frames per group (default: each section's own)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the synthetic data")
     p.add_argument("--quick", action="store_true", help="a small, fast run")
@@ -76,12 +81,15 @@ def register(top, groups) -> None:
 
 
 def run(args) -> int:
+    from ..report import PARTS
     from . import UsageError
 
-    names = [s.strip() for s in args.only.split(",") if s.strip()]
-    unknown = [s for s in names if s not in BENCH_SECTIONS]
+    known = PARTS if args.report is not None else tuple(BENCH_SECTIONS)
+    names = [s.strip() for s in args.only.split(",") if s.strip()] if args.only is not None else list(known)
+    unknown = [s for s in names if s not in known]
     if unknown:
-        raise UsageError(f"unknown bench section(s) {', '.join(unknown)} (known: {', '.join(BENCH_SECTIONS)})")
+        what = "report part" if args.report is not None else "bench section"
+        raise UsageError(f"unknown {what}(s) {', '.join(unknown)} (known: {', '.join(known)})")
     if args.n is not None and args.n < 1:
         raise UsageError(f"--n must be >= 1, got {args.n}")
     if args.scenes is not None and args.scenes < 1:
@@ -91,14 +99,14 @@ def run(args) -> int:
 
         if not Path(args.weights).is_file():
             raise UsageError(f"--weights {args.weights}: no such file")
-        if args.report is None and "cnn" not in names:
+        if "cnn" not in names:
             raise UsageError("--weights is used by the cnn section, which --only leaves out")
     if args.report is not None:
         from ..report import write_report
 
         scenes = args.scenes if args.scenes is not None else (1 if args.quick else 3)
         page = write_report(args.report, n=args.n, seed=args.seed, quick=args.quick, scenes=scenes,
-                            progress=not args.no_progress, weights=args.weights)
+                            progress=not args.no_progress, weights=args.weights, parts=names)
         print(f"wrote {page}", file=sys.stderr)
         return 0
     for name in names:

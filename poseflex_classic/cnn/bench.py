@@ -30,7 +30,7 @@ from ..markers.metrics import PAPER_TABLES, format_table, joint_metrics
 from ..markers.robot import default_robot
 from .data import find_crop, preprocess, render_training_set
 
-__all__ = ["cnn_section", "compare_methods", "step_study"]
+__all__ = ["cnn_section", "compare_methods", "format_cnn_bench", "plot_protocol", "protocol_errors", "run_cnn_bench", "step_study"]
 
 #: (training frames, CNN epochs, MLP epochs, test frames) of the quick and the default runs with
 #: ``train=True``.
@@ -113,6 +113,198 @@ def _timed(est, frames, warm_frame):
     return res, setup, (time.perf_counter() - t0) / max(len(frames), 1)
 
 
+def _load_model(weights):
+    """The checkpoint (default: the shipped one) and a line saying what it is."""
+    from .estimator import shipped_weights
+    from .train import CNNModel
+
+    t0 = time.perf_counter()
+    path = shipped_weights() if weights is None else weights
+    model = CNNModel.load(path)
+    c, tr = model.config, model.config["train"]
+    cnn_from = c.get("cnn_from") or c
+    line = (
+        f"model: {'the shipped weights' if weights is None else path} ({c['images']} rendered frames, CNN "
+        f"{cnn_from['train']['epochs']} epochs {cnn_from['train']['optimizer'].upper()} lr {cnn_from['train']['lr']} "
+        f"batch {cnn_from['train']['batch']}{', augmented' if cnn_from['train'].get('augment') else ''}; "
+        f"MLP {tr['mlp_epochs']} epochs lr {tr['mlp_lr']} batch {tr['mlp_batch']}; loaded in "
+        f"{time.perf_counter() - t0:.2f} s)"
+    )
+    return model, line
+
+
+def run_cnn_bench(*, n=None, seed=0, quick=False, progress=True, weights=None, model=None, methods=METHODS) -> dict:
+    """Chain fit, per-marker and the CNN+MLP on the same test frames of each experiment.
+
+    Parameters
+    ----------
+    n : int, optional
+        Test frames per experiment (default 40, quick 6).
+    seed : int
+        Seed of the test frames.
+    weights : path, optional
+        A checkpoint of ``poseflex train cnn``; default the shipped one.
+    model : CNNModel, optional
+        A model in memory instead of ``weights``.
+    methods : sequence of str
+        Of :data:`METHODS`; without ``"CNN+MLP"`` no model is loaded (and torch is not needed).
+
+    Returns
+    -------
+    dict
+        ``robot`` (the estimators' robot, ``T_cam_base`` measured), ``model``, ``model_line`` (what
+        was loaded), ``data`` ({experiment: (q (n, 3) rad, frames)}), ``results`` ({experiment:
+        {method: (joint_metrics, per-frame results)}}), ``setup`` ({method: (build s, first
+        frame s)}), ``ms`` ({method: [warm ms per frame, per experiment]}), ``render_s``.
+
+    Examples
+    --------
+    >>> run = run_cnn_bench(n=2, progress=False)  # doctest: +SKIP
+    >>> run["results"]["j1"]["CNN+MLP"][0]["joints"][0]["mae_deg"]  # doctest: +SKIP
+    """
+    rng_test = np.random.default_rng(np.random.SeedSequence(seed).spawn(2)[1])
+    robot = default_robot(10.0, 700.0, known_base=True)
+    model_line = "model: given in memory" if model is not None else "model: none (no CNN+MLP)"
+    if model is None and "CNN+MLP" in methods:
+        model, model_line = _load_model(weights)
+    n = n or TEST_FRAMES[1 - bool(quick)]
+
+    # the test frames, markers visible, rendered as the marker section and simulate markers do
+    from ..markers.dataset import trajectory
+    from ..markers.render import MarkerRenderer
+
+    renderer = MarkerRenderer(robot)
+    t0 = time.perf_counter()
+    data = {}
+    for exp in EXPERIMENTS:
+        q = np.clip(trajectory(exp, n, rng=rng_test), robot.q_min, robot.q_max)
+        data[exp] = (q, [MarkerFrame(f"{k:05d}", renderer.render(q[k], rng=rng_test)) for k in range(n)])
+    render_s = time.perf_counter() - t0
+
+    free = robot.replace(T_cam_base=None)
+    per_exp, setup, per_frame = {e: {} for e in EXPERIMENTS}, {}, {label: [] for label in methods}
+    warm = data["random"][1][0]
+    for label in methods:
+        t0 = time.perf_counter()
+        est = _build(label, free, model)
+        built = time.perf_counter() - t0
+        for k, exp in enumerate(EXPERIMENTS):
+            q, frames = data[exp]
+            res, first, dt = _timed(est, frames, warm)
+            if k == 0:
+                setup[label] = (built, first)
+            per_frame[label].append(1000.0 * dt)
+            per_exp[exp][label] = (_metrics(free, q, res), res)
+    return {
+        "robot": free,
+        "model": model,
+        "model_line": model_line,
+        "n": n,
+        "data": data,
+        "results": per_exp,
+        "setup": setup,
+        "ms": per_frame,
+        "render_s": render_s,
+    }
+
+
+def format_cnn_bench(run: dict, *, quick: bool = False) -> str:
+    """The tables of :func:`run_cnn_bench`: protocol summary, per experiment, classifiers, time."""
+    from .metrics import classification_report, format_classification
+
+    n, per_exp, model = run["n"], run["results"], run["model"]
+    out = ["", _protocol_table(per_exp, n)]
+    for exp in EXPERIMENTS:
+        what = "random poses" if exp == "random" else f"experiment {exp}"
+        rows = {label: m for label, (m, _) in per_exp[exp].items()}
+        out += ["", format_table(rows, title=f"-- 10 mm markers at 70 cm, {what}, {n} frames --", paper=False)]
+    for j, w in enumerate(model.windows if model is not None else []):
+        exp = EXPERIMENTS[j] if j < len(EXPERIMENTS) - 1 else "random"
+        q = run["data"][exp][0]
+        cls = np.array([r.extras["cls"] for r in per_exp[exp]["CNN+MLP"][1]])
+        rep = classification_report(w.classify(q[:, j]), cls[:, j], w.n_classes)
+        out += ["", format_classification(rep, w, title=f"-- classifier q_{j + 1}, experiment {exp} --")]
+
+    out += ["", f"-- time: {4 * n} test frames rendered in {run['render_s']:.1f} s --"]
+    out.append(f"{'method':<12}{'build s':>9}{'first frame s':>15}{'then ms/frame':>15}   (per experiment)")
+    for label in run["setup"]:
+        b, f = run["setup"][label]
+        each = ", ".join(f"{t:.1f}" for t in run["ms"][label])
+        out.append(f"{label:<12}{b:9.2f}{f:15.2f}{np.median(run['ms'][label]):15.1f}   ({each})")
+    out.append(
+        "build: the estimator (CNN: the networks from the weights; marker methods: the detector); first frame: "
+        "one frame on the fresh estimator; then: wall time over the frames of each experiment, warm, "
+        "batched for the CNN, the base pose measured once per sequence for the marker methods"
+    )
+    if quick:
+        out.append(f"(quick: {n} frames per experiment; the figures are noisy)")
+    return "\n".join(out)
+
+
+def protocol_errors(run: dict) -> dict:
+    """Absolute errors in degrees of joint j in experiment j (the paper's protocol), and of every
+    joint on random poses: ``{method: {"q_1 (j1)": (n,), ..., "random q_1": (n,), ...}}``, NaN
+    for a failed frame."""
+    out: dict = {}
+    for label in run["setup"]:
+        d = out.setdefault(label, {})
+        for exp in EXPERIMENTS:
+            q, _ = run["data"][exp]
+            res = run["results"][exp][label][1]
+            qp = np.array([r.q if r.ok else np.full(q.shape[1], np.nan) for r in res])
+            e = np.rad2deg(np.abs(qp - q))
+            if exp == "random":
+                d.update({f"random q_{j + 1}": e[:, j] for j in range(q.shape[1])})
+            else:
+                j = EXPERIMENTS.index(exp)
+                d[f"q_{j + 1} ({exp})"] = e[:, j]
+    return out
+
+
+def plot_protocol(run: dict, path=None, *, axes=None):
+    """Per-joint MAE bars (the paper's protocol and random poses, the paper's CNN+MLP and
+    ArUco-PnP beside) and the error CDF of each method on the protocol; saves to ``path``."""
+    if axes is None and path is not None:
+        import matplotlib
+
+        matplotlib.use("Agg")  # a file, no display
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import FormatStrFormatter, NullFormatter
+
+    errs = protocol_errors(run)
+    fig = None
+    if axes is None:
+        fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
+    keys = list(next(iter(errs.values())))
+    rows = {m: [float(np.nanmean(e[k])) for k in keys] for m, e in errs.items()}
+    for label, p in PAPER_TABLES.items():
+        rows[f"{label}"] = list(p["mae_deg"]) + [np.nan] * (len(keys) - len(p["mae_deg"]))
+    width = 0.8 / len(rows)
+    x = np.arange(len(keys))
+    for k, (m, v) in enumerate(rows.items()):
+        axes[0].bar(x + k * width, v, width, label=m, hatch="//" if "paper" in m else None, alpha=0.6 if "paper" in m else 1)
+    axes[0].set_xticks(x + width * (len(rows) - 1) / 2, keys, fontsize=8, rotation=20)
+    axes[0].set_yscale("log")
+    axes[0].yaxis.set_major_formatter(FormatStrFormatter("%g"))
+    axes[0].yaxis.set_minor_formatter(NullFormatter())
+    axes[0].set(ylabel="MAE, deg (log)", title=f"serial arm: joint errors, {run['n']} frames per experiment")
+    axes[0].legend(fontsize=7)
+    for m, e in errs.items():
+        v = np.concatenate([e[k] for k in keys if not k.startswith("random")])
+        v = np.sort(np.nan_to_num(v, nan=np.inf))
+        axes[1].step(v, np.arange(1, v.size + 1) / v.size, where="post", label=m)
+    axes[1].set_xscale("log")
+    axes[1].set(xlabel="|error|, deg (log)", ylabel="share of frames", title="the paper's protocol: error CDF",
+                ylim=(0, 1.02))
+    axes[1].legend(fontsize=7)
+    if fig is not None:
+        fig.tight_layout()
+        if path is not None:
+            fig.savefig(path, dpi=90)
+            plt.close(fig)
+    return axes
+
+
 def cnn_section(
     *,
     n=None,
@@ -124,6 +316,7 @@ def cnn_section(
     optimizer="sgd",
     n_train=None,
     epochs=None,
+    keep=None,
 ) -> str:
     """The CNN+MLP beside the marker methods on the paper's protocol and random poses; the text.
 
@@ -138,6 +331,8 @@ def cnn_section(
     train : bool
         Train a small model on rendered frames first (``n_train``, ``epochs``, ``optimizer``)
         instead of loading weights.
+    keep : dict, optional
+        Receives the run (:func:`run_cnn_bench`'s dict), for figures.
     """
     from ._torch import TorchMissingError, require_torch
 
@@ -146,17 +341,16 @@ def cnn_section(
         torch = require_torch()
     except TorchMissingError as exc:
         return f"{head}\n(skipped: {exc})"
-    from .estimator import shipped_weights
-    from .metrics import classification_report, format_classification
-    from .train import CNNModel, TrainConfig, train_cnn
+    from .train import TrainConfig, train_cnn
 
-    rng_train, rng_test = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2))
-    robot = default_robot(10.0, 700.0, known_base=True)
     out = [head, machine_summary(torch_threads=torch.get_num_threads())]
-    t0 = time.perf_counter()
+    model = model_line = None
     if train:
+        rng_train = np.random.default_rng(np.random.SeedSequence(seed).spawn(2)[0])
+        robot = default_robot(10.0, 700.0, known_base=True)
         n_train_d, epochs_d, mlp_epochs, n_test_d = QUICK if quick else DEFAULT
         n_train, epochs = n_train or n_train_d, epochs or epochs_d
+        t0 = time.perf_counter()
         images, q = render_training_set(robot, n_train, rng=rng_train, progress=progress)
         t_render = time.perf_counter() - t0
         config = TrainConfig(epochs=epochs, mlp_epochs=mlp_epochs, seed=seed, optimizer=optimizer)
@@ -169,78 +363,17 @@ def cnn_section(
             f"({mlp_epochs} epochs), per joint, {hist['seconds']:.0f} s wall / {hist['cpu_seconds']:.0f} s CPU "
             f"({config.threads} threads)"
         )
+        n = n or (TEST_FRAMES[0] if quick else n_test_d)
     else:
-        path = shipped_weights() if weights is None else weights
         try:
-            model = CNNModel.load(path)
-        except ValueError as exc:
+            model, model_line = _load_model(weights)
+        except ValueError as exc:  # unreadable weights
             return "\n".join([*out, f"(skipped: {exc})"])
-        n_test_d = TEST_FRAMES[1]
-        c, tr = model.config, model.config["train"]
-        cnn_from = c.get("cnn_from") or c
-        out.append(
-            f"model: {'the shipped weights' if weights is None else path} ({c['images']} rendered frames, CNN "
-            f"{cnn_from['train']['epochs']} epochs {cnn_from['train']['optimizer'].upper()} lr {cnn_from['train']['lr']} "
-            f"batch {cnn_from['train']['batch']}{', augmented' if cnn_from['train'].get('augment') else ''}; "
-            f"MLP {tr['mlp_epochs']} epochs lr {tr['mlp_lr']} batch {tr['mlp_batch']}; loaded in "
-            f"{time.perf_counter() - t0:.2f} s)"
-        )
-    n = n or (TEST_FRAMES[0] if quick else n_test_d)
-
-    # the test frames, markers visible, rendered as the marker section and simulate markers do
-    from ..markers.render import MarkerRenderer
-
-    renderer = MarkerRenderer(robot)
-    t0 = time.perf_counter()
-    data = {}
-    for exp in EXPERIMENTS:
-        from ..markers.dataset import trajectory
-
-        q = np.clip(trajectory(exp, n, rng=rng_test), robot.q_min, robot.q_max)
-        data[exp] = (q, [MarkerFrame(f"{k:05d}", renderer.render(q[k], rng=rng_test)) for k in range(n)])
-    t_render = time.perf_counter() - t0
-
-    free = robot.replace(T_cam_base=None)
-    per_exp, setup, per_frame = {e: {} for e in EXPERIMENTS}, {}, {label: [] for label in METHODS}
-    warm = data["random"][1][0]
-    for label in METHODS:
-        t0 = time.perf_counter()
-        est = _build(label, free, model)
-        built = time.perf_counter() - t0
-        for k, exp in enumerate(EXPERIMENTS):
-            q, frames = data[exp]
-            res, first, dt = _timed(est, frames, warm)
-            if k == 0:
-                setup[label] = (built, first)
-            per_frame[label].append(dt)
-            per_exp[exp][label] = (_metrics(free, q, res), res)
-
-    out += ["", _protocol_table(per_exp, n)]
-    for exp in EXPERIMENTS:
-        what = "random poses" if exp == "random" else f"experiment {exp}"
-        rows = {label: m for label, (m, _) in per_exp[exp].items()}
-        out += ["", format_table(rows, title=f"-- 10 mm markers at 70 cm, {what}, {n} frames --", paper=False)]
-    for j, w in enumerate(model.windows):
-        exp = EXPERIMENTS[j] if j < len(EXPERIMENTS) - 1 else "random"
-        q = data[exp][0]
-        cls = np.array([r.extras["cls"] for r in per_exp[exp]["CNN+MLP"][1]])
-        rep = classification_report(w.classify(q[:, j]), cls[:, j], w.n_classes)
-        out += ["", format_classification(rep, w, title=f"-- classifier q_{j + 1}, experiment {exp} --")]
-
-    out += ["", f"-- time: {4 * n} test frames rendered in {t_render:.1f} s --"]
-    out.append(f"{'method':<12}{'build s':>9}{'first frame s':>15}{'then ms/frame':>15}   (per experiment)")
-    for label in METHODS:
-        b, f = setup[label]
-        each = ", ".join(f"{1000 * t:.1f}" for t in per_frame[label])
-        out.append(f"{label:<12}{b:9.2f}{f:15.2f}{1000 * np.median(per_frame[label]):15.1f}   ({each})")
-    out.append(
-        "build: the estimator (CNN: the networks from the weights; marker methods: the detector); first frame: "
-        "one frame on the fresh estimator; then: wall time over the frames of each experiment, warm, "
-        "batched for the CNN, the base pose measured once per sequence for the marker methods"
-    )
-    if quick:
-        out.append(f"(quick: {n} frames per experiment; the figures are noisy)")
-    return "\n".join(out)
+        out.append(model_line)
+    run = run_cnn_bench(n=n, seed=seed, quick=quick, progress=progress, model=model)
+    if keep is not None:
+        keep.update(run)
+    return "\n".join(out) + format_cnn_bench(run, quick=quick)
 
 
 def step_study(
