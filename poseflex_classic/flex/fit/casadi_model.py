@@ -140,6 +140,52 @@ def project_symbolic(camera, X):
     return ca.vertcat(u, v), r2_raw, X[2]
 
 
+def _chain_symbolic(arm, q, s):
+    """Backbone point and unit tangent (robot frame) at one arc length ``s`` (an SX symbol).
+
+    :func:`arm_points_symbolic` at a symbolic ``s``: each part's local length is clipped to
+    ``[0, l]`` in the expression, so one function serves every sample (called in a loop).
+    """
+    n = arm.n_segments
+    theta = [0.0, *[q[j] for j in range(n)], 0.0]
+    x, y, heading = 0.0, 0.0, 0.0
+    for p, (lp, sp) in enumerate(zip(arm.part_lengths, arm.part_starts, strict=True)):
+        u = ca.fmin(ca.fmax(s - float(sp), 0.0), float(lp))
+        phi = theta[p] * (u / float(lp))
+        dx = u * ca_sinc(phi)
+        dy = u * 0.5 * phi * ca_sinc(0.5 * phi) ** 2
+        ch, sh = ca.cos(heading), ca.sin(heading)
+        x = x + ch * dx - sh * dy
+        y = y + sh * dx + ch * dy
+        heading = heading + phi
+    R = _rotation_yaw_roll(q[n], q[n + 1])
+    return R @ ca.vertcat(x, y, 0), R @ ca.vertcat(ca.cos(heading), ca.sin(heading), 0)
+
+
+def _edge_points(c, tt, r):
+    """The two points (camera frame) where rays from the camera graze the tube at centre ``c``,
+    tangent ``tt``: the tangent points of the cross-section circle seen from the camera."""
+    e = -c + tt * ca.dot(tt, c)  # camera centre seen in the cross-section plane
+    dist = ca.fmax(_safe_norm(e), 1.05 * r)
+    eh = e / dist
+    w = ca.cross(tt, eh)
+    cphi = r / dist
+    sphi = ca.sqrt(1 - cphi * cphi)
+    return c + r * (cphi * eh + sphi * w), c + r * (cphi * eh - sphi * w)
+
+
+def _tip_cap(cam, c_tip, t_tip, r):
+    """The end disc's rim point (camera frame) farthest along the arm's image direction."""
+    uv_tip, _, _ = project_symbolic(cam, c_tip)
+    uv_back, _, _ = project_symbolic(cam, c_tip - 1.0 * t_tip)
+    tau = uv_tip - uv_back
+    tau = tau / _safe_norm(tau)
+    zt = ca.fmax(c_tip[2], 1e-3)
+    g = ca.vertcat(tau[0], tau[1], -(tau[0] * c_tip[0] + tau[1] * c_tip[1]) / zt)
+    g = g - t_tip * ca.dot(t_tip, g)
+    return c_tip + r * g / _safe_norm(g)
+
+
 @dataclass(frozen=True, eq=False)
 class SilhouetteModel:
     """The compiled model of one scene (built once, reused for every frame).
@@ -316,65 +362,71 @@ def build_silhouette_model(
     loaded = [_load_cached(name, key) for name in names]
     if all(f is not None for f in loaded):
         return SilhouetteModel(s, n_samples, n_points, loaded[0], loaded[1], n_batch)
-    q = ca.SX.sym("q", n + 2)
-    pts, tans = arm_points_symbolic(arm, q, s)
+    nq, M = n + 2, n_samples
+    P = n_points
     Rc = ca.DM(scene.T_cam_robot[:3, :3])
     tc = ca.DM(scene.T_cam_robot[:3, 3])
     r = arm.radius
-    centres, lefts, rights = [], [], []
-    for p, t in zip(pts, tans, strict=True):
-        c = Rc @ p + tc
-        tt = Rc @ t
-        e = -c + tt * ca.dot(tt, c)  # camera centre seen in the cross-section plane
-        dist = ca.fmax(_safe_norm(e), 1.05 * r)
-        eh = e / dist
-        w = ca.cross(tt, eh)
-        cphi = r / dist
-        sphi = ca.sqrt(1 - cphi * cphi)
-        centres.append(c)
-        lefts.append(c + r * (cphi * eh + sphi * w))
-        rights.append(c + r * (cphi * eh - sphi * w))
-    # tip cap: the end-disc rim point farthest along the arm's image direction
-    c_tip = centres[-1]
-    t_tip = Rc @ tans[-1]
-    uv_tip, _, _ = project_symbolic(cam, c_tip)
-    uv_back, _, _ = project_symbolic(cam, c_tip - 1.0 * t_tip)
-    tau = uv_tip - uv_back
-    tau = tau / _safe_norm(tau)
-    zt = ca.fmax(c_tip[2], 1e-3)
-    g = ca.vertcat(tau[0], tau[1], -(tau[0] * c_tip[0] + tau[1] * c_tip[1]) / zt)
-    g = g - t_tip * ca.dot(t_tip, g)
-    cap = c_tip + r * g / _safe_norm(g)
-    points3 = [*centres, *lefts, *rights, cap]
-    uv, r2, z = [], [], []
-    for X in points3:
-        a, b, c_ = project_symbolic(cam, X)
-        uv.append(a)
-        r2.append(b)
-        z.append(c_)
-    UV = ca.horzcat(*uv)  # (2, P)
-    M = n_samples
-    half = 0.5 * ca.sqrt(ca.sum1((UV[:, M : 2 * M] - UV[:, 2 * M : 3 * M]) ** 2).T + 1e-9)
-    geometry = ca.Function(
-        "geometry",
-        [q],
-        [UV, half, ca.vertcat(*r2), ca.vertcat(*z)],
-        ["q"],
-        ["uv", "half", "r2", "z"],
-    )
+    # the pieces, each a small function called in a loop (map), so that the generated C stays
+    # small (a fast compile) where one flat expression of every point took gcc tens of seconds
+    x = ca.SX.sym("x", 3)
+    D = ca.SX.sym("D", 3, nq)
+    uv, r2, z = project_symbolic(cam, x)
+    proj = ca.Function("project", [x], [uv, r2, z]).map(P, "serial")
+    proj_j = ca.Function("project_j", [x, D], [uv, (ca.jacobian(uv, x) @ D).T, r2, z]).map(P, "serial")
+    q = ca.SX.sym("q", nq)
+    sk = ca.SX.sym("s")
+    p_k, t_k = _chain_symbolic(arm, q, sk)
+    c_k = Rc @ p_k + tc
+    X3 = ca.horzcat(c_k, *_edge_points(c_k, Rc @ t_k, r))  # centre, left, right
+    sample_j = ca.Function("sample_j", [q, sk], [X3, ca.jacobian(ca.vec(X3), q)]).map(M, "serial")
+    p_e, t_e = _chain_symbolic(arm, q, float(arm.length))
+    cap = _tip_cap(cam, Rc @ p_e + tc, Rc @ t_e, r)
+    cap_j = ca.Function("cap_j", [q], [cap, ca.jacobian(cap, q)])
+    # the batch without Jacobians: the kinematics of every sample at once (shared chain prefixes)
+    pts, tans = arm_points_symbolic(arm, q, s)
+    C = ca.horzcat(*[Rc @ pt + tc for pt in pts])
+    T = ca.horzcat(*[Rc @ t for t in tans])
+    kin = ca.Function("kinematics", [q], [ca.cse(ca.vertcat(C, T)), ca.cse(_tip_cap(cam, C[:, -1], T[:, -1], r))])
+    ct = ca.SX.sym("ct", 6)
+    edges = ca.Function("edges", [ct], [ca.horzcat(*_edge_points(ct[:3], ct[3:], r))]).map(M, "serial")
+    lefts, rights = range(M, 2 * M), range(2 * M, 3 * M)
 
-    q_b = ca.SX.sym("q", n + 2)
-    uv_b, half_b, _, _ = geometry(q_b)
-    J_uv = ca.jacobian(ca.vec(UV), q)  # (2 P, n + 2), u and v interleaved per point
-    J_half = ca.jacobian(half, q)
-    outs = [UV, J_uv, half, J_half, ca.vertcat(*r2), ca.vertcat(*z)]
-    flat = ca.cse(ca.vertcat(*[ca.vec(o) for o in outs]))  # one output: one conversion per call
-    with_jac = ca.Function("silhouette", [q], [flat], ["q"], ["packed"])
-    batch = ca.Function("silhouette_b", [q_b], [ca.vec(uv_b), half_b]).map(n_batch, "serial")
+    def half_width(UV):
+        return 0.5 * ca.sqrt(ca.sum1((UV[:, M : 2 * M] - UV[:, 2 * M : 3 * M]) ** 2).T + 1e-9)
+
+    qm = ca.MX.sym("q", nq)
+    Xs, Ds = sample_j(ca.repmat(qm, 1, M), ca.DM(s).T)  # (3, 3 M) and (9, nq M), per sample
+    Xc, Dc = cap_j(qm)
+    order = [3 * k + j for j in range(3) for k in range(M)]  # centres, lefts, rights
+    X = ca.horzcat(*[Xs[:, i] for i in order], Xc)
+    DX = ca.horzcat(*[Ds[3 * (i % 3) : 3 * (i % 3) + 3, nq * (i // 3) : nq * (i // 3 + 1)] for i in order], Dc)
+    UV, JT, r2v, zv = proj_j(X, DX)
+    J_uv = JT.T  # (2 P, n + 2), u and v interleaved per point
+    half = half_width(UV)
+    a, b = ca.SX.sym("a", 2), ca.SX.sym("b", 2)
+    Ja, Jb = ca.SX.sym("Ja", 2, nq), ca.SX.sym("Jb", 2, nq)
+    h = 0.5 * ca.sqrt(ca.sumsqr(a - b) + 1e-9)
+    half_j = ca.Function("half_j", [a, b, Ja, Jb], [(ca.jacobian(h, a) @ Ja + ca.jacobian(h, b) @ Jb).T])
+    J_half = half_j.map(M, "serial")(
+        UV[:, M : 2 * M],
+        UV[:, 2 * M : 3 * M],
+        ca.horzcat(*[J_uv[2 * i : 2 * i + 2, :] for i in lefts]),
+        ca.horzcat(*[J_uv[2 * i : 2 * i + 2, :] for i in rights]),
+    ).T  # (M, n + 2)
+    outs = [UV, J_uv, half, J_half, r2v.T, zv.T]
+    with_jac = ca.Function("silhouette", [qm], [ca.vertcat(*[ca.vec(o) for o in outs])], ["q"], ["packed"])
+
+    q_b = ca.MX.sym("q", nq)
+    CT, cap_b = kin(q_b)
+    E = edges(CT)  # (3, 2 M): left, right of each sample
+    X_b = ca.horzcat(CT[:3, :], *[E[:, 2 * k] for k in range(M)], *[E[:, 2 * k + 1] for k in range(M)], cap_b)
+    UV_b, _, _ = proj(X_b)
+    batch = ca.Function("silhouette_b", [q_b], [ca.vec(UV_b), half_width(UV_b)]).map(n_batch, "serial")
     if compile:  # under the recipe's key when CasADi names them as expected, else the code's
         with_jac = compiled(with_jac, key if with_jac.name() == names[0] else None)
         batch = compiled(batch, key if batch.name() == names[1] else None)
-    return SilhouetteModel(s, n_samples, len(points3), with_jac, batch, n_batch)
+    return SilhouetteModel(s, n_samples, n_points, with_jac, batch, n_batch)
 
 
 def build_rim_model(scene: Scene, *, n_rim: int = 16, step_mm: float = 1.0, compile: bool = True):
@@ -408,16 +460,17 @@ def build_rim_model(scene: Scene, *, n_rim: int = 16, step_mm: float = 1.0, comp
     binormal = Rc @ (_rotation_yaw_roll(q[n], q[n + 1]) @ ca.DM([0.0, 0.0, 1.0]))
     a = np.linspace(0.0, 2.0 * np.pi, int(n_rim), endpoint=False)
     rr = arm.radius / np.sqrt(np.cos(np.pi / int(n_rim)))
-    us, vs, r2s, zs = [], [], [], []
+    rim = []
     for p, t in zip(pts, tans, strict=True):
         c = Rc @ p + tc
         normal = ca.cross(binormal, Rc @ t)
-        for ak in a:
-            uv, r2, z = project_symbolic(cam, c + rr * (float(np.cos(ak)) * normal + float(np.sin(ak)) * binormal))
-            us.append(uv[0])
-            vs.append(uv[1])
-            r2s.append(r2)
-            zs.append(z)
-    flat = ca.cse(ca.vertcat(*us, *vs, *r2s, *zs))
-    fn = ca.Function("rims", [q], [flat], ["q"], ["packed"])
+        rim += [c + rr * (float(np.cos(ak)) * normal + float(np.sin(ak)) * binormal) for ak in a]
+    points = ca.Function("rim_points", [q], [ca.cse(ca.horzcat(*rim))])  # (3, K n_rim)
+    x = ca.SX.sym("x", 3)
+    uv, r2, z = project_symbolic(cam, x)
+    proj = ca.Function("project", [x], [ca.vertcat(uv, r2, z)]).map(K * int(n_rim), "serial")  # a loop in C
+    qm = ca.MX.sym("q", n + 2)
+    Y = proj(points(qm))  # (4, K n_rim): u, v, r2, z
+    flat = ca.vertcat(Y[0, :].T, Y[1, :].T, Y[2, :].T, Y[3, :].T)
+    fn = ca.Function("rims", [qm], [flat], ["q"], ["packed"])
     return (compiled(fn, key) if compile else fn), K
