@@ -200,6 +200,49 @@ def test_spawned_branch_takes_over_when_it_fits_better():
     assert np.all(err[27:] < 8.0)  # and right within the window after it
 
 
+def _banded_run(incumbent_misfit, newcomer_misfit, T=30, spawn_at=5):
+    """A bank scored on misfits within the band (0.5, 1.0): the track on the truth, a wrong-branch
+    newcomer spawned at ``spawn_at``; each frame's misfits are the given ones plus a little noise."""
+    truth, wrong = _two_branches(T=T, seed=21)
+    rng = np.random.default_rng(22)
+    R = np.diag(SIGMA**2)
+    bank = BranchTracker(2, window=8, margin=1.5, score_band=(0.5, 1.0))
+    bank.start([Measurement(_noisy(truth[0], rng), R, misfit=incumbent_misfit)])
+    for k in range(1, T):
+        ms = []
+        for h in bank.hyps:
+            on_truth = h is bank.hyps[0] and h.born == 0
+            z = _noisy((truth if on_truth else wrong)[k], rng)
+            mf = (incumbent_misfit if on_truth else newcomer_misfit) + abs(rng.normal(0.0, 0.02))
+            ms.append(Measurement(z, R, cost=1e3, misfit=mf))  # the cost is not the score
+        bank.step(ms)
+        if k == spawn_at:
+            assert bank.spawn(Measurement(_noisy(wrong[k], rng), R, misfit=newcomer_misfit))
+    return truth, wrong, bank
+
+
+def test_a_newcomer_that_fits_the_masks_no_better_does_not_take_over():
+    # both explain the masks (misfits below the band's floor): the running track stays
+    truth, _, bank = _banded_run(0.3, 0.1)
+    assert len(bank.hyps) == 1 and bank.best.born == 0
+    assert flex_errors_deg(truth[-1:], bank.best.tracker.x[None, :4])[0].max() < 8.0
+    # neither does (both above the cap, an occluded stretch): the running track stays
+    truth, _, bank = _banded_run(2.0, 1.2)
+    assert len(bank.hyps) == 1 and bank.best.born == 0
+
+
+def test_a_newcomer_that_explains_the_masks_where_the_track_does_not_takes_over():
+    _, wrong, bank = _banded_run(0.9, 0.2)
+    assert len(bank.hyps) == 1 and bank.best.born == 5
+    assert flex_errors_deg(wrong[-1:], bank.best.tracker.x[None, :4])[0].max() < 8.0
+
+
+def test_an_unusable_measurement_scores_its_misfit_never_its_cost():
+    assert np.isnan(Measurement(None, None, cost=358.0).score)
+    assert Measurement(None, None, cost=358.0, misfit=4.0).score == 4.0
+    assert Measurement(np.zeros(4), np.eye(4), cost=7.0).score == 7.0  # no misfit: the cost (one estimator's)
+
+
 def test_cropped_signed_distance_matches_the_full_one_near_the_mask():
     from poseflex_classic.flex.mask import mask_signed_distance
 

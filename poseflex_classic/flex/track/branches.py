@@ -1,8 +1,8 @@
 """Competing Kalman tracks on the branches a silhouette cannot tell apart (:class:`BranchTracker`).
 
 Each hypothesis is a :class:`~poseflex_classic.flex.track.kalman.PoseTracker` with its history; the
-bank scores them by the fit cost of their own measurements (:class:`Measurement`) and keeps the
-cheapest. It knows nothing of how measurements are made (see
+bank scores them by their own measurements (:class:`Measurement`: the mask misfit, or the fit
+cost) and keeps the cheapest. It knows nothing of how measurements are made (see
 :mod:`~poseflex_classic.flex.track.estimator`).
 """
 
@@ -42,8 +42,15 @@ class Measurement:
 
     @property
     def score(self) -> float:
-        """What a hypothesis pays for this frame: the misfit where computed, else the fit cost."""
-        return self.misfit if np.isfinite(self.misfit) else self.cost
+        """What a hypothesis pays for this frame: the misfit where computed, else the fit cost.
+
+        A measurement that is not usable (``z`` None) pays its misfit (of the hypothesis's own
+        pose, where the caller computed it) or nothing known (NaN): never its fit cost, whose
+        units differ from the misfit's.
+        """
+        if np.isfinite(self.misfit):
+            return self.misfit
+        return self.cost if self.z is not None else float("nan")
 
 
 class _Hypothesis:
@@ -64,10 +71,11 @@ class BranchTracker:
     A silhouette often fits two poses nearly equally (the sign of a later bend, the roll mirrored
     about the view): a single track started on the wrong one stays there, since fits warm-started
     from it agree with it and the gate never fires. Here up to ``max_hypotheses`` tracks run side
-    by side, each measured by its own warm-started fit; each accumulates the fit cost of its frames
-    (the same mask for all, so the costs compare), and after ``window`` scored frames only the
-    cheapest survives (earlier, a track more than ``margin`` above the best is dropped, and tracks
-    that converge onto each other are merged). New hypotheses come from :meth:`start` (cold fit
+    by side, each measured by its own warm-started fit; each accumulates the score of its frames
+    (:attr:`Measurement.score`, clipped to ``score_band``; the same mask for all, so the scores
+    compare), and after ``window`` scored frames only the cheapest survives (earlier, a track more
+    than ``margin`` above the best is dropped, and tracks that converge onto each other are
+    merged); on a tie the older one (the running track at a re-acquisition) wins. New hypotheses come from :meth:`start` (cold fit
     candidates at the start and at re-acquisition) and :meth:`spawn` (a periodic cold check).
 
     Parameters
@@ -77,7 +85,13 @@ class BranchTracker:
     window : int
         Scored frames after which the bank is pruned to its best hypothesis.
     margin : float
-        Accumulated-cost lead after which a worse hypothesis is dropped before the window ends.
+        Accumulated-score lead after which a worse hypothesis is dropped before the window ends.
+    score_band : (float, float)
+        Each frame's score is clipped to this band: below its floor two poses explain the mask
+        alike (its noise), above its cap neither does (a frame that tells nothing, an occluded
+        one say). Within the band's floor the older hypothesis wins: a newcomer must explain the
+        masks better, not as well, to take over. A frame without a known score pays the cap
+        (with no cap: the worst score of the frame plus ``margin / 4``).
     merge_tol : float
         Hypotheses whose poses agree within this (rad, every parameter) are merged.
     **tracker_options
@@ -91,6 +105,7 @@ class BranchTracker:
         max_hypotheses: int = 3,
         window: int = 8,
         margin: float = 150.0,
+        score_band: tuple[float, float] = (0.0, np.inf),
         merge_tol: float = 0.05,
         **tracker_options,
     ) -> None:
@@ -102,6 +117,10 @@ class BranchTracker:
         self.max_hypotheses = int(max_hypotheses)
         self.window = int(window)
         self.margin = float(margin)
+        lo, hi = (float(v) for v in score_band)
+        if not lo <= hi:
+            raise ValueError(f"score_band must be (floor, cap) with floor <= cap, got {score_band}")
+        self.score_band = (lo, hi)
         self.merge_tol = float(merge_tol)
         self.tracker_options = tracker_options
         self.template = PoseTracker(n_segments, **tracker_options)
@@ -123,6 +142,15 @@ class BranchTracker:
         self.pre_fits.append(m.result)
         self.k += 1
         return st
+
+    def clipped(self, score: float) -> float:
+        """A frame's score within :attr:`score_band` (NaN stays NaN)."""
+        lo, hi = self.score_band
+        return float(np.clip(score, lo, hi)) if np.isfinite(score) else float("nan")
+
+    def _known(self, score: float) -> float:
+        """A frame's clipped score, or what an unknown one pays (the cap; no cap: infinite)."""
+        return score if np.isfinite(score) else self.score_band[1]
 
     # ------------------------------------------------------------------ queries
 
@@ -148,7 +176,7 @@ class BranchTracker:
         x, P = h.tracker.x.copy(), h.tracker.P.copy()
         h.steps.append(TrackStep(x, P, x, P, True, "init"))
         h.fits.append(m.result)
-        h.score = h.last_cost = m.score
+        h.score = h.last_cost = self.clipped(m.score)
         return h
 
     def start(self, candidates: list[Measurement], warm: Measurement | None = None) -> TrackStep:
@@ -176,7 +204,7 @@ class BranchTracker:
             return self.step([m] * len(self.hyps)) if self.hyps else self.skip(m)
         self.hyps = bank
         for h in bank:
-            h.score = h.last_cost if np.isfinite(h.last_cost) else np.inf
+            h.score = self._known(h.last_cost)
         self.scored = 1
         self.k += 1
         return self._prune()
@@ -197,7 +225,7 @@ class BranchTracker:
         self.k += 1
         self.hyps.append(h)
         for g in self.hyps:
-            g.score = g.last_cost if np.isfinite(g.last_cost) else np.inf
+            g.score = self._known(g.last_cost)
         self.scored = 1
         return True
 
@@ -206,7 +234,7 @@ class BranchTracker:
     def _advance(self, h: _Hypothesis, m: Measurement) -> None:
         h.steps.append(h.tracker.step(m.z, m.R, reason=m.reason, gate_scale=m.gate_scale))
         h.fits.append(m.result)
-        h.last_cost = m.score
+        h.last_cost = self.clipped(m.score)
 
     def reinitialise(self, h: _Hypothesis, m: Measurement) -> TrackStep:
         """Restart ``h`` on ``m``, the frame just stepped (re-acquisition); the step says ``reinit``.
@@ -224,7 +252,7 @@ class BranchTracker:
         st = TrackStep(old.x_prior, old.P_prior, h.tracker.x.copy(), h.tracker.P.copy(), True, "reinit", old.d2)
         h.steps[-1] = st
         h.fits[-1] = m.result
-        h.last_cost = m.score
+        h.last_cost = self.clipped(m.score)
         return st
 
     def snapshot(self) -> tuple:
@@ -254,9 +282,11 @@ class BranchTracker:
             raise ValueError(f"need one measurement per hypothesis ({len(self.hyps)}), got {len(measurements)}")
         for h, m in zip(self.hyps, measurements, strict=True):
             self._advance(h, m)
-        c = np.array([m.score for m in measurements], dtype=float)
+        c = np.array([self.clipped(m.score) for m in measurements], dtype=float)
         if len(self.hyps) > 1 and np.any(np.isfinite(c)):
-            c = np.where(np.isfinite(c), c, np.nanmax(c) + self.margin / 4)  # a failed fit scores worst
+            hi = self.score_band[1]
+            worst = hi if np.isfinite(hi) else np.nanmax(c) + self.margin / 4
+            c = np.where(np.isfinite(c), c, worst)  # a failed fit scores worst
             for h, ci in zip(self.hyps, c, strict=True):
                 h.score += float(ci)
             self.scored += 1

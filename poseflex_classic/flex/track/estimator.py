@@ -106,8 +106,10 @@ class TrackingEstimator(FlexEstimator):
     max_hypotheses, window :
         Of the :class:`BranchTracker`.
     margin : float
-        The bank's accumulated-score lead (misfit, in projected radii) after which a worse
-        hypothesis is dropped early.
+        The bank's accumulated-score lead after which a worse hypothesis is dropped early, in
+        frames where it misfits (above ``bad_misfit``) and the best fits (below ``good_misfit``).
+        The bank clips each frame's misfit to ``[good_misfit, bad_misfit]``: poses that both fit
+        the mask well tie, and so do poses that both misfit it; a tie keeps the older track.
     check_every : int
         Frames between cold checks (0: never).
     check_ratio : float
@@ -159,7 +161,7 @@ class TrackingEstimator(FlexEstimator):
         unresolved_sigma_deg: float = 30.0,
         max_hypotheses: int = 3,
         window: int = 8,
-        margin: float = 1.0,
+        margin: float = 3.0,
         check_every: int = 10,
         check_ratio: float = 0.8,
         cold_starts: int = 6,
@@ -200,6 +202,7 @@ class TrackingEstimator(FlexEstimator):
         self._disagree = 0  # consecutive gated, well-fitting measurements of the best track
         self._unfit = 0  # consecutive frames without a used, well-fitting measurement
         self._cold_wait = self.cold_after  # frames of those before the next cold search
+        self._usable = False  # the best track's last measurement was usable
         self._obs = None  # the current frame's cleaned mask
         self.gn_sigma_scale = _per_param(gn_sigma_scale, self.d, "gn_sigma_scale")
         self.report_sigma_scale = float(report_sigma_scale)
@@ -212,7 +215,9 @@ class TrackingEstimator(FlexEstimator):
             n,
             max_hypotheses=max_hypotheses if self.solver is not None else 1,
             window=window,
-            margin=float(margin) * self.radius_px,
+            # a lead of ``margin`` frames fitting badly where the best fits well
+            margin=float(margin) * (self.bad_misfit_px - self.good_misfit_px),
+            score_band=(self.good_misfit_px, self.bad_misfit_px),
             dt=1.0 / fps,
             accel_std=accel_std,
             gate_prob=gate_prob,
@@ -227,6 +232,7 @@ class TrackingEstimator(FlexEstimator):
         self._last_check = 0
         self._disagree = self._unfit = 0
         self._cold_wait = self.cold_after
+        self._usable = False
 
     # ------------------------------------------------------------------ measurement
 
@@ -367,7 +373,7 @@ class TrackingEstimator(FlexEstimator):
         if m.z is None or not m.cost < bar:
             return None
         m = self._scored(m)  # kept only when it also explains the mask better than the best track
-        return m if not m.misfit >= best.last_cost else None
+        return m if self.bank.clipped(m.misfit) < best.last_cost else None
 
     # ------------------------------------------------------------------ steps
 
@@ -378,6 +384,7 @@ class TrackingEstimator(FlexEstimator):
         if direct:
             sdf, reason = self._prepare(frame)
             if sdf is None:
+                self._usable = False
                 m = Measurement(None, None, reason=reason, result=FlexResult.failed(reason))
                 step = bank.step([m] * len(bank.hyps)) if bank.hyps else bank.skip(m)
                 return step, m.result
@@ -390,34 +397,52 @@ class TrackingEstimator(FlexEstimator):
 
         def warm(h) -> Measurement:  # the fit warm-started at h's prediction
             q_pred = h.tracker.predict()[0][: self.d]
-            if direct:
-                return self._warm(q_pred, sdf)
-            return self.as_measurement(self._call_fit(frame, PCCPose.from_array(q_pred)))
+            if not direct:
+                return self.as_measurement(self._call_fit(frame, PCCPose.from_array(q_pred)))
+            m = self._warm(q_pred, sdf)
+            if m.z is None and self._obs is not None:  # no measurement: the track pays its prediction's misfit
+                m = Measurement(None, None, m.cost, m.reason, m.result, self.misfit(q_pred))
+            return m
 
         tr = best.tracker if best is not None else None
-        if tr is None or self._unfit >= self._cold_wait or tr.rejects >= self.max_rejects:
-            step = bank.start(self._cold(frame, sdf, full=tr is None), warm(best) if best is not None else None)
-            self._last_check = bank.k
-            self._disagree = 0
-            # a search that changed nothing waits twice as long for the next (a long occlusion)
-            kept = best is not None and bank.best is best
-            self._cold_wait = min(2 * self._cold_wait, 16 * self.cold_after) if kept else self.cold_after
-            self._unfit = 0
+        if tr is None:
+            step = bank.start(self._cold(frame, sdf, full=True))
+            self._after_cold(kept=False)
         else:
             ms = [warm(h) for h in bank.hyps]
-            step = bank.step(ms)
-            step = self._reacquire(ms, step)
-            b = bank.best
-            fits = b is not None and b.last_cost <= self.good_misfit_px  # the mask agrees: no check
-            if direct and self.check_every and not fits and bank.k - self._last_check >= self.check_every:
-                self._last_check = bank.k
-                m = self._check(sdf)
-                if m is not None:
-                    bank.spawn(m)
-                    step = bank._prune()
+            mb = ms[bank.hyps.index(best)]
+            if mb.z is not None and not self._usable:  # evidence again after frames the fit could not explain
+                self._cold_wait = self.cold_after
+            self._usable = mb.z is not None
+            # the best track's prediction still explains the mask: nothing to re-acquire
+            fits_now = mb.z is not None and mb.misfit <= self.good_misfit_px
+            if not fits_now and (self._unfit >= self._cold_wait or tr.rejects >= self.max_rejects):
+                # a cold basin that does not explain the mask does not start a track beside a running one
+                # (NaN: no misfit computed, another estimator's fit)
+                cands = [m for m in self._cold(frame, sdf, full=False) if not m.misfit > self.bad_misfit_px]
+                step = bank.start(cands, mb)
+                self._after_cold(kept=bank.best is best)
+            else:
+                step = bank.step(ms)
+                step = self._reacquire(ms, step)
+                b = bank.best
+                fits = b is not None and b.last_cost <= self.good_misfit_px  # the mask agrees: no check
+                if direct and self.check_every and not fits and bank.k - self._last_check >= self.check_every:
+                    self._last_check = bank.k
+                    m = self._check(sdf)
+                    if m is not None:
+                        bank.spawn(m)
+                        step = bank._prune()
         b = bank.best
         fr = (b.fits[-1] if b is not None else bank.pre_fits[-1]) or FlexResult.failed(step.reason)
         return step, fr
+
+    def _after_cold(self, *, kept: bool) -> None:
+        """Counters after a cold search: one that kept the running track waits twice as long for the next."""
+        self._last_check = self.bank.k
+        self._disagree = 0
+        self._cold_wait = min(2 * self._cold_wait, 16 * self.cold_after) if kept else self.cold_after
+        self._unfit = 0
 
     def _reacquire(self, ms: list[Measurement], step: TrackStep) -> TrackStep:
         """Count the best track's gated well-fitting measurements; re-initialise on enough in a row."""
@@ -443,12 +468,12 @@ class TrackingEstimator(FlexEstimator):
     def _safe_step(self, frame: FlexFrame) -> tuple[TrackStep, FlexResult]:
         """:meth:`_step`, or on any exception the frame without a measurement (module notes)."""
         snap = self.bank.snapshot()
-        counters = (self._last_check, self._disagree, self._unfit, self._cold_wait)
+        counters = (self._last_check, self._disagree, self._unfit, self._cold_wait, self._usable)
         try:
             return self._step(frame)
         except Exception as exc:  # one frame's failure must not end the sequence
             self.bank.restore(snap)
-            self._last_check, self._disagree, self._unfit, self._cold_wait = counters
+            self._last_check, self._disagree, self._unfit, self._cold_wait, self._usable = counters
             self._unfit += 1
             reason = solver_failed(f"{type(exc).__name__}: {exc}"[:60])
             m = Measurement(None, None, reason=reason, result=FlexResult.failed(reason))
