@@ -38,7 +38,7 @@ sys.path.insert(0, str(ROOT))
 import cv2  # noqa: E402
 
 import calib  # noqa: E402
-from calib._render import board_inside, random_board_poses, render_board_view  # noqa: E402
+from calib._render import PLACEABLE, board_inside, placeable_board_poses, random_board_poses, render_board_view  # noqa: E402
 from poseflex_classic.camera import Camera, project_points  # noqa: E402
 
 PAPER = Camera(
@@ -210,7 +210,17 @@ def plain_opencv(dets, board, size):
     return Camera(K, np.asarray(dist).ravel()[:5], size[0], size[1])
 
 
-def renders(lines: list[str], seeds: int) -> None:
+def parameter_error(cal, truth) -> tuple[float, dict]:
+    """Mahalanobis distance of the intrinsics error under the reported covariance, and z-scores."""
+    cov = cal.covariance
+    est = np.concatenate([[cal.camera.fx, cal.camera.fy, cal.camera.cx, cal.camera.cy], cal.camera.dist])
+    true = np.concatenate([[truth.fx, truth.fy, truth.cx, truth.cy], truth.dist])
+    n = min(est.size, true.size)
+    e = np.linalg.lstsq(cov.basis[:n], (est[:n] - true[:n]), rcond=None)[0]
+    return float(e @ np.linalg.solve(cov.cov, e)), dict(zip(cov.names, e / np.sqrt(np.diag(cov.cov)), strict=True))
+
+
+def renders(lines: list[str], seeds: int, mc: int) -> None:
     lines += [
         "== 3. Held-out exact renders (render_board_view: 2x2 supersampling, blur 0.7 px, noise "
         "2 gray levels; detector in the loop) ==",
@@ -241,6 +251,16 @@ def renders(lines: list[str], seeds: int) -> None:
         theirs = calib.camera_difference(cam, cv_cam)
         theirs_r = calib.camera_difference(cam, cv_cam, fit_rotation=True)
         sc = score(cal, cam)
+        m2, z = parameter_error(cal, cam)
+        ratio = np.median(sc["sigma"]) / np.median(sc["disp"])
+        # the same poses, exact corners plus Gaussian noise at the measured level: how often does
+        # an honest sigma give this set's ratio of medians?
+        mc_ratio = []
+        for t in range(mc):
+            c2 = calib.calibrate(detections(cam, board, poses, cal.covariance.noise_px, rng=50_000 + t), board)
+            s2 = score(c2, cam)
+            mc_ratio.append(np.median(s2["sigma"]) / np.median(s2["disp"]))
+        mc_ratio = np.array(mc_ratio)
         lines += [
             f"{name}: {sum(d.ok for d in dets)} of {n} views detected, RMS {cal.rms_px:.4f} px, "
             f"corner noise {cal.covariance.noise_px:.4f} px (render + detect {t_render:.0f} s)",
@@ -253,20 +273,29 @@ def renders(lines: list[str], seeds: int) -> None:
             f"  median sigma {np.median(sc['sigma']):.3f} px, median displacement "
             f"{np.median(sc['disp']):.3f} px: ratio {np.median(sc['sigma']) / np.median(sc['disp']):.2f}"
             " (target <= 3)",
+            f"  intrinsics error against the reported covariance: Mahalanobis^2 {m2:.1f} (9 dof: "
+            f"mean 9, 99 % below 21.7); z " + " ".join(f"{k} {v:+.2f}" for k, v in z.items()),
         ]
-        print("\n".join(lines[-5:]), flush=True)
+        if mc:
+            lines.append(
+                f"  Gaussian MC on these poses ({mc} draws, noise {cal.covariance.noise_px:.3f} px): ratio "
+                f"median {np.median(mc_ratio):.2f}, 90th percentile {np.percentile(mc_ratio, 90):.2f}, "
+                f"above 3 in {100 * np.mean(mc_ratio > 3):.0f} % of draws"
+            )
+        print("\n".join(lines[-7:]), flush=True)
         summary.append(
-            (name, ours.max_px / theirs.max_px, np.mean(sc["in3"]), np.median(sc["sigma"]) / np.median(sc["disp"]))
+            (name, ours.max_px / theirs.max_px, np.mean(sc["in3"]), ratio, m2, np.mean(mc_ratio > 3) if mc else np.nan)
         )
-    lines += ["", "summary (targets: <= 1.05, >= 90 %, <= 3):"]
+    lines += ["", "summary (targets: <= 1.05, >= 90 %, <= 3; MC: share of Gaussian draws on the same poses above 3):"]
     lines += [
-        f"  {n:32s} ours/OpenCV {r:.3f}  within 3 sigma {100 * f:5.1f} %  med sigma/med |d| {q:5.2f}"
-        for n, r, f, q in summary
+        f"  {n:32s} ours/OpenCV {r:.3f}  within 3 sigma {100 * f:5.1f} %  med sigma/med |d| {q:5.2f}  "
+        f"Mahalanobis^2 {m2:5.1f}  MC {100 * p:3.0f} %"
+        for n, r, f, q, m2, p in summary
     ]
     lines.append("")
 
 
-def next_view_trials(trials: int, lines: list[str]) -> None:
+def next_view_trials(trials: int, lines: list[str], seed0: int) -> None:
     lines += [
         "== 4. The next view: suggested vs the best of 20 random views ==",
         "each trial: a poor starting set (boards in the middle: spread 0.4), noisy corners; the "
@@ -274,10 +303,15 @@ def next_view_trials(trials: int, lines: list[str]) -> None:
         "and the set solved again; score = largest sigma over the 40x30 grid after that solve "
         "(inf: the suggested board leaves the true image, or the new estimate folds back inside "
         "it). The best random view is picked with hindsight, by its actual score.",
-        "random views: random_board_poses(tilt 0.6, spread 0.9, fill 0.45)",
+        f"random views: placeable_board_poses, the space the search looks in ({PLACEABLE}: fill, "
+        "tilt about x and y, spin about the optical axis; aimed anywhere; whole board inside the "
+        "TRUE image by 6 px)",
+        f"seeds: trial t uses {seed0}+t (start), +100000 (its noise), +200000 (random views), "
+        "+300000 and +400000 (the added views' noise); the search's settings were chosen on "
+        "seeds 3000-3011 (strong-640 starts), not used here",
         "",
         f"{'start':34s} {'trials':>6s} {'wins':>5s} {'rate':>5s} {'by prediction':>13s} "
-        f"{'median after/best':>17s} {'outside':>7s} {'median before':>13s}",
+        f"{'median after/best':>17s} {'outside':>7s} {'median before':>13s} {'search s':>8s}",
     ]
     configs = (
         ("paper-1280 9x6, 8 views", PAPER, "chessboard:9x6:25", 8, 0.053),
@@ -285,15 +319,19 @@ def next_view_trials(trials: int, lines: list[str]) -> None:
         ("strong-640 7x5, 6 views", STRONG, "chessboard:7x5:20", 6, 0.1),
     )
     total, total_wins = 0, 0
+    why = {"search": 0, "nonlinear": 0, "outside": 0, "degenerate": 0}
     for name, cam, spec, n0, noise in configs:
         board = calib.parse_board(spec)
-        wins, wins_pred, ratios, outside, before = 0, 0, [], 0, []
+        wins, wins_pred, ratios, outside, before, tsearch = 0, 0, [], 0, [], []
         for t in range(trials):
-            start = random_board_poses(cam, board, n0, rng=500 + t, tilt=0.5, fill=0.45, spread=0.4)
-            base = detections(cam, board, start, noise, rng=600 + t)
+            s = seed0 + t
+            start = random_board_poses(cam, board, n0, rng=s, tilt=0.5, fill=0.45, spread=0.4)
+            base = detections(cam, board, start, noise, rng=s + 100_000)
             cal = calib.calibrate(base, board)
+            t0 = time.perf_counter()
             sugg = calib.suggest_next_view(cal)
-            rand = random_board_poses(cam, board, 20, rng=700 + t, tilt=0.6, fill=0.45, spread=0.9)
+            tsearch.append(time.perf_counter() - t0)
+            rand = placeable_board_poses(cam, board, 20, rng=s + 200_000)
 
             def after(T, seed, base=base, board=board, cam=cam, noise=noise):
                 c = calib.calibrate(base + detections(cam, board, [T], noise, rng=seed), board)
@@ -303,30 +341,45 @@ def next_view_trials(trials: int, lines: list[str]) -> None:
                 outside += 1
                 s_after = np.inf
             else:
-                s_after = after(sugg.T_cam_board, 800 + t)
-            r_after = [after(T, 900 + 20 * t + i) for i, T in enumerate(rand)]
-            wins += s_after < min(r_after)
+                s_after = after(sugg.T_cam_board, s + 300_000)
+            r_after = [after(T, s + 400_000 + i) for i, T in enumerate(rand)]
+            win = s_after < min(r_after)
+            wins += win
             pred = calib.predicted_max_sigma(cal, rand, covariance=cal.covariance)
             wins_pred += sugg.predicted_max_sigma_px < pred.min()
+            if not win:
+                if not np.isfinite(s_after):
+                    why["outside"] += 1
+                elif sugg.max_sigma_px > 10 * max(cam.size):
+                    why["degenerate"] += 1
+                elif sugg.predicted_max_sigma_px >= pred[int(np.argmin(r_after))]:
+                    why["search"] += 1
+                else:
+                    why["nonlinear"] += 1
             ratios.append(s_after / min(r_after))
             before.append(sugg.max_sigma_px)
             print(
                 f"{name} trial {t:2d}: before {sugg.max_sigma_px:8.3f} (predicted "
                 f"{sugg.predicted_max_sigma_px:7.3f})  suggested {s_after:8.3f}  best random "
-                f"{min(r_after):8.3f}",
+                f"{min(r_after):8.3f} (predicted {pred[int(np.argmin(r_after))]:7.3f})",
                 flush=True,
             )
         total += trials
         total_wins += wins
         lines.append(
             f"{name:34s} {trials:6d} {wins:5d} {100 * wins / trials:4.0f}% {wins_pred:13d} "
-            f"{np.median(ratios):17.2f} {outside:7d} {np.median(before):10.2f} px"
+            f"{np.median(ratios):17.2f} {outside:7d} {np.median(before):10.2f} px {np.median(tsearch):8.1f}"
         )
     lines += [
         f"{'all':34s} {total:6d} {total_wins:5d} {100 * total_wins / total:4.0f}%  (target >= 80 %)",
         "by prediction: trials where the suggestion's predicted largest sigma is below every random "
         "view's (same linear model); median after/best: largest sigma after the suggested view "
-        "over that after the best random one.",
+        "over that after the best random one; search s: median time of suggest_next_view.",
+        f"losses: {why['search']} where the best random view was also predicted better (the search "
+        f"missed it), {why['nonlinear']} where the suggestion was predicted better but did worse "
+        f"once solved again (the linear prediction), {why['outside']} where the suggested board "
+        f"left the true image, {why['degenerate']} from a degenerate start (largest sigma over 10 "
+        "image widths: the linear model means nothing there).",
         "",
     ]
 
@@ -337,7 +390,10 @@ def main() -> int:
     ap.add_argument("--view-trials", type=int, default=30, help="next-view trials per start")
     ap.add_argument("--out", default=str(ROOT / "docs" / "calib_uncertainty.txt"))
     ap.add_argument("--skip-renders", action="store_true")
-    ap.add_argument("--render-seeds", type=int, default=3, help="held-out render sets per case")
+    ap.add_argument("--render-seeds", type=int, default=4, help="held-out render sets per case")
+    ap.add_argument("--render-mc", type=int, default=60, help="Gaussian draws on each render set's poses")
+    ap.add_argument("--view-seed", type=int, default=7000, help="first seed of the next-view trials")
+    ap.add_argument("--skip-mc", action="store_true")
     args = ap.parse_args()
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
@@ -349,10 +405,11 @@ def main() -> int:
         "",
     ]
     timing(lines)
-    monte_carlo(args.trials, lines)
+    if not args.skip_mc:
+        monte_carlo(args.trials, lines)
     if not args.skip_renders:
-        renders(lines, args.render_seeds)
-    next_view_trials(args.view_trials, lines)
+        renders(lines, args.render_seeds, args.render_mc)
+    next_view_trials(args.view_trials, lines, args.view_seed)
     Path(args.out).write_text("\n".join(lines) + "\n")
     print(f"wrote {args.out}")
     return 0

@@ -22,8 +22,10 @@ from poseflex_classic.camera import Camera
 from ._board import Board
 
 __all__ = [
+    "PLACEABLE",
     "board_inside",
     "board_pose_towards",
+    "placeable_board_poses",
     "projection_difference",
     "random_board_poses",
     "render_board_view",
@@ -57,9 +59,7 @@ def _rays(key: tuple, supersample: int) -> tuple[np.ndarray, np.ndarray]:
     )
     cam = Camera(K, dist, w, h)
     r_max = cam.max_valid_radius()
-    ok = (np.linalg.norm(back.reshape(-1, 2) - uv, axis=1) < 1e-3) & (
-        np.linalg.norm(xy, axis=1) < r_max
-    )
+    ok = (np.linalg.norm(back.reshape(-1, 2) - uv, axis=1) < 1e-3) & (np.linalg.norm(xy, axis=1) < r_max)
     return xy.reshape(h * s, w * s, 2), ok.reshape(h * s, w * s)
 
 
@@ -212,13 +212,47 @@ def random_board_poses(
     return out
 
 
+# The board poses a user can hold up to the camera and the detector still finds: the board's
+# width 0.2-0.7 of the image width (seen face on), tilted up to 0.6 rad (34 deg) about the
+# camera's x and y axes each, turned up to 0.3 rad about the optical axis, its centre anywhere
+# in the image and the whole board inside it. The next-view search looks in this space, and the
+# random views it is compared with are drawn from it.
+PLACEABLE = dict(fill=(0.2, 0.7), tilt=0.6, spin=0.3)
+
+
+def placeable_board_poses(
+    camera: Camera, board: Board, n: int, *, margin_px: float = 6.0, rng=None
+) -> list[np.ndarray]:
+    """``n`` board poses drawn uniformly from :data:`PLACEABLE`, the whole board inside the image.
+
+    The aimed pixel is uniform over the image, the fill uniform over ``PLACEABLE['fill']``, the
+    tilts and the spin uniform within their limits; poses that leave the image are redrawn.
+    """
+    if int(n) < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    rng = np.random.default_rng(rng)
+    f0, f1 = PLACEABLE["fill"]
+    tilt, spin = PLACEABLE["tilt"], PLACEABLE["spin"]
+    r_valid = camera.max_valid_radius()
+    out: list[np.ndarray] = []
+    for _ in range(500 * int(n)):
+        if len(out) == n:
+            break
+        uv = rng.uniform(0.0, 1.0, 2) * [camera.width - 1, camera.height - 1]
+        angles = (rng.uniform(-tilt, tilt), rng.uniform(-tilt, tilt), rng.uniform(-spin, spin))
+        T = board_pose_towards(camera, board, uv, fill=rng.uniform(f0, f1), angles=angles)
+        if board_inside(camera, board, T, margin_px=margin_px, r_valid=r_valid):
+            out.append(T)
+    if len(out) < n:
+        raise ValueError(f"could only place {len(out)} of {n} boards inside the image")
+    return out
+
+
 def _squares_outline(board: Board) -> np.ndarray:
     """The outer edge of the squared area ``(4, 3)``, mm in the board frame (TL, TR, BR, BL)."""
     bw, bh = board.size_mm
     x0 = -board.square_mm if board.kind == "chessboard" else 0.0
-    return np.array(
-        [[x0, x0, 0], [x0 + bw, x0, 0], [x0 + bw, x0 + bh, 0], [x0, x0 + bh, 0]], float
-    )
+    return np.array([[x0, x0, 0], [x0 + bw, x0, 0], [x0 + bw, x0 + bh, 0], [x0, x0 + bh, 0]], float)
 
 
 def _board_centre(board: Board) -> np.ndarray:
@@ -254,9 +288,7 @@ def board_pose_towards(
     return T
 
 
-def board_inside(
-    camera: Camera, board: Board, T_cam_board, *, margin_px: float = 6.0, r_valid=None
-) -> bool:
+def board_inside(camera: Camera, board: Board, T_cam_board, *, margin_px: float = 6.0, r_valid=None) -> bool:
     """Whether the whole squared area is in front of ``camera`` and inside its image.
 
     ``r_valid``: the camera's :meth:`~poseflex_classic.camera.Camera.max_valid_radius`, when

@@ -551,6 +551,48 @@ def _max_sigma(G: np.ndarray, cov: np.ndarray) -> float:
     return float(np.max(_largest_sigma(C)))
 
 
+def _information_batch(camera: Camera, points: np.ndarray, poses, basis: np.ndarray) -> np.ndarray:
+    """``(M, P, P)``: the Schur term of each board pose in ``poses`` (unit noise)."""
+    import cv2
+
+    n_int = 10 + camera.dist.size
+    Ji, Je = [], []
+    for T in poses:
+        T = np.asarray(T, float)
+        _, jac = _jacobian(camera, points, cv2.Rodrigues(T[:3, :3])[0].ravel(), T[:3, 3])
+        Je.append(jac[:, :6])
+        Ji.append(jac[:, 6:n_int] @ basis)
+    Ji, Je = np.asarray(Ji), np.asarray(Je)
+    A = np.einsum("mkp,mkq->mpq", Ji, Ji)
+    B = np.einsum("mkp,mkq->mpq", Ji, Je)
+    C = np.einsum("mkp,mkq->mpq", Je, Je)
+    return A - B @ np.linalg.solve(C, np.swapaxes(B, 1, 2))
+
+
+def _max_sigma_batch(G: np.ndarray, S: np.ndarray, noise_px: float, chunk: int = 256, groups: int = 1) -> np.ndarray:
+    """The largest sigma over the finite rows of ``G`` for each information matrix in ``S``.
+
+    ``(M,)``; inf where ``S`` is singular. The covariance is ``noise^2 S^-1`` as in
+    :func:`_invert`, factored as ``L L^T`` so that ``G L`` gives the 2 x 2 covariances.
+    """
+    G = np.where(np.all(np.isfinite(G), axis=(1, 2))[:, None, None], G, 0.0)
+    out = np.empty(S.shape[0])
+    for a in range(0, S.shape[0], chunk):
+        Sc = S[a : a + chunk]
+        d = np.sqrt(np.clip(np.einsum("mii->mi", Sc), 1e-300, None))
+        w, V = np.linalg.eigh(Sc / (d[:, :, None] * d[:, None, :]))
+        bad = w.min(axis=1) <= 1e-12 * w.max(axis=1)
+        L = noise_px * V / np.sqrt(np.clip(w, 1e-300, None))[:, None, :] / d[:, :, None]
+        H = np.matmul(G[None], L[:, None])  # (m, N, 2, P)
+        C = np.empty((*H.shape[:2], 2, 2))
+        C[..., 0, 0] = np.sum(H[:, :, 0] ** 2, axis=-1)
+        C[..., 0, 1] = C[..., 1, 0] = np.sum(H[:, :, 0] * H[:, :, 1], axis=-1)
+        C[..., 1, 1] = np.sum(H[:, :, 1] ** 2, axis=-1)
+        lam = _largest_sigma(C).reshape(C.shape[0], int(groups), -1).max(axis=2).mean(axis=1)
+        out[a : a + chunk] = np.where(bad, np.inf, lam)
+    return out
+
+
 def predicted_max_sigma(
     cal,
     poses,
@@ -570,141 +612,190 @@ def predicted_max_sigma(
     -------
     max_sigma_px : (len(poses),) ndarray
     """
-    import cv2
-
     cov = covariance if covariance is not None else intrinsics_covariance(cal)
     camera = cal.camera
     xs, ys = image_grid(camera.size, grid)
     xx, yy = np.meshgrid(xs, ys)
     G = _projection_jacobian(camera, np.stack([xx.ravel(), yy.ravel()], axis=1), cov.basis, clamp=True)
-    obj = cal.board.object_points()
-    out = []
-    for T in poses:
-        T = np.asarray(T, float)
-        rvec = cv2.Rodrigues(T[:3, :3])[0].ravel()
-        extra = _view_information(camera, obj, rvec, T[:3, 3], cov.basis)
-        out.append(_max_sigma(G, cov.with_information(extra).cov))
-    return np.array(out)
+    if len(poses) == 0:
+        return np.zeros(0)
+    X = _information_batch(camera, cal.board.object_points(), poses, cov.basis)
+    return _max_sigma_batch(G, cov.information[None] + X, cov.noise_px)
 
 
-def _candidate_poses(
-    camera: Camera, board: Board, fills, tilts, positions
-) -> list[tuple[np.ndarray, float, float, float]]:
+def _candidate_poses(camera: Camera, board: Board, fills, tilts, positions) -> tuple[list, np.ndarray]:
+    """Board poses on a grid of aim pixel x fill x tilt about x x tilt about y (no spin).
+
+    The poses of :func:`calib._render.board_pose_towards`, built all at once; those that keep
+    the squared area inside the image by 4 px (as :func:`calib._render.board_inside`) are
+    returned with their parameters ``(u, v, log fill, tx, ty, spin)``.
+    """
+    import cv2
+
     from poseflex_classic.camera import undistort_points
 
-    from ._render import board_inside, board_pose_towards
+    from ._render import _board_centre, _rot, _squares_outline
 
     gx, gy = positions
     uu, vv = np.meshgrid(
-        np.linspace(0.06, 0.94, gx) * (camera.width - 1),
-        np.linspace(0.06, 0.94, gy) * (camera.height - 1),
+        np.linspace(0.04, 0.96, gx) * (camera.width - 1),
+        np.linspace(0.04, 0.96, gy) * (camera.height - 1),
     )
     uv = np.stack([uu.ravel(), vv.ravel()], axis=1)
-    rays = undistort_points(camera, uv)
-    r_valid = camera.max_valid_radius()
-    out = []
-    for fill in fills:
-        for tx in tilts:
-            for ty in tilts:
-                for c, ray in zip(uv, rays, strict=True):
-                    T = board_pose_towards(camera, board, c, fill=fill, angles=(tx, ty, 0.0), ray_xy=ray)
-                    if board_inside(camera, board, T, margin_px=4.0, r_valid=r_valid):
-                        out.append((T, fill, tx, ty))
-    return out
+    rays = np.hstack([undistort_points(camera, uv), np.ones((uv.shape[0], 1))])
+    centre, outline = _board_centre(board), _squares_outline(board)
+    angles = [(tx, ty) for tx in tilts for ty in tilts]
+    Rs = np.array([_rot(tx, ty, 0.0) for tx, ty in angles])  # (A, 3, 3)
+    zs = camera.fx * board.size_mm[0] / (np.asarray(fills, float) * camera.width)  # (F,)
+    # t[f, a, p] = ray_p z_f - R_a centre; outline points R_a o + t
+    t = rays[None, None] * zs[:, None, None, None] - (Rs @ centre)[None, :, None, :]
+    pc = np.einsum("aij,kj->aki", Rs, outline)[None, :, None] + t[:, :, :, None, :]  # (F, A, P, 4, 3)
+    pts = pc.reshape(-1, 3)
+    front = pts[:, 2] > 0
+    z = np.where(front, pts[:, 2], 1.0)
+    in_radius = np.linalg.norm(pts[:, :2] / z[:, None], axis=1) <= camera.max_valid_radius()
+    proj, _ = cv2.projectPoints(
+        np.where(front[:, None], pts, 1.0).reshape(-1, 1, 3), np.zeros(3), np.zeros(3), camera.K, camera.dist
+    )
+    q = proj.reshape(-1, 2)
+    m = 4.0
+    ok = (
+        front
+        & in_radius
+        & np.all(np.isfinite(q), axis=1)
+        & (q[:, 0] > m)
+        & (q[:, 1] > m)
+        & (q[:, 0] < camera.width - 1 - m)
+        & (q[:, 1] < camera.height - 1 - m)
+    )
+    ok = ok.reshape(len(zs), len(angles), uv.shape[0], 4).all(axis=3)
+    poses, params = [], []
+    for f, a, k in zip(*np.nonzero(ok), strict=True):
+        T = np.eye(4)
+        T[:3, :3] = Rs[a]
+        T[:3, 3] = t[f, a, k]
+        poses.append(T)
+        params.append((uv[k, 0], uv[k, 1], np.log(fills[f]), angles[a][0], angles[a][1], 0.0))
+    return poses, np.array(params, float).reshape(-1, 6)
 
 
 def suggest_next_view(
     cal,
     *,
     grid: tuple[int, int] = (40, 30),
-    fills=(0.25, 0.4, 0.6),
-    tilts=(-0.6, 0.0, 0.6),
+    fills=(0.2, 0.3, 0.42, 0.56, 0.7),
+    tilts=(-0.6, -0.3, 0.0, 0.3, 0.6),
     positions: tuple[int, int] = (9, 7),
-    refine: int = 3,
+    refine: int = 4,
+    margin_sigma: float = 1.0,
+    search_grid: tuple[int, int] = (20, 15),
+    overscan: float = 0.05,
     covariance: IntrinsicsCovariance | None = None,
 ) -> ViewSuggestion | None:
     """From the current views, the board pose that would lower the largest sigma the most.
 
-    Candidates: the board's centre aimed at each of ``positions = (cols, rows)`` pixels spread
-    over the image, at each ``fill`` (board width over image width, which sets the distance),
-    tilted about x and y by each pair of ``tilts`` (radians); only poses that keep the whole
-    board inside the image with a margin of three sigma of the current lens at its corners are
-    kept (all that fit at all, if none does). Each is scored by :func:`predicted_max_sigma`;
-    the best ``refine`` are then polished by Nelder-Mead (scipy) over the continuous pose: aim
-    pixel, fill, the two tilts and a spin about the optical axis.
+    The search is over the board poses a user can place (:data:`calib._render.PLACEABLE`: fill,
+    tilts about x and y, spin about the optical axis, within limits, the whole board inside the
+    image). A candidate must keep the board inside the image even where the current lens is off
+    by ``margin_sigma`` sigma at the board's outline: a chessboard that leaves the image is not
+    detected.
+
+    1. Candidates: the board's centre aimed at each of ``positions = (cols, rows)`` pixels spread
+       over the image, at each ``fill`` (board width over image width, which sets the distance),
+       tilted about x and y by each pair of ``tilts`` (radians). Each is scored by the largest
+       sigma after adding it (its Schur term added to the information, as
+       :func:`predicted_max_sigma`), on the coarser ``search_grid``.
+    2. The best ``refine`` candidates with different aim pixels are polished by Nelder-Mead
+       (scipy, bounded to the placeable space) over the continuous pose: aim pixel, fill, the two
+       tilts and the spin.
+    3. The winner is scored again on ``grid``.
 
     Returns
     -------
     ViewSuggestion, or None when no candidate fits inside the image.
     """
-    import cv2
     from scipy.optimize import minimize
 
     from poseflex_classic.camera import project_points
 
-    from ._render import _board_centre, _squares_outline, board_pose_towards
+    from ._render import PLACEABLE, _board_centre, _squares_outline, board_pose_towards
 
     cov = covariance if covariance is not None else intrinsics_covariance(cal)
     camera = cal.camera
     board = cal.board
-    cands = _candidate_poses(camera, board, fills, tilts, positions)
+    f0, f1 = PLACEABLE["fill"]
+    t_max, s_max = PLACEABLE["tilt"], PLACEABLE["spin"]
+    fills = [f for f in fills if f0 <= f <= f1]
+    tilts = [t for t in tilts if abs(t) <= t_max]
+    cands, params = _candidate_poses(camera, board, fills, tilts, positions)
     if not cands:
         return None
     outline = _squares_outline(board)
     w, h = camera.size
 
-    def slack(*poses) -> np.ndarray:
-        # the board must stay inside the image even where the lens is off by 3 sigma: a
-        # chessboard that leaves the image is not detected
+    def slack(poses) -> np.ndarray:
+        # the board must stay inside the image even where the lens is off by margin_sigma sigma
         c = np.concatenate([project_points(camera, outline, T) for T in poses])
-        reach = 3 * _largest_sigma(projection_covariance(camera, cov, c))
+        with np.errstate(invalid="ignore"):
+            reach = margin_sigma * _largest_sigma(projection_covariance(camera, cov, c))
         edge = np.minimum.reduce([c[:, 0], c[:, 1], w - 1 - c[:, 0], h - 1 - c[:, 1]])
         return (edge - np.where(np.isfinite(reach), reach, 1e6) - 2.0).reshape(len(poses), -1)
 
-    safe = np.all(slack(*(T for T, *_ in cands)) > 0, axis=1)
+    safe = np.all(slack(cands) > 0, axis=1)
     if safe.any():
         cands = [c for c, ok in zip(cands, safe, strict=True) if ok]
-    xs, ys = image_grid(camera.size, grid)
-    xx, yy = np.meshgrid(xs, ys)
-    G = _projection_jacobian(camera, np.stack([xx.ravel(), yy.ravel()], axis=1), cov.basis, clamp=True)
-    now = _max_sigma(G, cov.cov)
+        params = params[safe]
+
+    def jac_on(g, o=0.0):
+        xs, ys = image_grid(camera.size, g)
+        xs = (xs - (w - 1) / 2) * (1 + 2 * o) + (w - 1) / 2
+        ys = (ys - (h - 1) / 2) * (1 + 2 * o) + (h - 1) / 2
+        xx, yy = np.meshgrid(xs, ys)
+        return _projection_jacobian(camera, np.stack([xx.ravel(), yy.ravel()], axis=1), cov.basis, clamp=True)
+
+    G_full, G_search = jac_on(grid), jac_on(search_grid, overscan)
+    now = _max_sigma(G_full, cov.cov)
     obj = board.object_points()
 
-    def score(T) -> float:
-        rvec = cv2.Rodrigues(T[:3, :3])[0].ravel()
-        extra = _view_information(camera, obj, rvec, T[:3, 3], cov.basis)
-        return _max_sigma(G, cov.with_information(extra).cov)
+    def scores(poses, G, groups=1) -> np.ndarray:
+        X = _information_batch(camera, obj, poses, cov.basis)
+        return _max_sigma_batch(G, cov.information[None] + X, cov.noise_px, groups=groups)
 
-    scores = [score(T) for T, *_ in cands]
+    coarse = scores(cands, G_search)
 
-    # polish the best few in the continuous pose (aim pixel, fill, tilts, spin about z)
     def pose(x):
         return board_pose_towards(camera, board, x[:2], fill=float(np.exp(x[2])), angles=tuple(x[3:6]))
 
     def objective(x):
-        if not 0.05 < np.exp(x[2]) < 1.5:
-            return 1e9
         T = pose(x)
         if not np.all(np.isfinite(project_points(camera, outline, T))):
             return 1e9
-        bad = float(np.sum(np.clip(-slack(T), 0, None)))
-        return score(T) + (1e3 * (1 + bad) if bad > 0 else 0.0)
+        bad = float(np.sum(np.clip(-slack([T]), 0, None)))
+        return float(scores([T], G_search)[0]) + (1e3 * (1 + bad) if bad > 0 else 0.0)
 
-    def start(k):
-        T, fill, tx, ty = cands[k]
-        c = project_points(camera, _board_centre(board)[None], T)[0]
-        return np.array([c[0], c[1], np.log(fill), tx, ty, 0.0])
-
-    k0 = int(np.argmin(scores))
-    best_T, best_s, best_x = cands[k0][0], float(scores[k0]), start(k0)
-    for k in np.argsort(scores)[: max(0, int(refine))]:
-        x0 = start(k)
+    # polish the best few with different aim pixels in the continuous pose
+    starts: list[int] = []
+    for k in np.argsort(coarse):
+        if len(starts) >= max(0, int(refine)) or not np.isfinite(coarse[k]):
+            break
+        if all(np.hypot(*(params[k, :2] - params[j, :2])) > 0.1 * w for j in starts):
+            starts.append(int(k))
+    bounds = [(0, w - 1), (0, h - 1), (np.log(f0), np.log(f1)), (-t_max, t_max), (-t_max, t_max), (-s_max, s_max)]
+    k0 = int(np.argmin(coarse))
+    found = [(float(coarse[k0]), params[k0])]
+    for k in starts:
+        x0 = params[k]
         step = np.array([0.05 * w, 0.05 * h, 0.15, 0.15, 0.15, 0.15])
         simplex = np.vstack([x0, x0 + np.diag(step)])
-        res = minimize(objective, x0, method="Nelder-Mead", options=dict(initial_simplex=simplex, maxfev=120))
-        if res.fun < best_s:
-            best_T, best_s, best_x = pose(res.x), float(res.fun), res.x
-    T, x = best_T, best_x
+        simplex = np.clip(simplex, [b[0] for b in bounds], [b[1] for b in bounds])
+        res = minimize(
+            objective, x0, method="Nelder-Mead", bounds=bounds, options=dict(initial_simplex=simplex, maxfev=150)
+        )
+        found.append((float(res.fun), res.x))
+    found.sort(key=lambda f: f[0])
+    x = found[0][1]
+    T = pose(x)
+    best = float(scores([T], G_full)[0])
     centre = _board_centre(board)
     return ViewSuggestion(
         T_cam_board=T,
@@ -715,7 +806,7 @@ def suggest_next_view(
         tilt_y=float(x[4]),
         outline_px=project_points(camera, outline, T),
         max_sigma_px=now,
-        predicted_max_sigma_px=float(best_s),
+        predicted_max_sigma_px=best,
         n_candidates=len(cands),
         image_size=camera.size,
         spin=float(x[5]),

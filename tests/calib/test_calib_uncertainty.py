@@ -5,8 +5,8 @@ import pytest
 
 import calib
 from calib import Detection, calibrate
-from calib._render import random_board_poses
-from calib._uncertainty import _view_information
+from calib._render import PLACEABLE, board_inside, placeable_board_poses, random_board_poses
+from calib._uncertainty import _max_sigma, _projection_jacobian, _view_information, image_grid
 from poseflex_classic.camera import Camera, project_points
 
 # a strongly distorted lens, boards kept to the middle of the image: poor corner coverage
@@ -94,8 +94,12 @@ def test_the_suggested_view_beats_random_views_and_helps_for_real(poses):
     sugg = calib.suggest_next_view(cal)
     assert sugg is not None and sugg.predicted_max_sigma_px < sugg.max_sigma_px
     assert "tilted" in sugg.describe() and "away" in sugg.describe()
-    random_views = random_board_poses(STRONG, BOARD, 20, rng=11, tilt=0.6, fill=0.45, spread=0.9)
+    # random views from the same space the search looks in, each placed inside the true image
+    random_views = placeable_board_poses(STRONG, BOARD, 20, rng=11)
+    assert all(board_inside(STRONG, BOARD, T) for T in random_views)
     assert sugg.predicted_max_sigma_px < calib.predicted_max_sigma(cal, random_views).min()
+    assert abs(sugg.tilt_x) <= PLACEABLE["tilt"] and abs(sugg.tilt_y) <= PLACEABLE["tilt"]
+    assert PLACEABLE["fill"][0] <= sugg.fill <= PLACEABLE["fill"][1] and abs(sugg.spin) <= PLACEABLE["spin"]
 
     # take each view with the true lens and the same noise, and solve again
     def after(T, seed):
@@ -105,6 +109,23 @@ def test_the_suggested_view_beats_random_views_and_helps_for_real(poses):
     got = after(sugg.T_cam_board, 8)
     assert got < 0.5 * sugg.max_sigma_px
     assert got < min(after(T, 20 + i) for i, T in enumerate(random_views))
+
+
+def test_batched_prediction_is_the_one_by_one_covariance_update(poses):
+    import cv2
+
+    cal = calibrate(_detections(STRONG, BOARD, poses[:8], 0.1, rng=5), BOARD)
+    cov, cam = cal.covariance, cal.camera
+    views = placeable_board_poses(STRONG, BOARD, 6, rng=2)
+    xs, ys = image_grid(cam.size, (40, 30))
+    xx, yy = np.meshgrid(xs, ys)
+    G = _projection_jacobian(cam, np.stack([xx.ravel(), yy.ravel()], axis=1), cov.basis, clamp=True)
+    one = []
+    for T in views:
+        rvec = cv2.Rodrigues(T[:3, :3])[0].ravel()
+        extra = _view_information(cam, BOARD.object_points(), rvec, T[:3, 3], cov.basis)
+        one.append(_max_sigma(G, cov.with_information(extra).cov))
+    assert np.allclose(calib.predicted_max_sigma(cal, views), one, rtol=1e-8)
 
 
 def test_uncertain_region_is_named_in_warnings_and_camera_file(poses, tmp_path):
