@@ -12,13 +12,15 @@ One frame goes through five steps, every size taken from the scene and the image
    in RGB, so one ``cv2.transform`` and one blur give the per-pixel score; metal is where it is
    negative, and black (vignetted) pixels are never metal.
 3. **Bright neutral pixels** (specular highlights, bubbles, the water veil) are set aside: they
-   are grey like the metal but much brighter than the metal's median level.
+   are grey like the metal but much brighter than the metal's median level. A pixel brighter
+   than any blend of metal and tissue can be (the 90th percentile of either class's brightness)
+   is metal only if it is clearly grey: the pinkish fringe of a veil over tissue is not.
 4. **The arm** is the component of the metal pixels where the arm enters the image
    (:func:`~poseflex_classic.flex.segment.arm_entry`), after an opening that cuts bubble rims
    and thin bridges.
 5. **Highlights and bubbles over the arm** come back: each set-aside component whose rim lies
-   mostly on the arm is the arm showing through; holes are filled. A veil lying mostly on
-   tissue stays out.
+   mostly on clearly metal arm pixels is the arm showing through; holes are filled. A veil
+   lying mostly on tissue (or on its own fringe) stays out.
 
 Rotational blur needs nothing special: the score is linear in the colours, so a blurred edge
 crosses zero where the arm covers about half the pixel, as the blurred mask does.
@@ -42,6 +44,11 @@ _BRIGHT = 1.6  # set aside grey pixels brighter than this times the metal's medi
 _MAX_METAL_RED = 0.4  # the metal's redness (R - B) / (R + G + B) is below this share of the tissue's
 _LIMB_PERCENTILE = 10.0  # the metal's brightness at its silhouette: this percentile of its pixels
 _CLASS_SHARE = 0.22  # a pixel is metal within this share of the way from the metal to the tissue
+_SIGMAS = 4.0  # ... or within this many of the metal's robust sigma
+_CLASS_CAP = 0.5  # ... but never more than this share of the way
+_CORE_SHARE = 0.5  # clearly metal: within this share of the labelling threshold's way from the metal
+_MIX_PERCENTILE = 90.0  # a blend of metal and tissue is no brighter than this percentile of either
+_MIX_MARGIN = 1.1  # ... times
 _PRIOR_BRIGHT = 1.25  # away from a predicted mask, grey pixels brighter than this times the metal's level are out
 
 
@@ -72,16 +79,20 @@ class ColourModel:
     separation: float
     w_mean: np.ndarray | None = None
     c_mean: float = 0.0
+    c_core: float | None = None
+    mix_top: float = 255.0
 
     def rgb_coefficients(self) -> np.ndarray:
-        """``(3, 3)`` weights of R, G, B: the scores (labelling, boundary, beyond the metal) times ``R + G + B``.
+        """``(4, 3)`` weights of R, G, B: the scores (labelling, boundary, beyond the metal, clearly
+        metal) times ``R + G + B``.
 
         The third score is along the line from the metal's mean to the tissue's (no covariance),
         negative on the far side of the metal's median from the tissue: a tint the discriminant
         never saw (a greenish veil over the arm) is no closer to the tissue for it.
         """
-        w = np.stack([self.w, self.w, self.w if self.w_mean is None else self.w_mean])
-        c = np.array([[self.c], [self.c_edge], [self.c if self.w_mean is None else self.c_mean]])
+        w = np.stack([self.w, self.w, self.w if self.w_mean is None else self.w_mean, self.w])
+        c_core = self.c if self.c_core is None else self.c_core
+        c = np.array([[self.c], [self.c_edge], [self.c if self.w_mean is None else self.c_mean], [c_core]])
         return np.hstack([w - c, -c]).astype(np.float32)
 
 
@@ -119,7 +130,7 @@ def _fit_model(rgb, rg, intensity, metal, core=None) -> ColourModel | None:
     ref = metal if core is None or core.sum() < 20 else core
     pa, sa = _spread(rg[ref] @ w)
     pt, st = _spread(t @ w)
-    c_class = pa + min(max(4.0 * sa, _CLASS_SHARE * (pt - pa)), 0.5 * (pt - pa))
+    c_class = pa + min(max(_SIGMAS * sa, _CLASS_SHARE * (pt - pa)), _CLASS_CAP * (pt - pa))
     # where a pixel half metal, half tissue falls: the score times R + G + B is linear in RGB
     # with the metal as dark as its silhouette's limb (its darker pixels), the tissue as it is
     ca_rgb, ct_rgb = rgb[ref].mean(0), rgb[~metal].mean(0)
@@ -132,8 +143,19 @@ def _fit_model(rgb, rg, intensity, metal, core=None) -> ColourModel | None:
     # the metal's level: where the arm enters, its median; without a scene, a low percentile of
     # every grey pixel, since water and bubbles there are grey too, and brighter
     level = float(np.median(intensity[ref]) if core is not None and ref is core else np.percentile(intensity[ref], 25))
+    c_core = pa + _CORE_SHARE * (c_class - pa)
     return ColourModel(
-        w=w, c=c_class, c_edge=c_edge, metal_level=level, separation=fisher, w_mean=w_mean, c_mean=c_mean
+        w=w,
+        c=c_class,
+        c_edge=c_edge,
+        metal_level=level,
+        separation=fisher,
+        w_mean=w_mean,
+        c_mean=c_mean,
+        c_core=c_core,
+        mix_top=float(
+            max(np.percentile(intensity[ref], _MIX_PERCENTILE), np.percentile(intensity[~metal], _MIX_PERCENTILE))
+        ),
     )
 
 
@@ -314,6 +336,9 @@ def segment_image(
     beyond = scores[..., 2]
     metal = (scores[..., 0] | beyond) & lit
     edge_metal = (scores[..., 1] | beyond) & lit
+    strong = (scores[..., 3] | beyond) & lit
+    if _MIX_MARGIN > 0:  # brighter than any blend of metal and tissue: only clearly grey pixels
+        metal &= strong | (grey <= _MIX_MARGIN * model.mix_top)
     bright_level = _BRIGHT * model.metal_level
     aside = np.zeros((H, W), bool)
     if bright_level < 250:
@@ -360,15 +385,15 @@ def segment_image(
         guessed = _entry_from_border(arm)
         if guessed is not None:  # once more, as if the scene had said where the arm enters
             return segment_image(img, entry=guessed, prior=prior, model=carried, _guess=False)
+    if aside.any():
+        arm |= _shown_through(arm, aside, strong)
     grow = int(np.ceil(2 * sigma))
     arm |= cv2.dilate(arm.view(np.uint8), np.ones((2 * grow + 1,) * 2, np.uint8)).view(bool) & edge_metal
-    if aside.any():
-        arm |= _shown_through(arm, aside)
     arm8 = arm.view(np.uint8)
     contours, _ = cv2.findContours(arm8, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     out = np.zeros((H, W), np.uint8)
     cv2.drawContours(out, contours, -1, 1, thickness=-1)
-    return Segmentation(out.astype(bool), model, "")
+    return Segmentation(out.view(bool), model, "")
 
 
 def prior_band_px(entry: ArmEntry | None, width: int) -> float:
@@ -404,8 +429,9 @@ def _entry_from_border(arm) -> ArmEntry | None:
     return ArmEntry(uv_px=uv, radius_px=radius, far_radius_px=max(0.1 * radius, 2.0))
 
 
-def _shown_through(arm, aside) -> np.ndarray:
-    """The set-aside components whose one-pixel rim lies mostly on ``arm`` (image border left out)."""
+def _shown_through(arm, aside, strong) -> np.ndarray:
+    """The set-aside components whose one-pixel rim (image border left out) lies mostly on
+    clearly metal pixels of ``arm``: highlights and bubbles on the arm, not water beside it."""
     n, lab = cv2.connectedComponents(aside.view(np.uint8), connectivity=8)
     if n <= 1:
         return np.zeros_like(arm)
@@ -415,7 +441,7 @@ def _shown_through(arm, aside) -> np.ndarray:
     ring[0, :] = ring[-1, :] = ring[:, 0] = ring[:, -1] = False
     ids = grown[ring].astype(np.int64)
     total = np.bincount(ids, minlength=n)
-    on_arm = np.bincount(ids, weights=arm[ring], minlength=n)
+    on_arm = np.bincount(ids, weights=arm[ring] & strong[ring], minlength=n)
     keep = on_arm > 0.5 * np.maximum(total, 1)
     keep[0] = False
     return keep[lab]
