@@ -2,15 +2,16 @@
 
 One frame goes through five steps, every size taken from the scene and the image:
 
-1. **Colour model** on a small copy of the image (about 160 px wide): chromaticity
+1. **Colour model** on a small copy of the image (about 64 px wide): chromaticity
    ``(r, g) = (R, G) / (R + G + B)`` does not change with exposure, so bright and dark frames look
    alike in it. An Otsu split of the redness ``(R - B) / (R + G + B)`` (or the previous frame's
    model, for a video) labels the pixels; two rounds of a linear discriminant on ``(r, g)``
    (Fisher's LDA, the threshold where the two classes are equally many sigma away) refine it.
    A frame whose two classes do not separate has no arm.
-2. **Full-resolution score**: the discriminant ``w . (r, g) - c`` times ``R + G + B`` is linear
-   in RGB, so one ``cv2.transform`` and one blur give the per-pixel score; metal is where it is
-   negative, and black (vignetted) pixels are never metal.
+2. **Per-pixel score** (on a half-size copy where the thinnest part keeps 3 px of radius; the
+   boundary is refined at full resolution at the end): the discriminant ``w . (r, g) - c``
+   times ``R + G + B`` is linear in RGB, so one ``cv2.transform`` and one blur give the
+   per-pixel score; metal is where it is negative, and black (vignetted) pixels are never metal.
 3. **Bright neutral pixels** (specular highlights, bubbles, the water veil) are set aside: they
    are grey like the metal but much brighter than the metal's median level. A pixel brighter
    than any blend of metal and tissue can be (the 90th percentile of either class's brightness)
@@ -38,7 +39,7 @@ from ._entry import ArmEntry, arm_entry
 
 __all__ = ["ArmSegmenter", "ColourModel", "prior_band_px", "segment_arm", "segment_image"]
 
-_SMALL_WIDTH = 128  # px: the colour model's copy of the image (at least)
+_SMALL_WIDTH = 64  # px: the colour model's copy of the image (at least)
 _MIN_FISHER = 2.0  # squared class separation over summed variances: below it, no arm
 _BRIGHT = 1.6  # set aside grey pixels brighter than this times the metal's median level
 _MAX_METAL_RED = 0.4  # the metal's redness (R - B) / (R + G + B) is below this share of the tissue's
@@ -327,12 +328,64 @@ def segment_image(
     if model is None:
         return Segmentation(empty, None, "no-arm")
     sigma = max(0.8, 0.08 * far, scale)
-    blurred = cv2.GaussianBlur(img, (0, 0), sigma)
+    # work on a half-size copy where the thinnest part keeps 3 px of radius (speed); the
+    # boundary is then refined at full resolution
+    f = 2 if far >= 6.0 else 1
+    if f > 1:
+        work = cv2.resize(img, (W // f, H // f), interpolation=cv2.INTER_AREA)
+        blurred = cv2.GaussianBlur(work, (0, 0), max(np.sqrt(max((sigma / f) ** 2 - 0.25, 0.0)), 0.5))
+        ent = None if entry is None else ArmEntry(entry.uv_px / f, entry.radius_px / f, entry.far_radius_px / f)
+        ruv = None if root_uv is None else np.asarray(root_uv, float) / f
+        pri = (
+            None
+            if prior is None
+            else cv2.resize(prior.view(np.uint8), (W // f, H // f), interpolation=cv2.INTER_NEAREST).view(bool)
+        )
+    else:
+        blurred = cv2.GaussianBlur(img, (0, 0), sigma)
+        ent, ruv, pri = entry, root_uv, prior
+    out = _segment_work(blurred, model, ent, ruv, pri, far / f, sigma / f, prior_band_px(entry, W) / f)
+    if out is None:
+        return Segmentation(empty, model, "no-arm")
+    if entry is None and root_uv is None and _guess:
+        guessed = _entry_from_border(out)
+        if guessed is not None:  # once more, as if the scene had said where the arm enters
+            guessed = ArmEntry(guessed.uv_px * f, guessed.radius_px * f, guessed.far_radius_px * f)
+            return segment_image(img, entry=guessed, prior=prior, model=carried, _guess=False)
+    if f == 1:
+        return Segmentation(out, model, "")
+    # full resolution: the half-coverage boundary test on the pixels near the half-size boundary
+    up = cv2.resize(out.view(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST)
+    box = np.ones((2 * f + 1, 2 * f + 1), np.uint8)
+    inner = cv2.erode(up, box)
+    band = cv2.dilate(up, box) > inner
+    x0, y0, bw, bh = cv2.boundingRect(band.view(np.uint8))
+    pad = int(np.ceil(3 * sigma))
+    u0, v0, u1, v1 = max(x0 - pad, 0), max(y0 - pad, 0), min(x0 + bw + pad, W), min(y0 + bh + pad, H)
+    ys, xs = np.nonzero(band[v0:v1, u0:u1])
+    full = cv2.GaussianBlur(img[v0:v1, u0:u1], (0, 0), sigma)
+    rgb = full[ys, xs].astype(np.float32)
+    ys, xs = ys + v0, xs + u0
+    coef = model.rgb_coefficients()
+    ok = ((rgb @ coef[1]) < 0) | ((rgb @ coef[2]) < 0)
+    ok &= rgb.sum(1) > 3.0 * _lit_floor(cv2.cvtColor(blurred, cv2.COLOR_RGB2GRAY))
+    mask = inner.view(bool)
+    mask[ys[ok], xs[ok]] = True
+    return Segmentation(mask, model, "")
+
+
+def _lit_floor(grey) -> float:
+    """Below this grey level a pixel is unlit (vignetting): never metal."""
+    return max(3.0, 0.03 * float(np.percentile(grey[::2, ::2], 99)))
+
+
+def _segment_work(blurred, model, entry, root_uv, prior, far, sigma, band):
+    """Steps 2-5 on the (possibly half-size) blurred image: the arm's filled mask or None."""
+    H, W = blurred.shape[:2]
     fb = blurred.astype(np.float32)
     scores = cv2.transform(fb, model.rgb_coefficients()) < 0
     grey = cv2.cvtColor(blurred, cv2.COLOR_RGB2GRAY)
-    floor = max(3.0, 0.03 * float(np.percentile(grey[::4, ::4], 99)))
-    lit = grey > floor
+    lit = grey > _lit_floor(grey)
     beyond = scores[..., 2]
     metal = (scores[..., 0] | beyond) & lit
     edge_metal = (scores[..., 1] | beyond) & lit
@@ -346,7 +399,6 @@ def segment_image(
         metal &= ~aside
     near = None
     if prior is not None:
-        band = prior_band_px(entry, W)
         disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * round(band) + 1,) * 2)
         near = cv2.dilate(prior.view(np.uint8), disc).view(bool)
         # inside the prediction: the boundary test and bright grey (arm under bubbles and veil);
@@ -356,44 +408,26 @@ def segment_image(
         aside &= ~prior
     kern = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (_odd(max(3.0, 0.35 * far)),) * 2)
     m8 = cv2.morphologyEx(metal.view(np.uint8), cv2.MORPH_OPEN, kern)
-    min_area = max(20.0, 0.5 * np.pi * far * far)
-    # components on a half-size copy where the thinnest part keeps 3 px of radius (speed)
-    f = 2 if far >= 6.0 else 1
-    if f > 1:
-        small = cv2.resize(m8, (W // f, H // f), interpolation=cv2.INTER_AREA) > 0
-        ent = None if entry is None else ArmEntry(entry.uv_px / f, entry.radius_px / f, entry.far_radius_px / f)
-        ruv = None if root_uv is None else np.asarray(root_uv, float) / f
-        asd = cv2.resize(aside.view(np.uint8), (W // f, H // f), interpolation=cv2.INTER_NEAREST).view(bool)
-    else:
-        small, ent, ruv, asd = m8.view(bool), entry, root_uv, aside
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(small.view(np.uint8), connectivity=8)
-    best = _pick_component(labels, stats, n, ent, ruv, min_area / (f * f), asd)
+    min_area = max(5.0, 0.5 * np.pi * far * far)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(m8, connectivity=8)
+    best = _pick_component(labels, stats, n, entry, root_uv, min_area, aside)
     keep = np.zeros(n, bool)
     keep[best] = best > 0
     if near is not None:  # pieces of metal mostly inside the prediction's band (cut off by bubbles)
-        near_s = cv2.resize(near.view(np.uint8), (W // f, H // f), interpolation=cv2.INTER_NEAREST) if f > 1 else near
-        inside = np.bincount(labels[near_s.view(bool)], minlength=n)
-        keep |= (inside >= 0.5 * stats[:, cv2.CC_STAT_AREA]) & (stats[:, cv2.CC_STAT_AREA] >= 0.25 * min_area / (f * f))
+        inside = np.bincount(labels[near], minlength=n)
+        keep |= (inside >= 0.5 * stats[:, cv2.CC_STAT_AREA]) & (stats[:, cv2.CC_STAT_AREA] >= 0.25 * min_area)
         keep[0] = False
     if not keep.any():
-        return Segmentation(empty, model, "no-arm")
+        return None
     arm = keep[labels]
-    if f > 1:
-        grown = cv2.dilate(arm.view(np.uint8), np.ones((3, 3), np.uint8))
-        arm = cv2.resize(grown, (W, H), interpolation=cv2.INTER_NEAREST).view(bool) & m8.view(bool)
-    if entry is None and root_uv is None and _guess:
-        guessed = _entry_from_border(arm)
-        if guessed is not None:  # once more, as if the scene had said where the arm enters
-            return segment_image(img, entry=guessed, prior=prior, model=carried, _guess=False)
     if aside.any():
         arm |= _shown_through(arm, aside, strong)
     grow = int(np.ceil(2 * sigma))
     arm |= cv2.dilate(arm.view(np.uint8), np.ones((2 * grow + 1,) * 2, np.uint8)).view(bool) & edge_metal
-    arm8 = arm.view(np.uint8)
-    contours, _ = cv2.findContours(arm8, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    contours, _ = cv2.findContours(arm.view(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     out = np.zeros((H, W), np.uint8)
     cv2.drawContours(out, contours, -1, 1, thickness=-1)
-    return Segmentation(out.view(bool), model, "")
+    return out.view(bool)
 
 
 def prior_band_px(entry: ArmEntry | None, width: int) -> float:
@@ -432,7 +466,7 @@ def _entry_from_border(arm) -> ArmEntry | None:
 def _shown_through(arm, aside, strong) -> np.ndarray:
     """The set-aside components whose one-pixel rim (image border left out) lies mostly on
     clearly metal pixels of ``arm``: highlights and bubbles on the arm, not water beside it."""
-    n, lab = cv2.connectedComponents(aside.view(np.uint8), connectivity=8)
+    n, lab = cv2.connectedComponents(aside.view(np.uint8), connectivity=4)
     if n <= 1:
         return np.zeros_like(arm)
     lab16 = lab.astype(np.uint16) if n < 65535 else lab.astype(np.float32)
