@@ -569,7 +569,7 @@ def _information_batch(camera: Camera, points: np.ndarray, poses, basis: np.ndar
     return A - B @ np.linalg.solve(C, np.swapaxes(B, 1, 2))
 
 
-def _max_sigma_batch(G: np.ndarray, S: np.ndarray, noise_px: float, chunk: int = 256, groups: int = 1) -> np.ndarray:
+def _max_sigma_batch(G: np.ndarray, S: np.ndarray, noise_px: float, chunk: int = 256) -> np.ndarray:
     """The largest sigma over the finite rows of ``G`` for each information matrix in ``S``.
 
     ``(M,)``; inf where ``S`` is singular. The covariance is ``noise^2 S^-1`` as in
@@ -588,8 +588,7 @@ def _max_sigma_batch(G: np.ndarray, S: np.ndarray, noise_px: float, chunk: int =
         C[..., 0, 0] = np.sum(H[:, :, 0] ** 2, axis=-1)
         C[..., 0, 1] = C[..., 1, 0] = np.sum(H[:, :, 0] * H[:, :, 1], axis=-1)
         C[..., 1, 1] = np.sum(H[:, :, 1] ** 2, axis=-1)
-        lam = _largest_sigma(C).reshape(C.shape[0], int(groups), -1).max(axis=2).mean(axis=1)
-        out[a : a + chunk] = np.where(bad, np.inf, lam)
+        out[a : a + chunk] = np.where(bad, np.inf, _largest_sigma(C).max(axis=1))
     return out
 
 
@@ -704,7 +703,10 @@ def suggest_next_view(
        over the image, at each ``fill`` (board width over image width, which sets the distance),
        tilted about x and y by each pair of ``tilts`` (radians). Each is scored by the largest
        sigma after adding it (its Schur term added to the information, as
-       :func:`predicted_max_sigma`), on the coarser ``search_grid``.
+       :func:`predicted_max_sigma`), on the coarser ``search_grid``, which spans the image widened
+       by ``overscan`` of its size on each side: the largest sigma sits in the image corners,
+       whose rays move when the lens is solved again with the new view (the 5 % and the 1-sigma
+       margin were chosen on strong-distortion trials, seeds 3000-3011 of the benchmark).
     2. The best ``refine`` candidates with different aim pixels are polished by Nelder-Mead
        (scipy, bounded to the placeable space) over the continuous pose: aim pixel, fill, the two
        tilts and the spin.
@@ -757,9 +759,9 @@ def suggest_next_view(
     now = _max_sigma(G_full, cov.cov)
     obj = board.object_points()
 
-    def scores(poses, G, groups=1) -> np.ndarray:
+    def scores(poses, G) -> np.ndarray:
         X = _information_batch(camera, obj, poses, cov.basis)
-        return _max_sigma_batch(G, cov.information[None] + X, cov.noise_px, groups=groups)
+        return _max_sigma_batch(G, cov.information[None] + X, cov.noise_px)
 
     coarse = scores(cands, G_search)
 
