@@ -1,10 +1,13 @@
 """Benchmark of batch estimation (``poseflex_classic.batch``): speed-up with Dask workers, client memory.
 
 ``speed``: ``--inputs`` datasets of ``--frames`` G3 frames each (different seeds), one method,
-wall time of one process against a local Dask cluster of ``--workers`` processes (the cluster's
-start-up is timed apart; the per-scene set-up -- the estimator's compile and tables, once per
-worker -- is measured by one task of one frame on a fresh cluster). The outputs are compared byte
-for byte.
+wall time of one process against a local Dask cluster of ``--workers`` processes, ``--pairs``
+times in turn (who goes first alternates; the machine may be shared, so each pair's ratio and the
+median count, with the load average). Each one-process run builds its estimator afresh (from the
+disk cache, as a new process would); each Dask run gets a fresh cluster, whose start is timed
+apart. The CPU time of the process, or of all workers, is printed beside the wall time. The
+per-worker set-up -- imports and the estimator, once per worker -- is timed on a fresh cluster.
+The outputs are compared byte for byte.
 
 ``memory``: one dataset whose ``--frames`` frames all link to one mask file (``--empty``: an
 all-background mask, so each frame is only read and answered ``empty-mask``, to reach many
@@ -21,6 +24,7 @@ import argparse
 import os
 import resource
 import shutil
+import statistics
 import tempfile
 import time
 import tracemalloc
@@ -50,42 +54,87 @@ def cluster(n):
     return c, client, time.perf_counter() - t0
 
 
+def _cpu_seconds() -> float:
+    """This process's user and system CPU time."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def _setup_probe(job) -> float:
+    """On a fresh worker: seconds to import the estimator's code and build it (the set-up)."""
+    t0 = time.perf_counter()
+    from poseflex_classic import batch
+
+    _, scene = batch._flex_source(job)
+    batch._build(job, scene)
+    return time.perf_counter() - t0
+
+
+def _serial(jobs, out):
+    """One process, as ``estimate flex ... --out-dir`` without workers; its set-up inside."""
+    from poseflex_classic import batch
+
+    batch._estimator.cache_clear()  # each run builds its estimator (from the disk cache), as a new process would
+    c0, t0 = _cpu_seconds(), time.perf_counter()
+    run_batch(jobs, out)
+    return time.perf_counter() - t0, _cpu_seconds() - c0
+
+
+def _dask(jobs, out, workers):
+    """A fresh local cluster (its start timed apart); wall time of the batch, the workers' CPU."""
+    c, client, start = cluster(workers)
+    try:
+        c0 = sum(client.run(_cpu_seconds).values())
+        t0 = time.perf_counter()
+        run_batch(jobs, out, client=client)
+        wall = time.perf_counter() - t0
+        cpu = sum(client.run(_cpu_seconds).values()) - c0
+    finally:
+        client.close()
+        c.close()
+    return wall, cpu, start
+
+
 def speed(args) -> None:
     root = Path(args.data or tempfile.mkdtemp(prefix="pf-batch-"))
     inputs = make_inputs(root, args.inputs, args.frames)
     jobs = [Job("flex", str(d), args.method) for d in inputs]
     frames = args.inputs * args.frames
-    # one process; its own set-up (first estimator) is inside, as a user sees it
-    t0 = time.perf_counter()
-    run_batch(jobs, root / "serial")
-    serial = time.perf_counter() - t0
-    # the set-up alone: one frame on a fresh process
-    c, client, start = cluster(args.workers)
-    one = root / "one_frame"  # the first input's first frame alone
-    if not one.exists():
-        (one / "masks").mkdir(parents=True)
-        for f in ("scene.yaml", "camera.yaml"):
-            shutil.copy(inputs[0] / f, one)
-        mask = sorted((inputs[0] / "masks").glob("*.png"))[0]
-        shutil.copy(mask, one / "masks" / mask.name)
-    t0 = time.perf_counter()
-    run_batch([Job("flex", str(one), args.method)], root / "one", client=client)
-    first = time.perf_counter() - t0
-    client.close()
-    c.close()
-    c, client, start = cluster(args.workers)
-    t0 = time.perf_counter()
-    run_batch(jobs, root / "dask", client=client)
-    parallel = time.perf_counter() - t0
-    client.close()
-    c.close()
-    same = all((root / "serial" / f"{d.name}.csv").read_bytes() == (root / "dask" / f"{d.name}.csv").read_bytes() for d in inputs)
-    print(f"method {args.method}, {args.inputs} inputs x {args.frames} frames = {frames} frames, {os.cpu_count()} cores")
-    print(f"one process:          {serial:7.1f} s wall ({1000 * serial / frames:.0f} ms/frame)")
-    print(f"{args.workers} Dask workers:       {parallel:7.1f} s wall ({1000 * parallel / frames:.0f} ms/frame), cluster start {start:.1f} s apart")
-    print(f"speed-up:             {serial / parallel:7.2f} x")
-    print(f"per-scene set-up:     {first:7.1f} s (one frame on a fresh worker: compiles and tables), "
-          f"{100 * first / parallel:.0f} % of the Dask run")
+    run_batch(jobs[:1], root / "warm")  # imports, the disk cache of the scene's set-up
+    print(f"method {args.method}, {args.inputs} inputs x {args.frames} frames = {frames} frames, {os.cpu_count()} cores; "
+          f"{args.pairs} pairs, one process and {args.workers} Dask workers in turn")
+    print(" pair   load  one process (CPU)    Dask workers (CPU)   cluster start  speed-up")
+    ratios, d_walls, same = [], [], True
+    for k in range(args.pairs):
+        load = os.getloadavg()[0]
+        order = ("serial", "dask") if k % 2 == 0 else ("dask", "serial")  # alternate who goes first
+        got = {}
+        for what in order:
+            if what == "serial":
+                got[what] = _serial(jobs, root / "serial")
+            else:
+                got[what] = _dask(jobs, root / "dask", args.workers)
+        (s_wall, s_cpu), (d_wall, d_cpu, start) = got["serial"], got["dask"]
+        ratios.append(s_wall / d_wall)
+        d_walls.append(d_wall)
+        same &= all(
+            (root / "serial" / f"{d.name}.csv").read_bytes() == (root / "dask" / f"{d.name}.csv").read_bytes() for d in inputs
+        )
+        print(f" {k + 1:4d} {load:6.1f}  {s_wall:6.1f} s ({s_cpu:5.1f} s)  {d_wall:6.1f} s ({d_cpu:5.1f} s)"
+              f"  {start:10.1f} s  {s_wall / d_wall:7.2f} x")
+    print(f"median speed-up:      {statistics.median(ratios):.2f} x (min {min(ratios):.2f}, max {max(ratios):.2f}); "
+          f"load average now {os.getloadavg()[0]:.1f}")
+    # the per-scene set-up on a fresh worker: imports and the estimator (from the disk cache)
+    c, client, _ = cluster(args.workers)
+    try:
+        setup = client.run(_setup_probe, jobs[0])
+    finally:
+        client.close()
+        c.close()
+    mean = statistics.mean(setup.values())
+    share = 100 * mean / statistics.median(d_walls)
+    print(f"per-worker set-up:    {mean:.1f} s (imports and the estimator, each fresh worker at once), "
+          f"{share:.0f} % of the median Dask run")
     print(f"outputs identical:    {same}")
     if not args.data:
         shutil.rmtree(root)
@@ -135,6 +184,7 @@ def run() -> None:
     s.add_argument("--method", default="fit")
     s.add_argument("--workers", type=int, default=2)
     s.add_argument("--data", default=None, help="keep the datasets in this folder")
+    s.add_argument("--pairs", type=int, default=3, help="one-process and Dask runs, in turn")
     s.set_defaults(func=speed)
     m = sub.add_parser("memory")
     m.add_argument("--frames", type=int, nargs="+", default=[1000, 20000])

@@ -3,8 +3,9 @@
 Each input (a dataset folder or a video) gives ``DIR/<name>.csv`` with its ``.meta.json``, with
 exactly the values a one-by-one run gives. The work is cut into tasks that keep that true:
 
-- a per-frame flexible-arm method gets chunks of frames (a video by frame ranges, read on the
-  worker from the file, never shipped as pixels);
+- a per-frame flexible-arm method gets chunks of frames, as even as can be (a video by frame
+  ranges, read on the worker from the file, never shipped as pixels; at most
+  :data:`VIDEO_TASKS` of them);
 - a temporal method (``track``) and every serial-arm method (each frame starts from the previous
   one, and the static base is fitted to the whole sequence) get one whole input per task.
 
@@ -12,9 +13,9 @@ Tasks run here, one after the other (no scheduler), or on a Dask cluster: a loca
 ``workers`` processes, or a running ``dask scheduler`` at ``scheduler``. Dask re-runs the tasks
 of a worker that is lost, and the tasks are pure functions of their input, so a lost worker
 loses no frame and changes no value. Each worker builds an estimator once per (method, scene,
-options) and reuses it (:func:`_estimator`, the last :data:`ESTIMATORS_KEPT` of them). The client keeps at most a window of tasks in
-flight and writes each input's rows in order as they arrive, so its memory does not grow with
-the number of frames.
+options) and reuses it (:func:`_estimator`, the last :data:`ESTIMATORS_KEPT` of them). The
+client keeps at most a window of tasks in flight and writes each input's rows in order as they
+arrive, so its memory does not grow with the number of frames.
 
 An input that cannot be read becomes its own failed output (a CSV with the header only and the
 reason in its ``.meta.json``); the batch goes on.
@@ -41,6 +42,9 @@ __all__ = ["BatchReport", "Job", "plan_job", "run_batch", "run_task"]
 
 #: frames per task of a per-frame method (a task of a cold fit lasts about a second)
 CHUNK_FRAMES = 25
+#: tasks per video at most: a task decodes (grabs) every frame before its range, so a video of
+#: ``n`` frames in ``k`` tasks reads about ``n k / 2`` frames more than once through
+VIDEO_TASKS = 8
 
 
 @dataclass(frozen=True)
@@ -126,6 +130,7 @@ def plan_job(index: int, job: Job, *, chunk: int = CHUNK_FRAMES) -> list[Task]:
         If the input cannot be read (its own failed output, not the batch's end).
     """
     from .estimators import get_flex, get_markers
+    from .flex.io.dataset import FlexDataset
 
     (get_markers if job.kind == "markers" else get_flex)(job.method)  # an unknown method: usage
     if job.kind == "markers":
@@ -138,6 +143,8 @@ def plan_job(index: int, job: Job, *, chunk: int = CHUNK_FRAMES) -> list[Task]:
     if _is_temporal(job) or n <= 0:
         return [Task(index, 0, None, max(n, 0))]
     k = -(-n // chunk)  # tasks of at most ``chunk`` frames, as even as can be (none a small rest)
+    if not isinstance(source, FlexDataset):
+        k = min(k, VIDEO_TASKS)  # a video's task reads from its start: few tasks, not n**2 reads
     cuts = [round(i * n / k) for i in range(k + 1)]
     return [Task(index, a, b, b - a) for a, b in pairwise(cuts)]
 

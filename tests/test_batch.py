@@ -39,10 +39,14 @@ def client():
 
     # a loaded 2-core machine can take long to start two worker processes
     with dask.config.set({"distributed.comm.timeouts.connect": "90s"}):
+        # no dashboard, and the scheduler's HTTP server on a free port: the default 8787 may be
+        # another cluster's (pytest -n 2 starts one per process), a warning that fails the test
+        kw = dict(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                  scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
         try:
-            cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None)
+            cluster = distributed.LocalCluster(**kw)
         except RuntimeError:  # one more try: a start that timed out is not what these tests check
-            cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None)
+            cluster = distributed.LocalCluster(**kw)
     c = distributed.Client(cluster)
     yield c
     c.close()
@@ -82,6 +86,17 @@ def test_chunks_cover_every_frame_and_a_temporal_method_gets_whole_inputs(inputs
         assert len(sizes) == -(-7 // chunk)
     (whole,) = plan_job(0, Job("flex", str(inputs / "ds1"), "track"), chunk=3)
     assert (whole.start, whole.stop, whole.n_frames) == (0, None, 7)
+
+
+def test_a_video_gets_few_tasks(inputs, monkeypatch):
+    from poseflex_classic import batch
+
+    video = _jobs(inputs)[2]
+    assert len(plan_job(0, video, chunk=1)) == 7
+    monkeypatch.setattr(batch, "VIDEO_TASKS", 3)  # each task decodes the frames before its range
+    tasks = plan_job(0, video, chunk=1)
+    assert [(t.start, t.stop) for t in tasks] == [(0, 2), (2, 5), (5, 7)]
+    assert len(plan_job(0, _jobs(inputs)[0], chunk=1)) == 7  # a folder's frames are read alone
 
 
 def test_serial_batch_equals_one_by_one(inputs, expected, tmp_path):
