@@ -42,6 +42,21 @@ def test_table_costs_are_the_batched_costs_of_the_grid(est):
     np.testing.assert_allclose(s.table_costs(sdf, far_px=0.0), s.score_poses(s.grid, sdf), rtol=1e-12, atol=1e-9)
 
 
+def test_a_pose_that_leaves_the_view_costs_more_than_the_arm_on_a_noisy_mask(est):
+    # noisy outlines make every point of the right pose cost about the fixed charge of a point
+    # outside the view: the charge of such points is their (clamped) distance to the mask, so an
+    # arm turned out of the view (the start table's pose that five default-scene mask-noise
+    # frames of seeds 101-131 ended in) loses
+    s = est.solver
+    away = np.array([1.32, -0.54, 1.05, 2.75])
+    for f in simulate_frames(SCENE, group="G3", n=4, seed=131, corrupt="mask-noise:0.5"):
+        sdf = s.distance_image(clean_mask(f.mask))
+        true = s.solve(f.pose.as_array(), sdf)
+        gone = s.solve(away, sdf)
+        assert gone.n_active < 0.2 * len(gone.active)  # it does leave the view
+        assert true.cost < 0.5 * gone.cost, (f.name, true.cost, gone.cost)
+
+
 def test_the_start_table_spans_the_scene_limits_not_a_simulator_range():
     s = SilhouetteSolver(_limited_scene(1.2, 0.4))
     bends, yaw = s.grid[:, :2], s.grid[:, 2]

@@ -341,57 +341,11 @@ def batch_costs(uvf, half, sdf, w, c, W, H, pad, margin):
 
     ``uvf`` (2 P, B) holds the pixels (rows ``u_0, v_0, u_1, ...``), ``half`` (M, B) the
     projected half-widths. The same residuals as :func:`residuals` with the capsule test for
-    every hidden point (no Jacobian, no exact cover), and :func:`huber_cost`.
+    every hidden point (no Jacobian, no exact cover), and :func:`huber_cost`: the pose-only part
+    (:func:`table_flags`) and the look-ups (:func:`table_costs`) in one call.
     """
-    P = uvf.shape[0] // 2
-    B = uvf.shape[1]
-    M = half.shape[0]
-    costs = np.empty(B)
-    cu = np.empty(M)
-    cv = np.empty(M)
-    hb = np.empty(M)
-    val = np.empty(P)
-    one = np.empty(P, np.bool_)
-    ins = np.empty(P, np.bool_)
-    near = np.empty(P, np.bool_)
-    e = 0.5 * pad
-    for b in range(B):
-        for i in range(M):
-            cu[i] = uvf[2 * i, b]
-            cv[i] = uvf[2 * i + 1, b]
-            hb[i] = half[i, b]
-        for i in range(P):
-            u = uvf[2 * i, b]
-            v = uvf[2 * i + 1, b]
-            val[i] = _bilinear(sdf, u + pad, v + pad)[0]
-            own = i % M if i < 3 * M else M - 1
-            cov = False
-            for j in range(M - 1):
-                if own - 2 <= j <= own + 1:
-                    continue
-                if _capsule_hit(u, v, cu, cv, hb, j, margin):
-                    cov = True
-                    break
-            ins[i] = (u >= 0.0) and (u <= W - 1) and (v >= 0.0) and (v <= H - 1)
-            one[i] = cov or not ins[i]
-            near[i] = (u >= -e) and (u <= W - 1 + e) and (v >= -e) and (v <= H - 1 + e)
-        for i in range(M):
-            one[i] = one[i] or not ins[M + i] or not ins[2 * M + i]
-            near[i] = near[i] and near[M + i] and near[2 * M + i]
-            if not one[i]:
-                val[i] += hb[i]
-        total = 0.0
-        for i in range(P):
-            r = val[i]
-            if one[i] and r < 0.0:
-                r = 0.0
-            if near[i]:
-                a = abs(r)
-                total += w[i] * (0.5 * r * r if a <= c else c * (a - 0.5 * c))
-            else:
-                total += w[i] * 0.5 * c * c
-        costs[b] = total
-    return costs
+    add, flags = table_flags(uvf, half, W, H, pad, margin)
+    return table_costs(uvf, add, flags, sdf, w, c, pad, 0.0)
 
 
 @njit(cache=True)
@@ -523,13 +477,13 @@ def table_costs(uvf, add, flags, sdf, w, c, pad, far_px):
 
 
 @njit(cache=True)
-def table_cover_costs(uvf, half, samples, w, c):
+def table_cover_costs(uvf, half, samples, w, c, tol=0.0):
     """The reverse term of the start table's score: how far each of ``samples`` (K, 2) pixels
     of the observed mask lies outside the tube of each of the ``B`` poses.
 
     For every pose (centres: the first ``M`` points of ``uvf``, half-widths ``half`` (M, B)) and
     sample, ``d`` is the distance to the nearest backbone segment less the half-width there; the
-    Huber cost of ``max(d, 0)`` (threshold ``c``), times ``w``, summed over the samples. A pose
+    Huber cost of ``max(d - tol, 0)`` (threshold ``c``), times ``w``, summed over the samples. A pose
     folded inside the mask, whose outline points are cheap, leaves part of the mask uncovered
     and pays here.
     """
@@ -558,6 +512,7 @@ def table_cover_costs(uvf, half, samples, w, c):
                 d = math.sqrt(eu * eu + ev * ev) - ((1.0 - t) * half[j, b] + t * half[j + 1, b])
                 if d < best:
                     best = d
+            best -= tol
             if best > 0.0:
                 total += w * (0.5 * best * best if best <= c else c * (best - 0.5 * c))
         costs[b] = total

@@ -78,7 +78,8 @@ class FitSolution:
     q : (n + 2,) ndarray
         The pose as solved (bends, yaw, roll; not canonical, roll not wrapped).
     cost : float
-        Huber cost of the residuals (plus the bends' prior when the solve carried it).
+        Huber cost of the residuals, plus the mask's cover term (:meth:`SilhouetteSolver.cover_cost`)
+        and the bends' prior when the solve carried it.
     rms_px : float
         Weighted RMS residual over the active points (px; NaN when none is active).
     iterations : int
@@ -298,8 +299,8 @@ class SilhouetteSolver:
         over ``+-yaw_limit``; a start sits at each cell's centre. None for the distal bends:
         7 for two segments, 5 for three or more.
     cover_samples : int
-        Mask pixels whose cover by the tube also ranks the start table (:meth:`table_scores`;
-        0: the outline cost alone).
+        Mask pixels whose cover by the tube also ranks the start table (:meth:`table_scores`)
+        and is part of every solution's cost (:meth:`cover_cost`); 0: the outline cost alone.
     """
 
     #: option name -> default (what :class:`SilhouetteFitEstimator` passes on)
@@ -417,6 +418,7 @@ class SilhouetteSolver:
         self.weights = np.concatenate([np.full(M, o["centre_weight"]), np.ones(2 * M), [o["cap_weight"]]])
         self._w = self.weights
         self._buffers = []
+        self._samples_of = []
         self._evaluate = self._make_evaluator(self.model.silhouette)
         self._evaluate_batch = self._make_batch_evaluator()
         H, W = self.scene.camera.shape
@@ -593,13 +595,55 @@ class SilhouetteSolver:
         costs = self.table_costs(sdf)
         if obs is None or self.cover_samples <= 0:
             return costs
-        v, u = np.nonzero(obs)
-        if len(u) == 0:
+        samples, w = self._mask_samples(sdf)
+        if samples is None:
             return costs
-        idx = np.linspace(0, len(u) - 1, min(self.cover_samples, len(u))).round().astype(np.int64)
-        samples = np.column_stack([u[idx], v[idx]]).astype(np.float64)
-        w = 2.0 * self.model.n_samples / len(idx)
         return costs + _k.table_cover_costs(self._table[0], self._table_half, samples, w, self.huber_px)
+
+    def _mask_samples(self, sdf):
+        """``cover_samples`` pixels spread over the mask of distance image ``sdf`` (its pixels
+        inside, in row order) and the weight of each (``2 n_samples / K``); ``(None, 0)``
+        without any. Kept for the last distance images seen (a frame's are reused many times)."""
+        for ref, out in self._samples_of:
+            if ref is sdf:
+                return out
+        out = (None, 0.0)
+        if self.cover_samples > 0:
+            p = self.pad_px
+            v, u = np.nonzero(sdf[p : p + self._H, p : p + self._W] < 0)
+            if len(u):
+                idx = np.linspace(0, len(u) - 1, min(self.cover_samples, len(u))).round().astype(np.int64)
+                out = (np.column_stack([u[idx], v[idx]]).astype(np.float64), 2.0 * self.model.n_samples / len(idx))
+        self._samples_of = [(sdf, out), *self._samples_of[:2]]
+        return out
+
+    def cover_cost(self, x, sdf) -> float:
+        """The mask's part of a solution's cost: the Huber cost of how far each of the mask's
+        ``cover_samples`` pixels (:meth:`table_scores`' samples, of ``sdf``'s mask) lies outside
+        the tube of the model's packed output ``x``, beyond a tolerance of the projected radius
+        (the capsules around the backbone miss parts of a foreshortened tube's outline by up to
+        about that: 0 for a right pose, hundreds for one that leaves the mask's pieces
+        uncovered); 0 when ``cover_samples`` is 0.
+
+        The outline residuals alone do not see the mask's area: a pose turned out of the view
+        pays only the fixed charge of its inactive points, which on a noisy outline is less
+        than the right pose's residuals cost.
+        """
+        samples, w = self._mask_samples(sdf)
+        if samples is None:
+            return 0.0
+        P, M, nq = self.model.n_points, self.model.n_samples, self._nq
+        uv = np.ascontiguousarray(x[: 2 * P]).reshape(-1, 1)
+        half = self._half(x)
+        # only the tube's parts in the view cover: a part near the camera (a huge half-width)
+        # or beyond the image's margin would cover the mask from out of the view
+        o_r2 = 2 * P + 2 * P * nq + M + M * nq
+        u, v, r2, z = x[0 : 2 * M : 2], x[1 : 2 * M : 2], x[o_r2 : o_r2 + M], x[o_r2 + P : o_r2 + P + M]
+        e = 0.5 * self.pad_px
+        seen = (z > 0.5) & (r2 < self.r2_max) & (u >= -e) & (u <= self._W - 1 + e) & (v >= -e) & (v <= self._H - 1 + e)
+        half = np.where(seen, half, -1e9).reshape(-1, 1)
+        tol = self.scales.straight_radius_px  # the capsules' misses of the tube's own outline
+        return float(_k.table_cover_costs(uv, half, samples, w, self.huber_px, tol)[0])
 
     # ------------------------------------------------------------------ residuals
 
@@ -766,7 +810,9 @@ class SilhouetteSolver:
             res, J, act, cov = res_g, J_g, act_new, cov_new
             pc, pg = self._prior(q) if prior else (0.0, None)
             cost = self._cost(res, act) + pc
-        return self._solution(q, cost, res, J, act, it)
+        # the steps do not change which mask pixels the tube covers much; the solution's cost
+        # counts them (a pose turned out of the view must not win on a noisy outline)
+        return self._solution(q, cost + self.cover_cost(x, sdf), res, J, act, it)
 
     def _solution(self, q, cost, res, J, act, iterations) -> FitSolution:
         """A :class:`FitSolution` of a solve's end state (its RMS residual computed here)."""
