@@ -128,8 +128,11 @@ def _fit_model(rgb, rg, intensity, metal, core=None) -> ColourModel | None:
         return None
     a, t = rg[metal], rg[~metal]
     w = np.linalg.solve(0.5 * (_cov2(a) + _cov2(t)), t.mean(0) - a.mean(0))
+    # the metal's colour from where the arm enters (a few pixels are enough for a chromaticity) ...
+    cref = metal if core is None or core.sum() < 8 else core
+    # ... its brightness only from more of them (the entry may be darker than the rest of the arm)
     ref = metal if core is None or core.sum() < 20 else core
-    pa, sa = _spread(rg[ref] @ w)
+    pa, sa = _spread(rg[cref] @ w)
     pt, st = _spread(t @ w)
     c_class = pa + min(max(_SIGMAS * sa, _CLASS_SHARE * (pt - pa)), _CLASS_CAP * (pt - pa))
     # where a pixel half metal, half tissue falls: the score times R + G + B is linear in RGB
@@ -140,7 +143,7 @@ def _fit_model(rgb, rg, intensity, metal, core=None) -> ColourModel | None:
     c_edge = float(np.clip(c_edge, c_class, pa + 0.85 * (pt - pa)))
     fisher = (pt - pa) ** 2 / (sa * sa + st * st)
     w_mean = t.mean(0) - a.mean(0)
-    c_mean = float(np.median(rg[ref] @ w_mean))
+    c_mean = float(np.median(rg[cref] @ w_mean))
     # the metal's level: where the arm enters, its median; without a scene, a low percentile of
     # every grey pixel, since water and bubbles there are grey too, and brighter
     level = float(np.median(intensity[ref]) if core is not None and ref is core else np.percentile(intensity[ref], 25))
@@ -182,6 +185,11 @@ def _colour_model(image, prior: ColourModel | None, entry_small, prior_mask=None
         return None
     rgb, total, intensity = small[valid], total[valid], intensity[valid]
     rg = rgb[:, :2] / total[:, None]
+    core = None
+    if entry_small is not None:  # where the arm enters: metal, if it shows there
+        (u, v), rad = entry_small
+        ys, xs = np.divmod(np.nonzero(valid)[0], ws)
+        core = (xs - u) ** 2 + (ys - v) ** 2 <= rad * rad
     if seeds is not None:
         inner, outer = seeds[0][valid], seeds[1][valid]
         first = _fit_model(rgb[inner | outer], rg[inner | outer], intensity[inner | outer], inner[inner | outer])
@@ -190,12 +198,14 @@ def _colour_model(image, prior: ColourModel | None, entry_small, prior_mask=None
         metal = rg @ prior.w < prior.c
     else:
         red = (rgb[:, 0] - rgb[:, 2]) / total
-        metal = red < 2.0 * otsu_threshold(0.5 * (red + 1.0)) - 1.0
-    core = None
-    if entry_small is not None:  # where the arm enters: metal, if it shows there
-        (u, v), rad = entry_small
-        ys, xs = np.divmod(np.nonzero(valid)[0], ws)
-        core = (xs - u) ** 2 + (ys - v) ** 2 <= rad * rad
+        split = 2.0 * otsu_threshold(0.5 * (red + 1.0)) - 1.0
+        if core is not None and core.sum() >= 5:
+            # a small arm: Otsu's split may cut the tissue in two shades instead; at most half
+            # way from the entry's redness (the metal, if it shows there) to the tissue's
+            red_core = float(np.median(red[core]))
+            if red_core < split:
+                split = min(split, 0.5 * (red_core + float(np.median(red[red >= split]))))
+        metal = red < split
     if seeds is not None:
         core = seeds[0][valid] if core is None else core | seeds[0][valid]
     model = None
