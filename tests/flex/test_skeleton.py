@@ -200,10 +200,15 @@ def test_straight_arm(estimator):
 def test_s_shaped_arm(estimator):
     q = [0.6, -0.6, 0.1, -2.6]
     res = _estimate(estimator, q)
-    e = _errors(q, res)
+    assert res.status in (OK, UNCERTAIN), res.status
+    e = flex_errors_deg([q], [res.pose.as_array()])[0]
     assert res.pose.bends[0] > 0 and res.pose.bends[1] < 0  # opposite signs recovered
-    # the distal segment bends away from the camera here: its bend is the least observed
+    # the distal segment bends away from the camera here: its bend is the least observed (fits
+    # 6-8 deg either side of the answer render within the noise, so the row may say uncertain,
+    # its sigma then covering the error)
     assert e[0] < 3.0 and e[1] < 8.0 and e[2] < 3.0 and e[3] < 3.0, e
+    if res.status == UNCERTAIN:
+        assert np.degrees(res.std[1]) >= e[1] / 3.0 and np.all(np.degrees(res.std[[0, 2, 3]]) < 2.0), res.std
 
 
 def test_curl_back_returns_result_or_clear_failure(estimator):
@@ -290,5 +295,8 @@ def test_early_exit_skips_grid_only_at_noise_level(estimator):
     assert res.extras["grid_skipped"] and res.extras["fit_cost"] <= estimator.early_cost
     full = _estimate(SkeletonEstimator(SCENE, early_cost=0.0), q)
     assert not full.extras["grid_skipped"]
-    np.testing.assert_allclose(np.degrees(res.pose.as_array()), np.degrees(full.pose.as_array()), atol=0.5)
-    assert np.all(_errors(q, res) < 3.0)
+    # the same pose within what the row says the mask allows (the fit's valley along the distal
+    # bend is about a degree wide here: the full search may end lower in it)
+    tol = np.maximum(0.5, np.degrees(res.std))
+    assert np.all(np.abs(np.degrees(res.pose.as_array() - full.pose.as_array())) <= tol)
+    assert np.all(_errors(q, res) < 3.0) and np.all(_errors(q, full) < 3.0)

@@ -104,3 +104,17 @@ def test_uncertain_and_poor_fit_rows_carry_values(tmp_path):
     t = read_pose_csv(tmp_path / "e.csv")
     assert np.all(np.isfinite(t.q[:2])) and np.all(np.isnan(t.q[2]))
     assert t.status == [UNCERTAIN, POOR_FIT, "no-arm"]
+
+
+def test_alternative_hypotheses_widen_the_sigma(est):
+    # a hypothesis the mask cannot tell from the answer (its render fits as well) widens each
+    # sigma to the distance between them over sqrt(3); one that renders worse does not
+    q = np.array([0.6, 0.4, 0.1, 0.5])
+    res = est.estimate(FlexFrame("c", mask=render_mask(SCENE, q)))
+    spread = res.extras["alt_spread"]
+    assert np.all(res.std >= spread / np.sqrt(3.0) - 1e-12)
+    e, m, L = est._split(res.pose.as_array(), est._split_cache[0])
+    other = res.pose.as_array().copy()
+    other[1] += 0.5
+    e2, m2, _ = est._split(other, est._split_cache[0])
+    assert (e2 + m2) / L > (e + m) / L + est.alt_tol  # a wrong distal bend renders far worse

@@ -25,7 +25,18 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["backbone_points", "bilinear", "grid_costs", "lm_fit", "project_point", "tube_residuals"]
+__all__ = [
+    "backbone_points",
+    "bilinear",
+    "chain_costs",
+    "chain_samples",
+    "cover_costs",
+    "grid_costs",
+    "lm_fit",
+    "project_point",
+    "render_counts",
+    "tube_residuals",
+]
 
 
 @njit(cache=True)
@@ -411,3 +422,223 @@ def lm_fit(
             if small:
                 break
     return X, r0, J, it
+
+
+@njit(cache=True)
+def chain_samples(Q, lengths, part, u_s, R, t, K, k, radius, rmax):
+    """Projected backbone samples of poses ``Q`` ``(B, n + 2)`` for the chain search:
+    ``(B, M, 3)`` of pixel ``(u, v)`` and the tube's projected half-width there (the mean of the
+    image offsets of two radius-long steps normal to the viewing ray); ``u`` is NaN where the
+    sample lies behind the camera or beyond the lens' monotonic radius ``rmax``."""
+    B = Q.shape[0]
+    M = part.shape[0]
+    NP = lengths.shape[0]
+    out = np.empty((B, M, 3))
+    w = np.zeros((6, NP))
+    Pr = np.zeros((M, 3))
+    for b in range(B):
+        _backbone_into(Q[b], lengths, part, u_s, w[0], w[1], w[2], w[3], w[4], w[5], Pr)
+        for m in range(M):
+            X = R[0, 0] * Pr[m, 0] + R[0, 1] * Pr[m, 1] + R[0, 2] * Pr[m, 2] + t[0]
+            Y = R[1, 0] * Pr[m, 0] + R[1, 1] * Pr[m, 1] + R[1, 2] * Pr[m, 2] + t[1]
+            Z = R[2, 0] * Pr[m, 0] + R[2, 1] * Pr[m, 1] + R[2, 2] * Pr[m, 2] + t[2]
+            if Z < 0.5 or (X * X + Y * Y) > (rmax * Z) ** 2:
+                out[b, m, 0] = np.nan
+                out[b, m, 1] = np.nan
+                out[b, m, 2] = 0.0
+                continue
+            u, v = project_point(X, Y, Z, K, k)
+            # two unit steps normal to the ray: e1 = ray x y-axis, e2 = ray x e1
+            nr = math.sqrt(X * X + Y * Y + Z * Z)
+            a0, a1, a2 = -Z / nr, 0.0, X / nr
+            na = max(math.sqrt(a0 * a0 + a2 * a2), 1e-12)
+            a0, a2 = a0 / na, a2 / na
+            c0 = (Y * a2 - Z * a1) / nr
+            c1 = (Z * a0 - X * a2) / nr
+            c2 = (X * a1 - Y * a0) / nr
+            u1, v1 = project_point(X + radius * a0, Y + radius * a1, Z + radius * a2, K, k)
+            u2, v2 = project_point(X + radius * c0, Y + radius * c1, Z + radius * c2, K, k)
+            out[b, m, 0] = u
+            out[b, m, 1] = v
+            out[b, m, 2] = 0.5 * (math.hypot(u1 - u, v1 - v) + math.hypot(u2 - u, v2 - v))
+    return out
+
+
+@njit(cache=True)
+def chain_costs(S, dskel, field, ou, ov, W, H, cap, out_cost, pre_cost, entered):
+    """Image-space misfit ``(B,)`` of the chain search's samples ``S`` ``(B, M, 3)``: for each
+    sample in the image, its distance to the observed skeleton curve (``dskel``) plus how far
+    its depth inside the mask (``-field``) differs from its projected half-width, each capped
+    at ``cap`` px; a sample outside the image costs ``pre_cost`` before the chain has entered
+    the image (``entered`` ``(B,)``, updated in place) and ``out_cost`` after; one in the image
+    but outside the crop of the two images ``2 cap``."""
+    B, M = S.shape[0], S.shape[1]
+    h, w = field.shape
+    out = np.zeros(B)
+    for b in range(B):
+        acc = 0.0
+        for m in range(M):
+            u, v = S[b, m, 0], S[b, m, 1]
+            if not (u >= 0.0 and u <= W - 1.0 and v >= 0.0 and v <= H - 1.0):
+                acc += out_cost if entered[b] else pre_cost
+                continue
+            entered[b] = True
+            x, y = u - ou, v - ov
+            if x < 0.0 or y < 0.0 or x > w - 1.0 or y > h - 1.0:
+                acc += 2.0 * cap
+                continue
+            d1 = bilinear(dskel, x, y)
+            d2 = abs(-bilinear(field, x, y) - S[b, m, 2])
+            acc += min(d1, cap) + min(d2, cap)
+        out[b] = acc
+    return out
+
+
+@njit(cache=True)
+def cover_costs(S, pts, cap):
+    """How well poses cover observed points: ``(B,)`` sums over ``pts`` ``(K, 2)`` of the
+    distance to the nearest projected sample of ``S`` ``(B, M, 3)``, capped at ``cap``."""
+    B, M = S.shape[0], S.shape[1]
+    out = np.zeros(B)
+    for b in range(B):
+        acc = 0.0
+        for kk in range(pts.shape[0]):
+            best = cap * cap
+            for m in range(M):
+                u = S[b, m, 0]
+                if u != u:
+                    continue
+                du, dv = u - pts[kk, 0], S[b, m, 1] - pts[kk, 1]
+                d2 = du * du + dv * dv
+                if d2 < best:
+                    best = d2
+            acc += math.sqrt(best)
+        out[b] = acc
+    return out
+
+
+@njit(cache=True)
+def _hull(px, py, n, hx, hy):
+    """Convex hull (Andrew's monotone chain) of the ``n`` points ``(px, py)`` into ``(hx, hy)``
+    (counter-clockwise in image coordinates, at most ``n`` vertices); returns the vertex count."""
+    order = np.argsort(px[:n] + 1e-9 * py[:n])
+    k = 0
+    for ii in range(n):  # lower chain
+        i = order[ii]
+        while k >= 2 and (hx[k - 1] - hx[k - 2]) * (py[i] - hy[k - 2]) - (hy[k - 1] - hy[k - 2]) * (px[i] - hx[k - 2]) <= 0:
+            k -= 1
+        hx[k], hy[k] = px[i], py[i]
+        k += 1
+    lo = k + 1
+    for ii in range(n - 2, -1, -1):  # upper chain
+        i = order[ii]
+        while k >= lo and (hx[k - 1] - hx[k - 2]) * (py[i] - hy[k - 2]) - (hy[k - 1] - hy[k - 2]) * (px[i] - hx[k - 2]) <= 0:
+            k -= 1
+        hx[k], hy[k] = px[i], py[i]
+        k += 1
+    return max(k - 1, 1)
+
+
+@njit(cache=True)
+def render_counts(q, lengths, part, u_s, R, t, K, k, radius, rmax, n_rim, mask, mask_total):
+    """The render check of one pose without an image of it: mask pixels outside the pose's
+    render and render pixels off the mask, ``(excess, missing)``.
+
+    The render is that of :func:`poseflex_classic.flex.sim.render.render_mask_coarse`: the
+    convex hulls of consecutive disc rims (``n_rim``-gons circumscribed to keep the circle's
+    mean radius; discs at the backbone samples ``(part, u_s)``) through the full camera model,
+    a pixel set when its centre lies inside a hull; discs behind the camera or beyond the lens'
+    monotonic radius ``rmax`` are left out with their pieces. ``mask`` is the observed mask
+    (uint8, image size) with ``mask_total`` pixels set.
+    """
+    H, W = mask.shape
+    M = part.shape[0]
+    NP = lengths.shape[0]
+    w6 = np.zeros((6, NP))
+    Pr = np.zeros((M, 3))
+    _backbone_into(q, lengths, part, u_s, w6[0], w6[1], w6[2], w6[3], w6[4], w6[5], Pr)
+    Pc = np.zeros((M, 3))
+    for m in range(M):
+        for i in range(3):
+            Pc[m, i] = R[i, 0] * Pr[m, 0] + R[i, 1] * Pr[m, 1] + R[i, 2] * Pr[m, 2] + t[i]
+    rr = radius / math.sqrt(math.cos(math.pi / n_rim))
+    U = np.zeros((M, n_rim))
+    V = np.zeros((M, n_rim))
+    ok = np.zeros(M, np.bool_)
+    umin, umax, vmin, vmax = 1e30, -1e30, 1e30, -1e30
+    for m in range(M):
+        a = m + 1 if m + 1 < M else m
+        c = m - 1 if m > 0 else m
+        t0, t1, t2 = Pc[a, 0] - Pc[c, 0], Pc[a, 1] - Pc[c, 1], Pc[a, 2] - Pc[c, 2]
+        nt = max(math.sqrt(t0 * t0 + t1 * t1 + t2 * t2), 1e-12)
+        t0, t1, t2 = t0 / nt, t1 / nt, t2 / nt
+        # an orthonormal pair across the tangent
+        if abs(t0) < 0.9:
+            e0, e1, e2 = 0.0, -t2, t1  # t x (1, 0, 0)
+        else:
+            e0, e1, e2 = t2, 0.0, -t0  # t x (0, 1, 0)
+        ne = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        e0, e1, e2 = e0 / ne, e1 / ne, e2 / ne
+        f0, f1, f2 = t1 * e2 - t2 * e1, t2 * e0 - t0 * e2, t0 * e1 - t1 * e0
+        good = True
+        for j in range(n_rim):
+            ang = 2.0 * math.pi * j / n_rim
+            ca, sa = math.cos(ang), math.sin(ang)
+            X = Pc[m, 0] + rr * (ca * e0 + sa * f0)
+            Y = Pc[m, 1] + rr * (ca * e1 + sa * f1)
+            Z = Pc[m, 2] + rr * (ca * e2 + sa * f2)
+            if Z <= 0.05 or X * X + Y * Y >= (rmax * Z) ** 2:
+                good = False
+                break
+            u, v = project_point(X, Y, Z, K, k)
+            U[m, j], V[m, j] = u, v
+        ok[m] = good
+        if good:
+            for j in range(n_rim):
+                umin, umax = min(umin, U[m, j]), max(umax, U[m, j])
+                vmin, vmax = min(vmin, V[m, j]), max(vmax, V[m, j])
+    x0, x1 = max(0, math.ceil(umin)), min(W - 1, math.floor(umax))
+    y0, y1 = max(0, math.ceil(vmin)), min(H - 1, math.floor(vmax))
+    if x1 < x0 or y1 < y0:
+        return mask_total, 0
+    canvas = np.zeros((y1 - y0 + 1, x1 - x0 + 1), np.bool_)
+    px = np.zeros(2 * n_rim)
+    py = np.zeros(2 * n_rim)
+    hx = np.zeros(2 * n_rim + 1)
+    hy = np.zeros(2 * n_rim + 1)
+    for m in range(M - 1):
+        if not (ok[m] and ok[m + 1]):
+            continue
+        for j in range(n_rim):
+            px[j], py[j] = U[m, j], V[m, j]
+            px[n_rim + j], py[n_rim + j] = U[m + 1, j], V[m + 1, j]
+        nh = _hull(px, py, 2 * n_rim, hx, hy)
+        ylo, yhi = 1e30, -1e30
+        for i in range(nh):
+            ylo, yhi = min(ylo, hy[i]), max(yhi, hy[i])
+        ra, rb = max(y0, math.ceil(ylo)), min(y1, math.floor(yhi))
+        for yy in range(ra, rb + 1):
+            xl, xr = 1e30, -1e30
+            for i in range(nh):
+                j2 = i + 1 if i + 1 < nh else 0
+                ya, yb = hy[i], hy[j2]
+                if (ya <= yy <= yb) or (yb <= yy <= ya):
+                    if ya == yb:
+                        xa, xb = hx[i], hx[j2]
+                    else:
+                        xa = hx[i] + (hx[j2] - hx[i]) * (yy - ya) / (yb - ya)
+                        xb = xa
+                    xl, xr = min(xl, min(xa, xb)), max(xr, max(xa, xb))
+            ca_, cb_ = max(x0, math.ceil(xl)), min(x1, math.floor(xr))
+            for xx in range(ca_, cb_ + 1):
+                canvas[yy - y0, xx - x0] = True
+    inter = 0
+    missing = 0
+    for yy in range(y1 - y0 + 1):
+        for xx in range(x1 - x0 + 1):
+            if canvas[yy, xx]:
+                if mask[yy + y0, xx + x0]:
+                    inter += 1
+                else:
+                    missing += 1
+    return mask_total - inter, missing

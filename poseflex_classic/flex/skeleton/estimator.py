@@ -28,6 +28,7 @@ from typing import ClassVar
 
 import cv2
 import numpy as np
+from skimage.morphology import skeletonize
 
 from ...camera import invert_transform, transform_points
 from ..base import (
@@ -46,8 +47,9 @@ from ..mask import clean_mask, touches_border
 from ..model.arm import PCCPose, arm_frames, canonical_array
 from ..model.scales import scene_scales
 from .bezier import BezierFit, fit_bezier
+from .chain import ChainSearch
 from .graph import arc_length_px, skeleton_path
-from .judge import allowed_widths, boundary_length_px, render_split
+from .judge import RenderCheck, allowed_widths, boundary_length_px, render_split
 from .lift import initial_pose, lift_curve, silhouette_contour
 from .tube import TubeFit, edge_field, fit_pcc_to_mask, grid_poses, grid_starts, lookup, mask_residuals, project
 
@@ -105,7 +107,19 @@ class SkeletonEstimator(FlexEstimator):
     ``min_length_px``); with ``refine=False`` also ``solver: no-depth`` (fewer than four axis
     points with an untruncated width on both sides, so no closed-form pose).
 
-    Fit options (defaults in brackets): ``n_grid`` grid starts kept [3], ``max_iter`` [12],
+    Global search (``search`` ["chain"]): :class:`.chain.ChainSearch`, a beam search along the
+    arm's chain over the joint limits (``chain_step`` [0.1 rad] for the first bend, yaw and roll,
+    ``chain_bend_step`` [0.2] for later bends, ``chain_beam`` [200] partial chains kept, image
+    samples outside the view cost ``chain_out`` [2] radii after the chain entered the view and
+    ``chain_pre`` [2] before), scored against the mask's skeleton curve and depth; its
+    ``n_grid`` best start the tube fit. On a damaged mask (rough outline, or pieces cut off by
+    an occluder) the curve's far end is no tip and the ``grid_damaged`` [5] best poses of the
+    tube-cost grid join the starts; ``search="grid"`` uses that grid alone (the search before
+    issue 17's chain search). Other fitted starts whose render fits the mask within ``alt_tol``
+    [0.1 px per outline pixel] of the answer's widen each sigma to their distance over sqrt(3).
+    ``compiled_render`` [True]: the render check without drawing the pose (:class:`.judge.RenderCheck`).
+
+    Fit options (defaults in brackets): ``n_grid`` starts of the global search kept [5], ``max_iter`` [12],
     ``n_model`` backbone samples [37], ``hops`` distal-bend restarts [(0.4, 0.8)],
     ``coarse_scale`` [4.0], ``smooth_px`` median filter of the mask [0, off], ``early_cost``
     [25: the closed-form start is fitted alone first and the grid is skipped when that fit's
@@ -171,11 +185,20 @@ class SkeletonEstimator(FlexEstimator):
         "missing_weight": 0.5,
         "pick_by_render": True,
         "lift_start": True,
-        "n_grid": 3,
+        "n_grid": 5,
         "max_iter": 12,
         "hop_iter": None,
         "hops": (0.4, 0.8),
         "joint_hops": (),
+        "search": "chain",
+        "chain_step": 0.1,
+        "chain_beam": 200,
+        "chain_out": 2.0,
+        "chain_pre": 2.0,
+        "chain_bend_step": 0.2,
+        "alt_tol": 0.1,
+        "grid_damaged": 5,
+        "compiled_render": True,
     }
 
     def __init__(self, scene, **options) -> None:
@@ -225,19 +248,34 @@ class SkeletonEstimator(FlexEstimator):
         self.hop_iter = int(o["hop_iter"]) if o["hop_iter"] is not None else self.max_iter
         self.hops = tuple(float(v) for v in o["hops"])
         self.joint_hops = tuple(tuple(map(float, v)) for v in o["joint_hops"])
+        self.search = str(o["search"])
+        self.alt_tol = float(o["alt_tol"])
+        self.grid_damaged = int(o["grid_damaged"])
+        # the render check, compiled (``compiled_render`` False: the reference through an image)
+        self._render = RenderCheck(scene, radius_px=sc.radius_px) if o["compiled_render"] else None
+        if self.search not in ("chain", "grid"):
+            raise ValueError(f"search must be 'chain' or 'grid', got {self.search!r}")
+        self._chain = None
+        if self.search == "chain":
+            self._chain = ChainSearch(
+                scene, sc.radius_px, step=float(o["chain_step"]), beam=int(o["chain_beam"]),
+                out_cost=float(o["chain_out"]), pre_cost=float(o["chain_pre"]), bend_step=o["chain_bend_step"],
+            )  # fmt: skip
         self.T_robot_cam = invert_transform(scene.T_cam_robot)
         # fixed arc lengths of the reported backbone and of the distal-end check (the last 8 mm)
         L = scene.arm.length
         self._s_out = np.concatenate([np.linspace(0.0, L, N_BACKBONE), np.linspace(L - min(8.0, L), L, 5)])
         # the grid over the joint limits and where three backbone points of each of its poses
         # land in the image (half-way, three quarters, the tip), computed once per scene
-        self._grid = grid_poses(scene.arm, self.grid_shape)
-        T = scene.T_cam_robot
-        P = arm_frames(scene.arm, self._grid, np.array([0.5, 0.75, 1.0]) * L)[0] @ T[:3, :3].T + T[:3, 3]
-        H, W = scene.camera.shape
-        self._grid_uv = project(scene.camera, P)
-        u, v = self._grid_uv[..., 0], self._grid_uv[..., 1]
-        self._grid_in = (P[..., 2] > 1e-3) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+        # (the chain search keeps its own table; this grid serves damaged masks)
+        if self.search == "grid" or self.grid_damaged > 0:
+            self._grid = grid_poses(scene.arm, self.grid_shape)
+            T = scene.T_cam_robot
+            P = arm_frames(scene.arm, self._grid, np.array([0.5, 0.75, 1.0]) * L)[0] @ T[:3, :3].T + T[:3, 3]
+            H, W = scene.camera.shape
+            self._grid_uv = project(scene.camera, P)
+            u, v = self._grid_uv[..., 0], self._grid_uv[..., 1]
+            self._grid_in = (P[..., 2] > 1e-3) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
 
     def _grid_shape(self, shape, step) -> tuple:
         """The grid's points per axis: given, or enough for spacings ``step`` (first bend, later
@@ -354,17 +392,24 @@ class SkeletonEstimator(FlexEstimator):
             tip_dir = d / max(np.linalg.norm(d), 1e-12)
         kw = dict(tip_px=tip_px if use_tip else None, tip_dir=tip_dir, origin_px=origin)
 
+        # every fitted start and its render misfit: the hypotheses the judgement compares
+        alts = self._alts = []
+
         def choose(X, cost):
             # every start is iterated to the end and the one whose render fits the mask best wins
             # (a pose that leaves the view, or swallows the camera, has a low tube cost)
+            alts.extend((X[i].copy(), self._score(X[i], seen)) for i in range(len(X)))
             return min(range(len(X)), key=lambda i: (self._score(X[i], seen), cost[i]))
 
         def run(X, max_iter=self.max_iter, coarse_iter=self.coarse_iter):
             multi = dict(n_multi=max_iter + coarse_iter + 1, choose=choose) if self.pick_by_render else {}
-            return fit_pcc_to_mask(
+            f = fit_pcc_to_mask(
                 arm, T, cam, field, np.array(X), curve_px=cover, max_iter=max_iter, n_model=self.n_model,
                 coarse_scale=self.coarse_scale, coarse_iter=coarse_iter, xtol=self.xtol, **multi, **kw,
             )  # fmt: skip
+            if len(X) == 1 and self.pick_by_render:
+                alts.append((f.q.copy(), self._score(f.q, seen)))
+            return f
 
         fit = None
         if starts and self.early_cost > 0:
@@ -375,11 +420,31 @@ class SkeletonEstimator(FlexEstimator):
         skip_grid = fit is not None and fit.cost <= self.early_cost
         extras["grid_skipped"] = skip_grid
         if not skip_grid and (self.n_grid > 0 or not starts):
-            grid = grid_starts(
-                arm, T, cam, field, curve_px=cover[:: self.grid_stride], n_best=max(self.n_grid, 1),
-                n_model=self.grid_model, self_occlusion=self.grid_occlusion, loss_scale=self.grid_loss,
-                poses=self._grid_candidates(field, origin, path.tip_on_border), **kw,
-            )  # fmt: skip
+            # a damaged mask: a rough outline, or pieces cut off by an occluder (whose edge ends
+            # the skeleton curve, so its far end is no tip)
+            clean = self._missing_w == 1.0 and extras.get("n_pieces", 1) == 1
+            grid = []
+            if self._chain is not None:
+                # on a damaged mask the mask's far end may be an occluder's edge: no tip term
+                tip_seen = tip_ok and not path.tip_on_border and clean
+                extra = None
+                if extras.get("n_pieces", 1) > 1:
+                    # the skeleton of every piece counts as the curve
+                    (x0, y0), (h, w) = origin, field.shape
+                    extra = np.argwhere(skeletonize(seen[y0 : y0 + h, x0 : x0 + w]))[:, ::-1] + [x0, y0]
+                grid += list(self._chain.search(
+                    field, origin, bez.sample(self.n_samples), tip_px if tip_seen else None,
+                    tip_in_view=not path.tip_on_border, n_best=max(self.n_grid, 1), extra_px=extra,
+                ))  # fmt: skip
+            n_old = max(self.n_grid, 1) if self._chain is None else (0 if clean else self.grid_damaged)
+            if n_old > 0:
+                # the tube-cost grid (search="grid"; with the chain search its best few join the
+                # starts on damaged masks, where the chain's image score misreads an occluder)
+                grid += list(grid_starts(
+                    arm, T, cam, field, curve_px=cover[:: self.grid_stride], n_best=n_old,
+                    n_model=self.grid_model, self_occlusion=self.grid_occlusion, loss_scale=self.grid_loss,
+                    poses=self._grid_candidates(field, origin, path.tip_on_border), **kw,
+                ))  # fmt: skip
             if fit is None:
                 fit = run([*starts, *grid])
             else:
@@ -399,7 +464,10 @@ class SkeletonEstimator(FlexEstimator):
         if cache is None or cache[0] is not seen:
             cache = self._split_cache = (seen, {})
         if key not in cache[1]:
-            cache[1][key] = render_split(self.scene, q, seen, radius_px=self.scales.radius_px)
+            if self._render is not None:
+                cache[1][key] = self._render.split(q, seen)
+            else:
+                cache[1][key] = render_split(self.scene, q, seen, radius_px=self.scales.radius_px)
         return cache[1][key]
 
     def _score(self, q, seen) -> float:
@@ -478,6 +546,18 @@ class SkeletonEstimator(FlexEstimator):
         W = allowed_widths(res, q, lo, -lo, step=self.scan_step, tol=self.scan_tol)
         std = np.where(np.isfinite(fit.std), fit.std, 0.0)
         std = np.maximum(std, W / np.sqrt(12.0))
+        # other fitted hypotheses whose render fits the mask about as well (within ``alt_tol``
+        # per outline pixel): the mask cannot tell them from the answer (a middle bend traded
+        # against the distal one), so each sigma covers the farthest such one
+        best = self._score(q, seen)
+        spread = np.zeros_like(std)
+        for x, sc in getattr(self, "_alts", []):
+            if sc <= best + self.alt_tol:
+                d = np.abs(np.asarray(x, float) - q)
+                d[-1] = abs(np.angle(np.exp(1j * d[-1])))
+                spread = np.maximum(spread, d)
+        std = np.maximum(std, spread / np.sqrt(3.0))
+        extras["alt_spread"] = spread
         excess, missing, L = split
         excess_px, missing_px = excess / max(L, 1), missing / max(L, 1)
         extras.update(

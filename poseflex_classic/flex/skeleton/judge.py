@@ -26,7 +26,7 @@ import numpy as np
 
 from ..sim.render import render_mask_coarse
 
-__all__ = ["allowed_widths", "boundary_length_px", "render_misfit", "render_split"]
+__all__ = ["RenderCheck", "allowed_widths", "boundary_length_px", "render_misfit", "render_split"]
 
 
 def _cauchy(r, c: float) -> np.ndarray:
@@ -121,3 +121,49 @@ def render_split(scene, q, mask, *, radius_px: float = 20.0) -> tuple[int, int, 
     ren = render_mask_coarse(scene, q, n_rim=n_rim, step_mm=0.5 * scene.arm.radius)
     m = np.asarray(mask, bool)
     return int(np.count_nonzero(m & ~ren)), int(np.count_nonzero(ren & ~m)), boundary_length_px(m)
+
+
+class RenderCheck:
+    """:func:`render_split` of one scene, compiled (``_kernel.render_counts``): the pose is not
+    drawn as an image, only the pixels of its rims' hulls inside their bounding box are visited.
+
+    The same discs and rims as :func:`render_split` (``step_mm`` half the radius, rims of enough
+    sides for ``radius_px``), each pixel set when its centre lies inside a piece's hull; the
+    counts agree with :func:`render_split`'s to a few pixels per frame (OpenCV's fill of pieces
+    narrower than two pixels differs; ``tests/flex/test_skeleton_honesty.py`` checks both).
+    """
+
+    def __init__(self, scene, *, radius_px: float = 20.0):
+        from .tube import _distortion8
+
+        arm, cam = scene.arm, scene.camera
+        step = 0.5 * arm.radius
+        k = max(int(np.ceil(arm.length / step)) + 1, 2)
+        s = np.linspace(0.0, arm.length, k)
+        part = arm.part_of(s)
+        T = np.asarray(scene.T_cam_robot, dtype=float)
+        self._args = (
+            np.ascontiguousarray(arm.part_lengths, dtype=float),
+            np.ascontiguousarray(part, dtype=np.int64),
+            np.ascontiguousarray(s - arm.part_starts[part], dtype=float),
+            np.ascontiguousarray(T[:3, :3]),
+            np.ascontiguousarray(T[:3, 3]),
+            np.asarray(cam.K, dtype=float),
+            _distortion8(cam),
+            float(arm.radius),
+            0.98 * float(cam.max_valid_radius()),
+            int(max(16, np.ceil(np.pi * np.sqrt(2.0 * radius_px)))),
+        )
+        self._mask = None
+
+    def split(self, q, mask) -> tuple[int, int, int]:
+        """``(excess, missing, outline length)`` of pose ``q`` against ``mask``, as
+        :func:`render_split`; the mask's own terms are kept for the next call with it."""
+        from ._kernel import render_counts
+
+        if self._mask is None or self._mask[0] is not mask:
+            m = np.ascontiguousarray(np.asarray(mask, bool)).view(np.uint8)
+            self._mask = (mask, m, int(np.count_nonzero(m)), boundary_length_px(mask))
+        _, m, total, L = self._mask
+        e, mi = render_counts(np.ascontiguousarray(q, dtype=float), *self._args, m, total)
+        return int(e), int(mi), L
