@@ -126,10 +126,10 @@ def _fit_model(rgb, rg, intensity, metal, core=None) -> ColourModel | None:
     """LDA direction from the two labelled classes; thresholds from the classes' robust spreads."""
     if metal.sum() < 20 or (~metal).sum() < 20:
         return None
-    a, t = rg[metal], rg[~metal]
-    w = np.linalg.solve(0.5 * (_cov2(a) + _cov2(t)), t.mean(0) - a.mean(0))
     # the metal's colour from where the arm enters (a few pixels are enough for a chromaticity) ...
     cref = metal if core is None or core.sum() < 8 else core
+    a, t = rg[metal], rg[~metal]
+    w = np.linalg.solve(0.5 * (_cov2(a) + _cov2(t)), t.mean(0) - rg[cref].mean(0))
     # ... its brightness only from more of them (the entry may be darker than the rest of the arm)
     ref = metal if core is None or core.sum() < 20 else core
     pa, sa = _spread(rg[cref] @ w)
