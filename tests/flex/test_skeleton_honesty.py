@@ -118,3 +118,19 @@ def test_alternative_hypotheses_widen_the_sigma(est):
     other[1] += 0.5
     e2, m2, _ = est._split(other, est._split_cache[0])
     assert (e2 + m2) / L > (e + m) / L + est.alt_tol  # a wrong distal bend renders far worse
+
+
+def test_a_stub_of_the_arm_gives_a_pose_with_wide_sigmas():
+    # the arm mostly out of view: a blob on the image border, too short for a skeleton path; the
+    # row still carries a pose (a line through the mask's deepest point stands in for the
+    # curve), every sigma spans its joint range, and the status is never ok
+    scene = random_scene(2001)
+    est = SkeletonEstimator(scene)
+    q = np.array([1.11, 0.45, 0.2, -0.18])
+    mask = render_mask(scene, q)
+    res = est.estimate(FlexFrame("s", mask=mask))
+    assert res.extras["stub"] and res.pose is not None and res.status in (UNCERTAIN, POOR_FIT)
+    assert np.all(np.degrees(res.std[:2]) > 50.0) and np.degrees(res.std[-1]) > 100.0, np.degrees(res.std)
+    assert np.all(np.isfinite(res.pose.as_array()))
+    # a clear view of the same arm is no stub
+    assert not est.estimate(FlexFrame("c", mask=render_mask(scene, [0.5, 0.3, 0.0, 1.0]))).extras["stub"]

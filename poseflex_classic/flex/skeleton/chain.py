@@ -119,7 +119,7 @@ class ChainSearch:
         part, us = self._stages[stage]
         return chain_samples(np.ascontiguousarray(Q), lengths, part, us, R, t, K, k, r, rmax)
 
-    def _context(self, field, origin, curve_px, tip_px, tip_in_view, extra_px=None):
+    def _context(self, field, origin, curve_px, tip_px, tip_in_view, extra_px=None, on_curve=True):
         """The per-frame inputs of the scores: the skeleton curve's distance image and the rest."""
         cap = self.cap
         ou, ov = float(origin[0]), float(origin[1])
@@ -133,6 +133,8 @@ class ChainSearch:
             ok = (e[:, 0] >= 0) & (e[:, 0] < w) & (e[:, 1] >= 0) & (e[:, 1] < h)
             img[e[ok, 1], e[ok, 0]] = 0
         dskel = cv2.distanceTransform(img, cv2.DIST_L2, 3).astype(np.float64)
+        if not on_curve:
+            dskel[:] = 0.0  # the curve is no skeleton: its points only need covering
         obs = np.asarray(curve_px, float)
         obs = obs[np.unique(np.linspace(0, len(obs) - 1, 10).round().astype(int))]
         return dict(
@@ -160,8 +162,9 @@ class ChainSearch:
         return self._finish(ctx, S, chain_costs(S, *ctx["args"], np.zeros(len(Q), np.bool_)))
 
     def search(
-        self, field, origin, curve_px, tip_px=None, *, tip_in_view: bool = True, n_best: int = 4, extra_px=None
-    ) -> np.ndarray:
+        self, field, origin, curve_px, tip_px=None, *, tip_in_view: bool = True, n_best: int = 4, extra_px=None,
+        on_curve: bool = True,
+    ) -> np.ndarray:  # fmt: skip
         """The ``n_best`` chains (``(k, n + 2)`` poses, k <= n_best) that best fit the mask.
 
         Parameters
@@ -177,8 +180,11 @@ class ChainSearch:
             cost nothing (the arm goes on out of view), otherwise ``2 cap`` each.
         extra_px : (P, 2) ndarray, optional
             Further skeleton pixels (of pieces of the arm an occluder cut off the curve's).
+        on_curve : bool
+            False when ``curve_px`` is no skeleton (a stub of the arm): samples then pay for
+            their depth in the mask only, and the curve's points for being left uncovered.
         """
-        ctx = self._context(field, origin, curve_px, tip_px, tip_in_view, extra_px)
+        ctx = self._context(field, origin, curve_px, tip_px, tip_in_view, extra_px, on_curve)
 
         def cost(S, entered):
             return chain_costs(S, *ctx["args"], entered)

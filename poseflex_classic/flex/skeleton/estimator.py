@@ -48,7 +48,7 @@ from ..model.arm import PCCPose, arm_frames, canonical_array
 from ..model.scales import scene_scales
 from .bezier import BezierFit, fit_bezier
 from .chain import ChainSearch
-from .graph import arc_length_px, skeleton_path
+from .graph import SkeletonPath, arc_length_px, skeleton_path
 from .judge import RenderCheck, allowed_widths, boundary_length_px, render_split
 from .lift import initial_pose, lift_curve, silhouette_contour
 from .tube import TubeFit, edge_field, fit_pcc_to_mask, grid_poses, grid_starts, lookup, mask_residuals, project
@@ -72,7 +72,7 @@ class SkeletonEstimator(FlexEstimator):
     refine : bool
         Refine the closed-form pose by the tube fit (default True).
     min_length_px : float, optional
-        Shorter skeleton paths fail with status ``no-arm`` (default None: 0.6 of the scene's
+        Shorter skeleton paths make a stub (see the statuses) (default None: 0.6 of the scene's
         projected tube radius, :mod:`poseflex_classic.flex.model.scales`; 15.9 px on the default scene).
 
     Every pixel scale comes from the scene (SPEC section 5; an option left at None is measured
@@ -104,7 +104,10 @@ class SkeletonEstimator(FlexEstimator):
     1.15, its second below 32 (occluded) and 0.25 (clean); roughness 0.000-0.004 clean,
     0.014-0.06 noisy, 0.007-0.07 occluded. Without a pose: ``bad-frame: <name>: <problem>`` (no mask nor image, or a
     mask of the wrong size), ``empty-mask``, ``no-arm`` (skeleton shorter than
-    ``min_length_px``); with ``refine=False`` also ``solver: no-depth`` (fewer than four axis
+    ``min_length_px`` and the mask smaller than ``min_piece_px``; a larger mask with no skeleton
+    to speak of is a stub of the arm, mostly out of view: a line through its deepest point
+    stands in for the curve, the chain search scores depth only, and every sigma spans its
+    joint range, ``extras["stub"]``); with ``refine=False`` also ``solver: no-depth`` (fewer than four axis
     points with an untruncated width on both sides, so no closed-form pose).
 
     Global search (``search`` ["chain"]): :class:`.chain.ChainSearch`, a beam search along the
@@ -302,8 +305,13 @@ class SkeletonEstimator(FlexEstimator):
             return FlexResult.failed(EMPTY_MASK)
         mask, on_border = mask
         path = skeleton_path(mask, on_border=on_border, max_pixels=self.max_pixels)
-        if path is None or arc_length_px(path.uv_px)[-1] < self.min_length_px:
-            return FlexResult.failed(NO_ARM)
+        stub = path is None or arc_length_px(path.uv_px)[-1] < self.min_length_px
+        if stub:
+            # a stub of the arm (mostly out of view): no skeleton to speak of, but a pose the
+            # fit and the judge can weigh; a line through the mask's deepest point stands in
+            path = self._stub_path(mask, on_border, path)
+            if path is None:
+                return FlexResult.failed(NO_ARM)
         bez = self._curve(path.uv_px)
         if bez is None:
             return FlexResult.failed(NO_ARM)
@@ -317,6 +325,7 @@ class SkeletonEstimator(FlexEstimator):
             "bezier_rms_px": bez.rms,
             "tip_px": tip_px if tip_ok else None,
             "mask_area": int(mask.sum()),
+            "stub": stub,
         }
         starts = self._lifted_start(mask, curve, contour, cborder, tip_px, tip_ok, path, extras)
         if not self.refine:
@@ -349,6 +358,45 @@ class SkeletonEstimator(FlexEstimator):
             # a median filter of the mask removes boundary jitter of noisy masks
             mask = cv2.medianBlur(mask.view(np.uint8), self.smooth_px | 1).view(bool)
         return (mask, on_border) if mask.any() else None
+
+    def _stub_path(self, mask, on_border: bool, path) -> SkeletonPath | None:
+        """A stand-in for the skeleton path of a mask too short for one (None when the mask is
+        smaller than an arm piece): from the root end (the short path's, else the middle of the
+        mask's pixels on the image border, else its deepest point) through the mask's deepest
+        point (its distance transform's maximum) to where that line leaves the mask."""
+        if mask.sum() < self.min_piece_px:
+            return None
+        H, W = mask.shape
+        dt = cv2.distanceTransform(np.pad(mask.view(np.uint8), 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
+        cv, cu = np.unravel_index(int(np.argmax(dt)), dt.shape)
+        c = np.array([cu, cv], float)
+        if path is not None:
+            r = np.asarray(path.uv_px[0], float)
+        elif on_border:
+            edge = np.zeros_like(mask)
+            edge[[0, -1], :], edge[:, [0, -1]] = mask[[0, -1], :], mask[:, [0, -1]]
+            vv, uu = np.nonzero(edge)
+            r = np.array([uu.mean(), vv.mean()])
+        else:
+            r = c
+        d = c - r
+        if np.linalg.norm(d) < 1.0:
+            # no direction from the root: the mask's principal axis
+            vv, uu = np.nonzero(mask)
+            d = np.linalg.eigh(np.cov(np.vstack([uu, vv])))[1][:, -1]
+        d = d / np.linalg.norm(d)
+        t = np.arange(0.0, float(np.hypot(H, W)))
+        line = c + t[:, None] * d
+        ui, vi = np.round(line).astype(int).T
+        ok = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
+        ok &= np.cumprod(ok & mask[np.clip(vi, 0, H - 1), np.clip(ui, 0, W - 1)]).astype(bool)
+        end = line[ok][-1] if ok.any() else c
+        n = max(int(np.ceil(np.linalg.norm(end - r))), 8)
+        uv = r + np.linspace(0.0, 1.0, n)[:, None] * (end - r)
+        if np.linalg.norm(end - r) < 2.0:
+            return None
+        tip_out = bool(end[0] <= 1 or end[1] <= 1 or end[0] >= W - 2 or end[1] >= H - 2)
+        return SkeletonPath(uv, on_border, tip_out, 1, n)
 
     def _curve(self, uv) -> BezierFit | None:
         """The robust Bezier of the skeleton path (at most about 80 of its points), or None."""
@@ -422,7 +470,7 @@ class SkeletonEstimator(FlexEstimator):
         if not skip_grid and (self.n_grid > 0 or not starts):
             # a damaged mask: a rough outline, or pieces cut off by an occluder (whose edge ends
             # the skeleton curve, so its far end is no tip)
-            clean = self._missing_w == 1.0 and extras.get("n_pieces", 1) == 1
+            clean = self._missing_w == 1.0 and extras.get("n_pieces", 1) == 1 and not extras["stub"]
             grid = []
             if self._chain is not None:
                 # on a damaged mask the mask's far end may be an occluder's edge: no tip term
@@ -435,6 +483,7 @@ class SkeletonEstimator(FlexEstimator):
                 grid += list(self._chain.search(
                     field, origin, bez.sample(self.n_samples), tip_px if tip_seen else None,
                     tip_in_view=not path.tip_on_border, n_best=max(self.n_grid, 1), extra_px=extra,
+                    on_curve=not extras["stub"],
                 ))  # fmt: skip
             n_old = max(self.n_grid, 1) if self._chain is None else (0 if clean else self.grid_damaged)
             if n_old > 0:
@@ -571,6 +620,11 @@ class SkeletonEstimator(FlexEstimator):
             # noise explains: an occluder may hide that part, or the distal bend is wrong; it
             # is a guess over its range
             std[n - 1] = max(std[n - 1], 2.0 * arm.bend_limit / np.sqrt(12.0))
+        if extras.get("stub"):
+            # a stub of the arm pins the pose locally at best: another pose far off may render
+            # it as well (the search has no skeleton to go by), so every parameter is a guess
+            span = np.r_[np.full(n, 2.0 * arm.bend_limit), 2.0 * arm.yaw_limit, 2.0 * np.pi]
+            std = np.maximum(std, span / np.sqrt(12.0))
         if excess_px > (self.clean_excess_px if clean else self.excess_px) or missing_px > self.missing_px:
             status = POOR_FIT
         elif not np.max(std) <= self.max_bend_std:
