@@ -7,11 +7,13 @@ import numpy as np
 import pytest
 
 from poseflex_classic.estimators import FlexFrame
+from poseflex_classic.flex.eval.scenes import g3_masks
 from poseflex_classic.flex.fit.estimator import SilhouetteFitEstimator
 from poseflex_classic.flex.fit.solver import SilhouetteSolver, boundary_pixels
 from poseflex_classic.flex.mask import clean_mask
 from poseflex_classic.flex.model.arm import ArmConfig
 from poseflex_classic.flex.model.scene import default_scene
+from poseflex_classic.flex.sim.random_scene import random_scene
 from poseflex_classic.flex.sim.render import render_mask
 from poseflex_classic.flex.sim.simulate import simulate_frames
 
@@ -118,3 +120,16 @@ def test_scene_scales_set_the_pixel_thresholds(est):
     assert est.solver.pad_px == int(np.clip(2 * r_px, 16, 128))
     small = SilhouetteFitEstimator(SCENE, use_skeleton=False, min_area_px=10, pad_px=20)
     assert small.min_area_px == 10 and small.solver.pad_px == 20
+
+
+def test_an_arm_starting_next_to_the_camera_covers_its_own_mask():
+    # random scene 1000 with three segments: the camera 5 mm from the root, so the arm's first
+    # millimetres fill the image's lower edge with a tube hundreds of pixels wide; the cover
+    # test must count that part (leaving it out charged true poses 10-200 times their outline cost)
+    scene = random_scene(1000, n_segments=3)
+    s = SilhouetteSolver(scene)
+    truth, masks = g3_masks(scene, 4, 0)
+    for q, m in zip(truth, masks, strict=True):
+        sdf = s.distance_image(clean_mask(m))
+        r = s.residuals(q, sdf)
+        assert s.cover_cost(s.evaluate(q), sdf) < 0.25 * s.cost(r.values, r.active)

@@ -65,6 +65,7 @@ HULL_TOL_PX = 0.5
 SHORT_ITER = 6
 #: Poses per call of the compiled batched model (the start table is evaluated in such chunks).
 _BATCH = 96
+_COVER_GROW = 1.25  # the cover test's tube, times the projected half-width (see cover_cost)
 #: Version of the start table's layout and arithmetic (part of its cache key).
 _TABLE_VERSION = "start-table-2"
 
@@ -301,6 +302,11 @@ class SilhouetteSolver:
     cover_samples : int
         Mask pixels whose cover by the tube also ranks the start table (:meth:`table_scores`)
         and is part of every solution's cost (:meth:`cover_cost`); 0: the outline cost alone.
+    n_hop, hop_directions, hop_steps : int, int, tuple of float
+        After the cold search, short runs start ``hop_steps`` (rad) either way along the
+        pick's ``hop_directions`` weakest directions of curvature (bends and yaw), the
+        ``n_hop`` best distinct ones are finished and :meth:`_select` picks (:meth:`_hop`);
+        0: none.
     """
 
     #: option name -> default (what :class:`SilhouetteFitEstimator` passes on)
@@ -334,6 +340,9 @@ class SilhouetteSolver:
         "grid_distal_bends": None,
         "grid_yaws": 3,
         "cover_samples": 32,
+        "n_hop": 2,
+        "hop_directions": 2,
+        "hop_steps": (0.2, 0.45),
     }
 
     def __init__(self, scene, **settings) -> None:
@@ -401,6 +410,9 @@ class SilhouetteSolver:
             int(o["grid_yaws"]),
         )
         self.cover_samples = int(o["cover_samples"])
+        self.n_hop = int(o["n_hop"])
+        self.hop_directions = int(o["hop_directions"])
+        self.hop_steps = tuple(float(t) for t in o["hop_steps"])
         if min(self._grid_cells) < 1:
             raise ValueError(f"grid cells must be >= 1, got {self._grid_cells}")
         self.sdf_smooth_px = float(o["sdf_smooth_px"])
@@ -635,13 +647,13 @@ class SilhouetteSolver:
         P, M, nq = self.model.n_points, self.model.n_samples, self._nq
         uv = np.ascontiguousarray(x[: 2 * P]).reshape(-1, 1)
         half = self._half(x)
-        # only the tube's parts in the view cover: a part near the camera (a huge half-width)
-        # or beyond the image's margin would cover the mask from out of the view
+        # only the tube's parts the lens projects cover: a part next to the camera (a
+        # half-width beyond half the image) or beyond the lens's valid radius would cover the
+        # mask from out of the view; a part just beyond the image's edge covers its rim
         o_r2 = 2 * P + 2 * P * nq + M + M * nq
-        u, v, r2, z = x[0 : 2 * M : 2], x[1 : 2 * M : 2], x[o_r2 : o_r2 + M], x[o_r2 + P : o_r2 + P + M]
-        e = 0.5 * self.pad_px
-        seen = (z > 0.5) & (r2 < self.r2_max) & (u >= -e) & (u <= self._W - 1 + e) & (v >= -e) & (v <= self._H - 1 + e)
-        half = np.where(seen, half, -1e9).reshape(-1, 1)
+        r2, z = x[o_r2 : o_r2 + M], x[o_r2 + P : o_r2 + P + M]
+        seen = (z > 0.5) & (r2 < self.r2_max) & (half < 0.5 * min(self._W, self._H))
+        half = np.where(seen, _COVER_GROW * half, -1e9).reshape(-1, 1)
         tol = self.scales.straight_radius_px  # the capsules' misses of the tube's own outline
         return float(_k.table_cover_costs(uv, half, samples, w, self.huber_px, tol)[0])
 
@@ -994,7 +1006,45 @@ class SilhouetteSolver:
             gross = self.far_misfit(pick.q, obs, sdf, band) > 0.25 * poor
             cands = [pick, *extra, *self._rescan_bends(best, sdf)]
             pick = self._select(cands, obs, ratio=np.inf if gross else None)
-        return pick
+        return self._hop_select(pick, sdf, obs)
+
+    def _hop_select(self, pick: FitSolution, sdf, obs) -> FitSolution:
+        """``pick``, or a solution of another valley along its weakest directions (:meth:`_hop`)
+        that :meth:`_select` prefers."""
+        hops = self._hop(pick, sdf)
+        if not hops:
+            return pick
+        return self._select([pick, *hops], obs)
+
+    def _hop(self, sol: FitSolution, sdf) -> list[FitSolution]:
+        """Solutions from starts along ``sol``'s weakest directions of curvature.
+
+        Where two bends (or a bend and the yaw) trade off, the outline's cost has a long, flat
+        valley with separate dips along it, each narrow across it; the solves of the search stop
+        in the first one they reach. Along each of the ``hop_directions`` eigenvectors of the
+        Gauss-Newton curvature with the least curvature (bends and yaw), short runs start
+        ``hop_steps`` (rad) either way; the ``n_hop`` best distinct ones are finished.
+        """
+        if self.n_hop <= 0 or self.hop_directions <= 0 or sol.jacobian is None:
+            return []
+        res, J, act = sol.residuals, sol.jacobian, sol.active
+        c = self.huber_px
+        a = np.abs(res)
+        wr = self._w * act * np.where(a <= c, 1.0, c / np.maximum(a, 1e-12))
+        k = self._nq - 1
+        A = (J[:, :k] * wr[:, None]).T @ J[:, :k]
+        if not np.all(np.isfinite(A)):
+            return []
+        _, V = np.linalg.eigh(A)
+        q = np.asarray(sol.q, dtype=float)
+        starts = []
+        for d in range(min(self.hop_directions, k)):
+            v = np.zeros(self._nq)
+            v[:k] = V[:, d]
+            for t in self.hop_steps:
+                starts += [np.clip(q + t * v, self.lower, self.upper), np.clip(q - t * v, self.lower, self.upper)]
+        runs = [r for r in self.short_runs(starts, sdf) if not _close(r.q, q, 0.05)]
+        return self.refine_distinct(runs, sdf, self.n_hop)
 
     def _rescan_bends(self, best: FitSolution, sdf) -> list[FitSolution]:
         """Solutions with the distal bends restarted from a few values across their range.
