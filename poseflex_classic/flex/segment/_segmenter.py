@@ -431,7 +431,7 @@ def _segment_work(blurred, model, entry, root_uv, prior, far, sigma, band):
         return None
     arm = keep[labels]
     if aside.any():
-        arm |= _shown_through(arm, aside, strong)
+        arm = _shown_through(arm, aside, strong, labels, stats[:, cv2.CC_STAT_AREA] >= 0.25 * min_area)
     grow = int(np.ceil(2 * sigma))
     arm |= cv2.dilate(arm.view(np.uint8), np.ones((2 * grow + 1,) * 2, np.uint8)).view(bool) & edge_metal
     contours, _ = cv2.findContours(arm.view(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
@@ -473,22 +473,44 @@ def _entry_from_border(arm) -> ArmEntry | None:
     return ArmEntry(uv_px=uv, radius_px=radius, far_radius_px=max(0.1 * radius, 2.0))
 
 
-def _shown_through(arm, aside, strong) -> np.ndarray:
-    """The set-aside components whose one-pixel rim (image border left out) lies mostly on
-    clearly metal pixels of ``arm``: highlights and bubbles on the arm, not water beside it."""
+def _shown_through(arm, aside, strong, pieces=None, big=None) -> np.ndarray:
+    """``arm`` with the set-aside components whose one-pixel rim (image border left out) lies
+    mostly on clearly metal pixels of the arm: highlights and bubbles on the arm, not water
+    beside it. With ``pieces`` (the metal's component labels) and ``big`` (which of them are big
+    enough), a bubble that touches the arm and whose rim lies mostly on clearly metal pixels of
+    the arm and of big pieces joins those pieces to the arm (a bubble cutting the arm in two)."""
     n, lab = cv2.connectedComponents(aside.view(np.uint8), connectivity=4)
     if n <= 1:
-        return np.zeros_like(arm)
+        return arm
     lab16 = lab.astype(np.uint16) if n < 65535 else lab.astype(np.float32)
     grown = cv2.dilate(lab16, np.ones((3, 3), np.uint8))
     ring = (grown > 0) & ~aside
     ring[0, :] = ring[-1, :] = ring[:, 0] = ring[:, -1] = False
     ids = grown[ring].astype(np.int64)
-    total = np.bincount(ids, minlength=n)
-    on_arm = np.bincount(ids, weights=arm[ring] & strong[ring], minlength=n)
-    keep = on_arm > 0.5 * np.maximum(total, 1)
-    keep[0] = False
-    return keep[lab]
+    total = np.maximum(np.bincount(ids, minlength=n), 1)
+    on_strong = strong[ring]
+    arm = arm.copy()
+    for _ in range(1 if pieces is None else 3):
+        on_arm = np.bincount(ids, weights=arm[ring] & on_strong, minlength=n)
+        keep = on_arm > 0.5 * total
+        if pieces is not None:
+            pid = pieces[ring]
+            ok = big[pid] & (pid > 0) & on_strong
+            on_any = np.bincount(ids, weights=(arm[ring] & on_strong) | ok, minlength=n)
+            link = (on_arm > 0) & (on_any > 0.5 * total) & ~keep
+            link[0] = False
+            if link.any():
+                sel = link[ids] & ok
+                add = np.zeros(big.size, bool)
+                add[pid[sel]] = True
+                arm |= add[pieces]
+                keep |= link
+        keep[0] = False
+        before = int(arm.sum())
+        arm |= keep[lab]
+        if pieces is None or int(arm.sum()) == before:
+            break
+    return arm
 
 
 def segment_arm(image, scene=None, *, root_uv=None, prior=None, model: ColourModel | None = None) -> np.ndarray:
