@@ -163,9 +163,9 @@ def _fit_model(rgb, rg, intensity, metal, core=None) -> ColourModel | None:
     )
 
 
-def _colour_model(image, prior: ColourModel | None, entry_small, prior_mask=None) -> ColourModel | None:
+def _colour_model(image, prior: ColourModel | None, entry_small, prior_mask=None, k=None) -> ColourModel | None:
     H, W = image.shape[:2]
-    k = max(1, W // _SMALL_WIDTH)
+    k = max(1, W // _SMALL_WIDTH) if k is None else k
     small = cv2.resize(image, (W // k, H // k), interpolation=cv2.INTER_AREA).astype(np.float32)
     ws = small.shape[1]
     small = small.reshape(-1, 3)
@@ -326,15 +326,17 @@ def segment_image(
         radius, far = entry.radius_px, entry.far_radius_px
     else:
         radius, far = 100.0 * scale, 10.0 * scale
-    k = max(1, W // _SMALL_WIDTH)
-    entry_small = None
-    if entry is not None:
-        entry_small = (entry.uv_px / k, max(0.7 * radius / k, 2.0))
     empty = np.zeros((H, W), bool)
     carried = model
-    model = _colour_model(img, carried, entry_small, prior)
-    if model is None and prior is not None:
-        model = _colour_model(img, carried, entry_small)
+    k0 = max(1, W // _SMALL_WIDTH)
+    # a small arm may have too few pixels in the small copy: then once on a copy twice as fine
+    for k in (k0, k0 // 2) if k0 >= 2 else (k0,):
+        entry_small = None if entry is None else (entry.uv_px / k, max(0.7 * radius / k, 2.0))
+        model = _colour_model(img, carried, entry_small, prior, k=k)
+        if model is None and prior is not None:
+            model = _colour_model(img, carried, entry_small, k=k)
+        if model is not None:
+            break
     if model is None:
         return Segmentation(empty, None, "no-arm")
     sigma = max(0.8, 0.08 * far, scale)
