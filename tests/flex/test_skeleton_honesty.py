@@ -134,3 +134,23 @@ def test_a_stub_of_the_arm_gives_a_pose_with_wide_sigmas():
     assert np.all(np.isfinite(res.pose.as_array()))
     # a clear view of the same arm is no stub
     assert not est.estimate(FlexFrame("c", mask=render_mask(scene, [0.5, 0.3, 0.0, 1.0]))).extras["stub"]
+
+
+def test_allowed_widths_window_gives_the_whole_sweep():
+    # a windowed sweep first, the whole range only where the allowed run reaches the window's
+    # edge: the same widths as one whole sweep, for narrow, wide and wrapped (roll) valleys
+    from poseflex_classic.flex.skeleton.judge import allowed_widths
+
+    q = np.array([0.3, -0.2, 0.1, 2.9])
+    scale = np.array([0.02, 0.5, 0.05, 3.0])  # rad per sigma: narrow, wide, narrow, flat roll
+
+    def residuals(Q):
+        d = Q - q
+        d[:, -1] = np.angle(np.exp(1j * d[:, -1]))
+        return d / scale
+
+    lo, hi = np.array([-1.5, -1.5, -0.5, -np.pi]), np.array([1.5, 1.5, 0.5, np.pi])
+    whole = allowed_widths(residuals, q, lo, hi, step=np.radians(2.5), tol=4.0, window=10**6)
+    for w in (1, 3, 8):
+        np.testing.assert_array_equal(allowed_widths(residuals, q, lo, hi, step=np.radians(2.5), tol=4.0, window=w), whole)
+    assert whole[1] > 5 * whole[0] and whole[-1] > np.pi  # the wide runs did leave the window

@@ -33,7 +33,9 @@ def _cauchy(r, c: float) -> np.ndarray:
     return 0.5 * c * c * np.log1p((r / c) ** 2).sum(-1)
 
 
-def allowed_widths(residuals, q, lo, hi, *, step: float, tol: float, loss_scale: float = 3.0) -> np.ndarray:
+def allowed_widths(
+    residuals, q, lo, hi, *, step: float, tol: float, loss_scale: float = 3.0, window: int = 8
+) -> np.ndarray:
     """Span (rad) of the values of each parameter that the mask cannot tell from the fit's.
 
     Parameters
@@ -48,6 +50,9 @@ def allowed_widths(residuals, q, lo, hi, *, step: float, tol: float, loss_scale:
         Sweep spacing (rad).
     tol : float
         A value whose Cauchy cost exceeds the fit's by at most this is allowed.
+    window : int
+        Steps either side swept first; only a parameter whose allowed run reaches them is swept
+        over its whole range (the result is that of the whole sweep).
 
     Returns
     -------
@@ -56,42 +61,70 @@ def allowed_widths(residuals, q, lo, hi, *, step: float, tol: float, loss_scale:
     """
     q = np.asarray(q, dtype=float)
     p = q.size
-    Qs, owner, values = [], [], []
+    grids, centre = [], []
     for j in range(p):
         if j == p - 1:
             v = q[j] + np.arange(-np.pi, np.pi, step)
+            i0 = int(np.argmin(np.abs(np.angle(np.exp(1j * (v - q[j]))))))
         else:
             v = np.arange(lo[j], hi[j] + 1e-12, step)
-        Q = np.repeat(q[None], len(v), axis=0)
-        Q[:, j] = v
-        Qs.append(Q)
-        owner.append(np.full(len(v), j))
-        values.append(v)
-    Q = np.vstack([q[None], *Qs])
-    cost = _cauchy(residuals(Q), loss_scale)
-    c0, cost = cost[0], cost[1:]
-    owner, values = np.concatenate(owner), np.concatenate(values)
-    W = np.full(p, step)
+            i0 = int(np.argmin(np.abs(v - q[j])))
+        grids.append(v)
+        centre.append(i0)
+
+    def costs(idx):
+        # the Cauchy costs of the fit and of the given grid values of each parameter
+        Q = [q[None]]
+        for j, k in enumerate(idx):
+            Qj = np.repeat(q[None], len(k), axis=0)
+            Qj[:, j] = grids[j][k]
+            Q.append(Qj)
+        c = _cauchy(residuals(np.vstack(Q)), loss_scale)
+        return c[0], np.split(c[1:], np.cumsum([len(k) for k in idx])[:-1])
+
+    # a window of ``window`` steps either side first; a run that reaches its edge is swept over
+    # the whole range (the same values, so the same widths as one full sweep)
+    idx = []
     for j in range(p):
-        k = owner == j
-        v, ok = values[k], cost[k] <= c0 + tol
-        # the run of allowed values around the fit (far runs are left out: a pose swept out of
-        # the view leaves few residuals, and a strongly distorted lens folds it back in)
-        i0 = int(np.argmin(np.abs(np.angle(np.exp(1j * (v - q[j])))) if j == p - 1 else np.abs(v - q[j])))
-        if not ok[i0]:
-            continue
-        m = len(v)
-        if j == p - 1 and ok.all():
-            W[j] = 2 * np.pi
-            continue
-        a = b = i0
+        m, i0 = len(grids[j]), centre[j]
+        k = np.arange(i0 - window, i0 + window + 1)
+        idx.append(k % m if j == p - 1 else k[(k >= 0) & (k < m)])
+        if j == p - 1 and 2 * window + 1 >= m:
+            idx[-1] = np.arange(m)
+    c0, part = costs(idx)
+    W = np.full(p, step)
+    full = []
+    for j in range(p):
+        m, i0, k = len(grids[j]), centre[j], idx[j]
+        ok = np.zeros(m, bool)
+        ok[k] = part[j] <= c0 + tol
         wrap = j == p - 1
-        while (ok[(a - 1) % m] if wrap else a > 0 and ok[a - 1]) and (i0 - a) < m:
-            a -= 1
-        while (ok[(b + 1) % m] if wrap else b < m - 1 and ok[b + 1]) and (b - i0) < m:
-            b += 1
-        W[j] = min((b - a + 1) * step, 2 * np.pi if wrap else np.inf)
+        edge = (ok[k[0]] and (wrap or k[0] > 0)) or (ok[k[-1]] and (wrap or k[-1] < m - 1))
+        if len(k) < m and edge and ok[i0]:
+            full.append(j)
+            continue
+        W[j] = _run_width(ok, i0, step, wrap=wrap)
+    if full:
+        _, part = costs([np.arange(len(grids[j])) if j in full else np.zeros(0, int) for j in range(p)])
+        for j in full:
+            W[j] = _run_width(part[j] <= c0 + tol, centre[j], step, wrap=j == p - 1)
     return W
+
+
+def _run_width(ok, i0: int, step: float, *, wrap: bool) -> float:
+    """Width of the run of allowed values around ``i0`` (far runs are left out: a pose swept out
+    of the view leaves few residuals, and a strongly distorted lens folds it back in)."""
+    if not ok[i0]:
+        return step
+    m = len(ok)
+    if wrap and ok.all():
+        return 2 * np.pi
+    a = b = i0
+    while (ok[(a - 1) % m] if wrap else a > 0 and ok[a - 1]) and (i0 - a) < m:
+        a -= 1
+    while (ok[(b + 1) % m] if wrap else b < m - 1 and ok[b + 1]) and (b - i0) < m:
+        b += 1
+    return min((b - a + 1) * step, 2 * np.pi if wrap else np.inf)
 
 
 def boundary_length_px(mask) -> int:
