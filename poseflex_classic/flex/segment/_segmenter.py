@@ -163,10 +163,16 @@ def _fit_model(rgb, rg, intensity, metal, core=None) -> ColourModel | None:
     )
 
 
-def _colour_model(image, prior: ColourModel | None, entry_small, prior_mask=None, k=None) -> ColourModel | None:
+def _small_copy(image, k):
+    """The image shrunk by ``k`` (area average), float32."""
+    H, W = image.shape[:2]
+    return cv2.resize(image, (W // k, H // k), interpolation=cv2.INTER_AREA).astype(np.float32)
+
+
+def _colour_model(image, prior: ColourModel | None, entry_small, prior_mask=None, k=None, small=None):
     H, W = image.shape[:2]
     k = max(1, W // _SMALL_WIDTH) if k is None else k
-    small = cv2.resize(image, (W // k, H // k), interpolation=cv2.INTER_AREA).astype(np.float32)
+    small = _small_copy(image, k) if small is None else small
     ws = small.shape[1]
     small = small.reshape(-1, 3)
     seeds = None
@@ -332,9 +338,10 @@ def segment_image(
     # a small arm may have too few pixels in the small copy: then once on a copy twice as fine
     for k in (k0, k0 // 2) if k0 >= 2 else (k0,):
         entry_small = None if entry is None else (entry.uv_px / k, max(0.7 * radius / k, 2.0))
-        model = _colour_model(img, carried, entry_small, prior, k=k)
+        small = _small_copy(img, k)
+        model = _colour_model(img, carried, entry_small, prior, k=k, small=small)
         if model is None and prior is not None:
-            model = _colour_model(img, carried, entry_small, k=k)
+            model = _colour_model(img, carried, entry_small, k=k, small=small)
         if model is not None:
             break
     if model is None:
@@ -356,7 +363,8 @@ def segment_image(
     else:
         blurred = cv2.GaussianBlur(img, (0, 0), sigma)
         ent, ruv, pri = entry, root_uv, prior
-    out = _segment_work(blurred, model, ent, ruv, pri, far / f, sigma / f, prior_band_px(entry, W) / f)
+    light = _light_ratio(small, model, entry_small, blurred.shape[:2])
+    out = _segment_work(blurred, model, ent, ruv, pri, far / f, sigma / f, prior_band_px(entry, W) / f, light)
     if out is None:
         return Segmentation(empty, model, "no-arm")
     if entry is None and root_uv is None and _guess:
@@ -391,7 +399,35 @@ def _lit_floor(grey) -> float:
     return max(3.0, 0.03 * float(np.percentile(grey[::2, ::2], 99)))
 
 
-def _segment_work(blurred, model, entry, root_uv, prior, far, sigma, band):
+def _light_ratio(small, model, entry_small, shape):
+    """The light at each pixel over the light where the metal's level was taken: the tissue's
+    brightness smoothed over a tenth of the view (normalised convolution), on the small copy."""
+    level = small.sum(2) / 3.0
+    tissue = cv2.transform(small, model.rgb_coefficients()[:1]).reshape(level.shape) >= 0
+    tissue &= level > max(3.0, 0.03 * float(np.percentile(level, 99)))
+    s = 0.1 * small.shape[1]
+    num = cv2.GaussianBlur(level * tissue, (0, 0), s)
+    den = cv2.GaussianBlur(tissue.astype(np.float32), (0, 0), s)
+    if not (den > 0.05).any():
+        return None
+    light = np.where(den > 0.05, num / np.maximum(den, 1e-6), np.nan)
+    metal = ~tissue
+    ref = metal
+    if entry_small is not None:
+        (u, v), rad = entry_small
+        yy, xx = np.mgrid[: small.shape[0], : small.shape[1]]
+        disc = metal & ((xx - u) ** 2 + (yy - v) ** 2 <= rad * rad)
+        if disc.sum() >= 20:
+            ref = disc
+    vals = light[ref & np.isfinite(light)]
+    if vals.size == 0:
+        return None
+    ratio = np.nan_to_num(light / float(np.median(vals)), nan=1.0)
+    ratio = np.clip(ratio, 0.33, 3.0).astype(np.float32)
+    return cv2.resize(ratio, (shape[1], shape[0]), interpolation=cv2.INTER_LINEAR)
+
+
+def _segment_work(blurred, model, entry, root_uv, prior, far, sigma, band, light=None):
     """Steps 2-5 on the (possibly half-size) blurred image: the arm's filled mask or None."""
     H, W = blurred.shape[:2]
     fb = blurred.astype(np.float32)
@@ -406,7 +442,10 @@ def _segment_work(blurred, model, entry, root_uv, prior, far, sigma, band):
         metal &= strong | (grey <= _MIX_MARGIN * model.mix_top)
     bright_level = _BRIGHT * model.metal_level
     aside = np.zeros((H, W), bool)
-    if bright_level < 250:
+    if light is not None:
+        aside = metal & (grey > bright_level * light)
+        metal &= ~aside
+    elif bright_level < 250:
         aside = metal & (grey > bright_level)
         metal &= ~aside
     near = None
