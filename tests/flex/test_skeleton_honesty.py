@@ -154,3 +154,17 @@ def test_allowed_widths_window_gives_the_whole_sweep():
     for w in (1, 3, 8):
         np.testing.assert_array_equal(allowed_widths(residuals, q, lo, hi, step=np.radians(2.5), tol=4.0, window=w), whole)
     assert whole[1] > 5 * whole[0] and whole[-1] > np.pi  # the wide runs did leave the window
+
+
+def test_early_exit_by_the_render_on_a_scene_of_another_noise_level():
+    # on this scene the closed-form fit's tube cost at the truth is ~70, above early_cost (25,
+    # the default scene's noise level); its render matching the clean mask skips the search,
+    # with the pose of the full search
+    scene = random_scene(2000)
+    q = [0.4, 0.6, -0.1, -1.0]
+    mask = render_mask(scene, q)
+    res = SkeletonEstimator(scene).estimate(FlexFrame("a", mask=mask))
+    assert res.extras["grid_skipped"] and res.extras["fit_cost"] > 25.0 and res.status == OK
+    full = SkeletonEstimator(scene, early_render=None).estimate(FlexFrame("b", mask=mask))
+    assert not full.extras["grid_skipped"]
+    np.testing.assert_allclose(np.degrees(res.pose.as_array()), np.degrees(full.pose.as_array()), atol=0.5)

@@ -127,7 +127,9 @@ class SkeletonEstimator(FlexEstimator):
     ``coarse_scale`` [4.0], ``smooth_px`` median filter of the mask [0, off], ``early_cost``
     [25: the closed-form start is fitted alone first and the grid is skipped when that fit's
     cost is at most this, about 0.3 px RMS over the ~150 live edge residuals, the mask's
-    quantisation; 0 fits every start together], ``xtol`` [1e-5 rad, LM step that counts as
+    quantisation on the default scene; 0 fits every start together], ``early_render`` [0.25: the
+    search is also skipped when that fit's render misfit on a clean, whole mask is at most this
+    per outline pixel, the render noise on every scene; None: off], ``xtol`` [1e-5 rad, LM step that counts as
     converged], ``hop_iter`` and ``hop_coarse_iter`` [as ``max_iter`` and ``coarse_iter``] for
     the distal-bend restarts. Every start is iterated to the end (``pick_by_render`` [True])
     and, among them and between the closed-form, grid and hop fits, the one whose render fits
@@ -200,6 +202,7 @@ class SkeletonEstimator(FlexEstimator):
         "chain_pre": 2.0,
         "chain_bend_step": 0.2,
         "alt_tol": 0.1,
+        "early_render": 0.25,
         "grid_damaged": 5,
         "compiled_render": True,
     }
@@ -253,6 +256,7 @@ class SkeletonEstimator(FlexEstimator):
         self.joint_hops = tuple(tuple(map(float, v)) for v in o["joint_hops"])
         self.search = str(o["search"])
         self.alt_tol = float(o["alt_tol"])
+        self.early_render = None if o["early_render"] is None else float(o["early_render"])
         self.grid_damaged = int(o["grid_damaged"])
         # the render check, compiled (``compiled_render`` False: the reference through an image)
         self._render = RenderCheck(scene, radius_px=sc.radius_px) if o["compiled_render"] else None
@@ -466,6 +470,11 @@ class SkeletonEstimator(FlexEstimator):
             # and the cheaper of the two fits is kept
             fit = run(starts)
         skip_grid = fit is not None and fit.cost <= self.early_cost
+        if fit is not None and not skip_grid and self.early_render is not None:
+            # ... or where its render matches a clean, whole mask to the render noise (the
+            # tube cost's noise level differs between scenes, the render's per outline pixel not)
+            whole = self._missing_w == 1.0 and extras.get("n_pieces", 1) == 1 and not extras["stub"]
+            skip_grid = whole and self._score(fit.q, seen) <= self.early_render
         extras["grid_skipped"] = skip_grid
         if not skip_grid and (self.n_grid > 0 or not starts):
             # a damaged mask: a rough outline, or pieces cut off by an occluder (whose edge ends
