@@ -9,7 +9,7 @@ import pytest
 from poseflex_classic.estimators import FlexFrame
 from poseflex_classic.flex.eval.scenes import g3_masks
 from poseflex_classic.flex.fit.estimator import SilhouetteFitEstimator
-from poseflex_classic.flex.fit.solver import SilhouetteSolver, boundary_pixels
+from poseflex_classic.flex.fit.solver import SilhouetteSolver, boundary_pixels, poses_close
 from poseflex_classic.flex.mask import clean_mask
 from poseflex_classic.flex.model.arm import ArmConfig
 from poseflex_classic.flex.model.scene import default_scene
@@ -133,3 +133,22 @@ def test_an_arm_starting_next_to_the_camera_covers_its_own_mask():
         sdf = s.distance_image(clean_mask(m))
         r = s.residuals(q, sdf)
         assert s.cover_cost(s.evaluate(q), sdf) < 0.25 * s.cost(r.values, r.active)
+
+
+def test_the_start_table_ranks_as_its_full_scores_with_covers_computed_lazily(est):
+    s = est.solver
+    for f in simulate_frames(SCENE, group="G3", n=3, seed=17):
+        obs = clean_mask(f.mask)
+        sdf = s.distance_image(obs)
+        scores = s.table_scores(sdf, obs)
+        ranked = list(s._ranked_table(sdf, obs))
+        assert sorted(ranked) == list(range(len(s.grid)))
+        np.testing.assert_array_equal(np.diff(scores[ranked]) >= 0, True)
+        # the same starts as picking from every row's full score
+        picked = []
+        for j in np.argsort(scores, kind="stable"):
+            if not any(poses_close(s.grid[j], p) for p in picked):
+                picked.append(s.grid[j])
+            if len(picked) == 6:
+                break
+        np.testing.assert_array_equal(np.array(s.grid_starts(sdf, 6, obs=obs)), np.array(picked))

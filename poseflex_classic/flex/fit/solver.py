@@ -25,10 +25,11 @@ docstring; the compiled kernels in :mod:`poseflex_classic.flex.fit._kernel`.
 from __future__ import annotations
 
 import dataclasses
+import heapq
 import math
 import os
 import warnings
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -65,6 +66,7 @@ HULL_TOL_PX = 0.5
 SHORT_ITER = 6
 #: Poses per call of the compiled batched model (the start table is evaluated in such chunks).
 _BATCH = 96
+_COVER_CHUNK = 64  # start-table rows whose cover term is computed at a time (_ranked_table)
 _COVER_GROW = 1.25  # the cover test's tube, times the projected half-width (see cover_cost)
 #: Version of the start table's layout and arithmetic (part of its cache key).
 _TABLE_VERSION = "start-table-2"
@@ -888,9 +890,8 @@ class SilhouetteSolver:
         """The ``k`` best distinct poses of the start table on ``sdf`` (:meth:`table_scores`, with
         the mask ``obs`` when given), best first, none within 0.5 rad (every parameter) of
         another or of a pose of ``avoid``."""
-        costs = self.table_scores(sdf, obs)
         picked = []
-        for j in np.argsort(costs):
+        for j in self._ranked_table(sdf, obs):
             g = self.grid[j]
             if any(_close(g, p) for p in (*picked, *avoid)):
                 continue
@@ -898,6 +899,34 @@ class SilhouetteSolver:
             if len(picked) >= k:
                 break
         return picked
+
+    def _ranked_table(self, sdf, obs=None) -> Iterator[int]:
+        """The start table's rows in the order of :meth:`table_scores`, the cover term computed
+        only for the rows that come up.
+
+        The cover term is never negative, so a row's outline cost (:meth:`table_costs`) bounds
+        its score from below: rows are taken in the order of that bound, ``_COVER_CHUNK`` at a
+        time, and a row is yielded once its score is below every bound not yet taken (the same
+        order as sorting every score; the first few rows' covers cost a small part of all).
+        """
+        costs = self.table_costs(sdf)
+        order = np.argsort(costs, kind="stable")
+        samples, w = (None, 0.0) if obs is None else self._mask_samples(sdf)
+        if samples is None:
+            yield from (int(j) for j in order)
+            return
+        uv, half = self._table[0], self._table_half
+        heap: list = []
+        pos = 0
+        while pos < len(order) or heap:
+            if pos < len(order) and (not heap or heap[0][0] > costs[order[pos]]):
+                rows = order[pos : pos + _COVER_CHUNK]
+                pos += len(rows)
+                cover = _k.table_cover_costs(uv[:, rows], half[:, rows], samples, w, self.huber_px)
+                for j, sc in zip(rows, costs[rows] + cover, strict=True):
+                    heapq.heappush(heap, (float(sc), int(j)))
+                continue
+            yield heapq.heappop(heap)[1]
 
     def refine_distinct(self, runs: Iterable[FitSolution], sdf, n: int | None = None) -> list[FitSolution]:
         """The ``n`` (default ``n_finish``) best distinct short runs, each refined fully.
