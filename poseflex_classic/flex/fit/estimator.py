@@ -206,19 +206,22 @@ class SilhouetteFitEstimator(FlexEstimator):
     def _estimate(self, frame, mask, init) -> FlexResult:
         obs = clean_mask(mask)
         solver = self.solver
-        sdf = solver.distance_image(obs)
         if init is not None:
-            # a warm start stays near the mask, where the cropped distance image is exact
+            # a warm start stays near the mask, where the cropped distance image is exact (and
+            # the judgement's looks beyond the crop see distances of at least its margin)
             q0 = init.as_array() if isinstance(init, PCCPose) else np.asarray(init, dtype=float)
-            best = solver.solve(q0, solver.local_distance_image(obs))
+            sdf = solver.local_distance_image(obs)
+            best = solver.solve(q0, sdf)
             tried = 1
             if best.rms_px > self.warm_accept_px:
                 # the cold search scores poses far from the mask too: the whole distance image
-                cold = self.cold_search(frame, obs, sdf=sdf)
+                sdf_all = solver.distance_image(obs)
+                cold = self.cold_search(frame, obs, sdf=sdf_all)
                 tried += solver.n_starts
                 if cold.cost < best.cost:
-                    best = cold
+                    best, sdf = cold, sdf_all
         else:
+            sdf = solver.distance_image(obs)
             best = self.cold_search(frame, obs, sdf=sdf)
             tried = solver.n_starts
         if not best.ok:
