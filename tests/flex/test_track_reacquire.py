@@ -98,3 +98,20 @@ def test_a_first_frame_that_raises_is_a_failed_row_with_its_reason(scene, tracke
     assert not res[0].ok and res[0].status.startswith("solver: KeyError")
     assert res[0].pose is None
     assert tracker.bank.k == 3  # every frame was stepped
+
+
+def test_another_estimator_as_the_fit_measures_every_frame_and_is_scored_by_its_misfit(scene, truth):
+    """A fit without ``init`` (the skeleton) is called cold on each frame: measured rows, not
+    ``predicted`` ones (a ``TypeError`` on ``init=`` made every warm frame a predicted row)."""
+    from poseflex_classic.flex.skeleton.estimator import SkeletonEstimator
+
+    trk = TrackingEstimator(scene, fit=SkeletonEstimator(scene))
+    res = list(trk.estimate_sequence(_frames(scene, truth[:10])))
+    assert all(r.ok for r in res)
+    assert sum(r.status == "ok" for r in res) >= 8
+    assert all(np.isfinite(r.extras["misfit_px"]) for r in res if r.status == "ok")
+    assert all(not str(r.extras["measurement"]).startswith("solver:") for r in res)
+    err = flex_errors_deg(truth[:10], np.array([r.pose.as_array() for r in res]))
+    assert np.median(np.max(err, axis=1)) < 10.0
+    with pytest.raises(TypeError):
+        TrackingEstimator(scene, fit=object())

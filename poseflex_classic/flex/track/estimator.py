@@ -27,8 +27,10 @@ the frame, so the sequence goes on.
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Iterable, Iterator
 
+import cv2
 import numpy as np
 
 from ..base import OK, POOR_FIT, FlexEstimator, FlexFrame, FlexResult, observed_mask, solver_failed
@@ -37,6 +39,7 @@ from ..fit.solver import FitSolution, poses_close
 from ..mask import clean_mask
 from ..model.arm import PCCPose, canonical_array
 from ..model.scales import scene_scales
+from ..sim.render import render_coverage_box
 from .branches import BranchTracker, Measurement
 from .kalman import ACCEL_STD, GN_SIGMA_SCALE, SIGMA_FLOOR_DEG, TrackStep, _equivalent, _per_param, smooth_states
 
@@ -208,9 +211,18 @@ class TrackingEstimator(FlexEstimator):
         self.report_sigma_scale = float(report_sigma_scale)
         if fit is None:
             fit = SilhouetteFitEstimator(scene, **{"warm_accept_px": np.inf, **(fit_options or {})})
+        if not isinstance(fit, FlexEstimator) and not callable(getattr(fit, "estimate", None)):
+            raise TypeError(f"fit must be a flexible-arm estimator (with estimate(frame)), got {type(fit).__name__}")
         self.fit = fit
         # the silhouette fit's solver, composed step by step; any other estimator is called whole
         self.solver = fit.solver if isinstance(fit, SilhouetteFitEstimator) else None
+        try:
+            self._fit_takes_init = "init" in inspect.signature(fit.estimate).parameters
+        except (TypeError, ValueError):
+            self._fit_takes_init = False
+        area = getattr(fit, "min_area_px", None)
+        self.min_area_px = float(0.25 * scales.straight_radius_px**2 if area is None else area)
+        self._obs_count = 0
         self.bank = BranchTracker(
             n,
             max_hypotheses=max_hypotheses if self.solver is not None else 1,
@@ -264,22 +276,28 @@ class TrackingEstimator(FlexEstimator):
         return m.z, m.R, m.result
 
     def _call_fit(self, frame, init) -> FlexResult:
+        """The fit's estimate of ``frame``, warm-started at ``init`` where it takes a start."""
         try:
             # the fit divides by its active-point weight, which is 0 when nothing projects into the
             # image: a NaN RMS (caught later), not a warning
             with np.errstate(invalid="ignore", divide="ignore"):
-                return self.fit.estimate(frame, init=init) if init is not None else self.fit.estimate(frame)
+                if init is not None and self._fit_takes_init:
+                    return self.fit.estimate(frame, init=init)
+                return self.fit.estimate(frame)
         except (ValueError, ArithmeticError, RuntimeError) as exc:
             return FlexResult.failed(solver_failed(str(exc)[:60] or type(exc).__name__))
 
     def _prepare(self, frame: FlexFrame):
-        """The frame's distance image for warm solves, or ``(None, status)`` (the one input check)."""
+        """The frame's cleaned mask (``_obs``) and, with the silhouette fit, its distance image for
+        warm solves; ``(sdf or None, status)``, ``_obs`` None when the frame has no usable mask
+        (the one input check)."""
         self._obs = None  # the cleaned mask of this frame only
-        mask = observed_mask(frame, self.scene.camera, segment=True, min_area_px=self.fit.min_area_px, scene=self.scene)
+        mask = observed_mask(frame, self.scene.camera, segment=True, min_area_px=self.min_area_px, scene=self.scene)
         if isinstance(mask, FlexResult):
             return None, mask.status
         self._obs = clean_mask(mask)
-        return self.solver.local_distance_image(self._obs), OK
+        self._obs_count = int(np.count_nonzero(self._obs))
+        return (self.solver.local_distance_image(self._obs) if self.solver is not None else None), OK
 
     def _solution(self, sol: FitSolution) -> Measurement:
         """A solution of the fit's solver as a measurement."""
@@ -293,11 +311,32 @@ class TrackingEstimator(FlexEstimator):
         return self.as_measurement(FlexResult(sol.pose.canonical(), OK, float(sol.cost), std, extras))
 
     def misfit(self, q) -> float:
-        """Mask misfit of pose ``q`` on the current frame: a mean outline offset (px); NaN without a mask."""
-        if self._obs is None or self.solver is None:
+        """Mask misfit of pose ``q`` on the current frame: a mean outline offset (px); NaN without a mask.
+
+        The pixels where the arm rendered at ``q`` and the observed mask disagree, per pixel of
+        the arm's projected outline: the silhouette fit's ``pixel_misfit`` with that fit; with any
+        other estimator :func:`~poseflex_classic.flex.sim.render.render_coverage_box` (one sample
+        per pixel, 16-point rims one arm radius apart: the same response to a pose error within
+        0.05 px per outline pixel on the tuning scenes). The render-box misfit in place of the
+        fit's moved the lock statistics by a few frames either way (random scenes 2000-2003:
+        23 -> 26 frames off of 273; default scene: 8 -> 9 of 186), so the fit's stays.
+        """
+        obs = self._obs
+        if obs is None:
             return float("nan")
+        if self.solver is not None:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                return float(self.solver.pixel_misfit(np.asarray(q, dtype=float), obs)) / self.outline_px
         with np.errstate(invalid="ignore", divide="ignore"):
-            return float(self.solver.pixel_misfit(np.asarray(q, dtype=float), self._obs)) / self.outline_px
+            small, (v0, v1, u0, u1) = render_coverage_box(
+                self.scene, np.asarray(q, dtype=float), supersample=1, n_rim=16, step_mm=self.scene.arm.radius
+            )
+        n_obs = self._obs_count
+        if small is None:
+            return n_obs / self.outline_px
+        inside = np.ascontiguousarray(obs[v0:v1, u0:u1]).view(np.uint8)
+        diff = cv2.sumElems(cv2.absdiff(small, inside * np.uint8(255)))[0] / 255.0
+        return (diff + float(n_obs - np.count_nonzero(inside))) / self.outline_px
 
     def _scored(self, m: Measurement) -> Measurement:
         """``m`` with its misfit, its covariance inflated when the misfit is above ``good_misfit``."""
@@ -329,7 +368,7 @@ class TrackingEstimator(FlexEstimator):
         skeleton's starts (the dearest part); the bank tells the basins apart on their misfit.
         """
         if self.solver is None:
-            return [self.as_measurement(self._call_fit(frame, None))]
+            return [self._scored(self.as_measurement(self._call_fit(frame, None)))]
         solver = self.solver
         with np.errstate(invalid="ignore", divide="ignore"):
             starts = solver.grid_starts(sdf, self.cold_starts)
@@ -381,25 +420,19 @@ class TrackingEstimator(FlexEstimator):
         bank = self.bank
         best = bank.best
         direct = self.solver is not None
-        if direct:
-            sdf, reason = self._prepare(frame)
-            if sdf is None:
-                self._usable = False
-                m = Measurement(None, None, reason=reason, result=FlexResult.failed(reason))
-                step = bank.step([m] * len(bank.hyps)) if bank.hyps else bank.skip(m)
-                return step, m.result
-        else:
-            sdf = None
-            if frame.error:
-                m = Measurement(None, None, reason=frame.error, result=FlexResult.failed(frame.error))
-                step = bank.step([m] * len(bank.hyps)) if bank.hyps else bank.skip(m)
-                return step, m.result
+        sdf, reason = self._prepare(frame)
+        if self._obs is None:
+            self._usable = False
+            m = Measurement(None, None, reason=reason, result=FlexResult.failed(reason))
+            step = bank.step([m] * len(bank.hyps)) if bank.hyps else bank.skip(m)
+            return step, m.result
 
         def warm(h) -> Measurement:  # the fit warm-started at h's prediction
             q_pred = h.tracker.predict()[0][: self.d]
-            if not direct:
-                return self.as_measurement(self._call_fit(frame, PCCPose.from_array(q_pred)))
-            m = self._warm(q_pred, sdf)
+            if direct:
+                m = self._warm(q_pred, sdf)
+            else:
+                m = self._scored(self.as_measurement(self._call_fit(frame, PCCPose.from_array(q_pred))))
             if m.z is None and self._obs is not None:  # no measurement: the track pays its prediction's misfit
                 m = Measurement(None, None, m.cost, m.reason, m.result, self.misfit(q_pred))
             return m
@@ -434,8 +467,9 @@ class TrackingEstimator(FlexEstimator):
                         bank.spawn(m)
                         step = bank._prune()
         b = bank.best
-        fr = (b.fits[-1] if b is not None else bank.pre_fits[-1]) or FlexResult.failed(step.reason)
-        return step, fr
+        fr = b.fits[-1] if b is not None else bank.pre_fits[-1]
+        # ``is None``, not falsiness: an ``uncertain`` fit is a measurement, though not ``ok``
+        return step, (FlexResult.failed(step.reason) if fr is None else fr)
 
     def _after_cold(self, *, kept: bool) -> None:
         """Counters after a cold search: one that kept the running track waits twice as long for the next."""
@@ -535,7 +569,7 @@ class TrackingEstimator(FlexEstimator):
         b = self.bank.best
         steps = b.steps if b is not None else self.bank.pre_steps
         fits = [
-            f or FlexResult.failed(s.reason)
+            FlexResult.failed(s.reason) if f is None else f
             for s, f in zip(steps, b.fits if b is not None else self.bank.pre_fits, strict=True)
         ]
         xs, Ps = smooth_states(steps, self.tracker.F, self.tracker.Q)
