@@ -168,3 +168,13 @@ def test_early_exit_by_the_render_on_a_scene_of_another_noise_level():
     full = SkeletonEstimator(scene, early_render=None).estimate(FlexFrame("b", mask=mask))
     assert not full.extras["grid_skipped"]
     np.testing.assert_allclose(np.degrees(res.pose.as_array()), np.degrees(full.pose.as_array()), atol=0.5)
+
+
+def test_hops_restart_every_bend_after_the_first():
+    # on three segments the middle and distal bends trade against each other: both are hopped
+    est3 = SkeletonEstimator(random_scene(1005))
+    q = np.array([0.5, 0.8, -0.7, -0.1, -2.0])
+    moved = {int(np.flatnonzero(np.abs(x - q) > 1e-12)[0]) for x in est3._hops(q)}
+    assert moved == {1, 2}
+    est2 = SkeletonEstimator(SCENE)
+    assert {int(np.flatnonzero(np.abs(x - q[[0, 1, 3, 4]]) > 1e-12)[0]) for x in est2._hops(q[[0, 1, 3, 4]])} == {1}

@@ -123,15 +123,15 @@ class SkeletonEstimator(FlexEstimator):
     ``compiled_render`` [True]: the render check without drawing the pose (:class:`.judge.RenderCheck`).
 
     Fit options (defaults in brackets): ``n_grid`` starts of the global search kept [5], ``max_iter`` [12],
-    ``n_model`` backbone samples [37], ``hops`` distal-bend restarts [(0.4, 0.8)],
+    ``n_model`` backbone samples [37], ``hops`` restarts of each bend after the first [(0.4, 0.8)],
     ``coarse_scale`` [4.0], ``smooth_px`` median filter of the mask [0, off], ``early_cost``
     [25: the closed-form start is fitted alone first and the grid is skipped when that fit's
     cost is at most this, about 0.3 px RMS over the ~150 live edge residuals, the mask's
     quantisation on the default scene; 0 fits every start together], ``early_render`` [0.25: the
     search is also skipped when that fit's render misfit on a clean, whole mask is at most this
-    per outline pixel, the render noise on every scene; None: off], ``xtol`` [1e-5 rad, LM step that counts as
+    per outline pixel, within what right poses reach on clean masks of random scenes; None: off], ``xtol`` [1e-5 rad, LM step that counts as
     converged], ``hop_iter`` and ``hop_coarse_iter`` [as ``max_iter`` and ``coarse_iter``] for
-    the distal-bend restarts. Every start is iterated to the end (``pick_by_render`` [True])
+    the bend restarts. Every start is iterated to the end (``pick_by_render`` [True])
     and, among them and between the closed-form, grid and hop fits, the one whose render fits
     the mask best is kept: the mask pixels it leaves out plus ``missing_weight`` [0.5; 1 on a
     clean mask] times its pixels off the mask (a tube cost is blind to a pose that leaves the
@@ -560,19 +560,21 @@ class SkeletonEstimator(FlexEstimator):
         return self._grid[keep]
 
     def _hops(self, q) -> list:
-        """Restarts from the fit: the distal bend, the weakly observed one (it moves the tip
-        mostly along the line of sight), stepped both ways by each of ``hops``; then the first
+        """Restarts from the fit: each bend after the first, the weakly observed ones (they move
+        the tip mostly along the line of sight, and trade against each other on three
+        segments), stepped both ways by each of ``hops``; then the first
         bend traded against the distal one by each of ``joint_hops`` (the tip stays roughly in
         place)."""
         if not self.hops:
             return []
         n = self.scene.arm.n_segments
         out = []
-        for dq in self.hops:
-            for sign in (1.0, -1.0):
-                x = q.copy()
-                x[n - 1] += sign * dq
-                out.append(x)
+        for j in range(min(1, n - 1), n):
+            for dq in self.hops:
+                for sign in (1.0, -1.0):
+                    x = q.copy()
+                    x[j] += sign * dq
+                    out.append(x)
         for da, db in self.joint_hops:
             for sign in (1.0, -1.0):
                 x = q.copy()
