@@ -25,9 +25,10 @@ $(VENV)/.installed-test: $(PY) setup.cfg pyproject.toml
 demo: $(VENV)/.installed-demo
 	$(VENV)/bin/poseflex bench
 
-# the README's figures are the report's: `poseflex bench --report` on small settings, its PNGs copied
+# the README's figures are the report's: `poseflex bench --report` on small settings, only the parts
+# that draw them (scenes, table4 and markers are text only: `poseflex bench --report DIR` has them), PNGs copied
 FIGURES_DIR := build/report
-FIGURES_ARGS ?= --n 10 --scenes 2
+FIGURES_ARGS ?= --n 10 --only frame,flex,observability,track,cnn,calib
 FIGURES := frame.png cdf_G3.png cdf_G3_plus_occlusion.png observability.png track_timeline.png serial_arm.png calib_uncertainty.png
 figures: $(VENV)/.installed-demo
 	$(VENV)/bin/poseflex bench --report $(FIGURES_DIR) $(FIGURES_ARGS) --no-progress

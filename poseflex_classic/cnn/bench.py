@@ -288,7 +288,9 @@ def plot_protocol(run: dict, path=None, *, axes=None):
     axes[0].yaxis.set_major_formatter(FormatStrFormatter("%g"))
     axes[0].yaxis.set_minor_formatter(NullFormatter())
     axes[0].set(ylabel="MAE, deg (log)", title=f"serial arm: joint errors, {run['n']} frames per experiment")
-    axes[0].legend(fontsize=7)
+    top = np.nanmax([v for vals in rows.values() for v in vals] + [1.0])
+    axes[0].set_ylim(top=top * 40)  # room above the bars for the legend (a log axis)
+    axes[0].legend(fontsize=7, ncol=3, loc="upper left")
     for m, e in errs.items():
         v = np.concatenate([e[k] for k in keys if not k.startswith("random")])
         v = np.sort(np.nan_to_num(v, nan=np.inf))
