@@ -118,3 +118,29 @@ def test_prior_mask_helps_under_water_and_never_overrides_the_image(frames):
     )
     with pytest.raises(ValueError, match="prior"):
         segment_arm(frames[0].image, SCENE, prior=np.zeros((10, 10), bool))
+
+
+# frames of random scenes where an earlier segmenter failed (IoU then -> now): a small arm under
+# bright light whose 64-px colour copy split the tissue instead (0.00 -> 1.00); a small arm with
+# too few pixels in that copy for a class (0.00 -> 0.99); the lit middle of an arm entering from
+# a dark vignetted border set aside as water (blur 0.58 -> 0.97, dark 0.87 -> 1.00); bubbles
+# cutting the arm in two (0.82 -> 0.99)
+@pytest.mark.parametrize(
+    ("scene_seed", "corrupt", "seed", "n", "index", "floor"),
+    [
+        (3000, "bright:0.5", 501, 6, 1, 0.95),
+        (3000, None, 500, 6, 3, 0.95),
+        (6, "blur:0.5", 704, 4, 0, 0.9),
+        (2, "dark:0.5", 302, 4, 1, 0.95),
+        (5, "occlusion:0.5", 603, 4, 3, 0.92),
+    ],
+)
+def test_random_scene_frames_that_once_failed(scene_seed, corrupt, seed, n, index, floor):
+    from itertools import islice
+
+    from poseflex_classic.flex.sim.simulate import simulate_frames
+
+    scene = random_scene(scene_seed)
+    f = next(islice(simulate_frames(scene, group="G3", n=n, seed=seed, corrupt=corrupt), index, None))
+    truth = f.mask if corrupt and corrupt.startswith("blur") else f.clean_mask
+    assert iou(segment_arm(f.image, scene), truth) > floor

@@ -5,23 +5,30 @@ One frame goes through five steps, every size taken from the scene and the image
 1. **Colour model** on a small copy of the image (about 64 px wide): chromaticity
    ``(r, g) = (R, G) / (R + G + B)`` does not change with exposure, so bright and dark frames look
    alike in it. An Otsu split of the redness ``(R - B) / (R + G + B)`` (or the previous frame's
-   model, for a video) labels the pixels; two rounds of a linear discriminant on ``(r, g)``
-   (Fisher's LDA, the threshold where the two classes are equally many sigma away) refine it.
-   A frame whose two classes do not separate has no arm.
+   model, for a video) labels the pixels; with a scene the split is at most half way from the
+   entry's redness to the tissue's (Otsu cuts the tissue in two shades when the arm is small);
+   two rounds of a linear discriminant on ``(r, g)`` (Fisher's LDA towards the entry disc's mean
+   colour, the threshold where the two classes are equally many sigma away) refine it. A frame
+   whose two classes do not separate has no arm; a small arm gets a second try on a copy twice
+   as fine.
 2. **Per-pixel score** (on a half-size copy where the thinnest part keeps 3 px of radius; the
    boundary is refined at full resolution at the end): the discriminant ``w . (r, g) - c``
    times ``R + G + B`` is linear in RGB, so one ``cv2.transform`` and one blur give the
    per-pixel score; metal is where it is negative, and black (vignetted) pixels are never metal.
 3. **Bright neutral pixels** (specular highlights, bubbles, the water veil) are set aside: they
-   are grey like the metal but much brighter than the metal's median level. A pixel brighter
+   are grey like the metal but much brighter than the metal's median level, scaled by the light
+   where they lie (the tissue's smoothed brightness there over where the level was taken: the
+   vignetted border is darker than the middle of the view). A pixel brighter
    than any blend of metal and tissue can be (the 90th percentile of either class's brightness)
    is metal only if it is clearly grey: the pinkish fringe of a veil over tissue is not.
 4. **The arm** is the component of the metal pixels where the arm enters the image
    (:func:`~poseflex_classic.flex.segment.arm_entry`), after an opening that cuts bubble rims
    and thin bridges.
 5. **Highlights and bubbles over the arm** come back: each set-aside component whose rim lies
-   mostly on clearly metal arm pixels is the arm showing through; holes are filled. A veil
-   lying mostly on tissue (or on its own fringe) stays out.
+   mostly on clearly metal arm pixels is the arm showing through, and one touching the arm
+   whose rim lies mostly on clearly metal pixels of the arm and other big metal pieces joins
+   those pieces (a bubble cutting the arm in two); holes are filled. A veil lying mostly on
+   tissue (or on its own fringe) stays out.
 
 Rotational blur needs nothing special: the score is linear in the colours, so a blurred edge
 crosses zero where the arm covers about half the pixel, as the blurred mask does.
