@@ -2,12 +2,18 @@
 
 ``speed``: ``--inputs`` datasets of ``--frames`` G3 frames each (different seeds), one method,
 wall time of one process against a local Dask cluster of ``--workers`` processes, ``--pairs``
-times in turn (who goes first alternates; the machine may be shared, so each pair's ratio and the
-median count, with the load average). Each one-process run builds its estimator afresh (from the
-disk cache, as a new process would); each Dask run gets a fresh cluster, whose start is timed
-apart. The CPU time of the process, or of all workers, is printed beside the wall time. The
-per-worker set-up -- imports and the estimator, once per worker -- is timed on a fresh cluster.
-The outputs are compared byte for byte.
+times in turn (who goes first alternates; each pair's ratio and the median count). The one
+process is a fresh interpreter, as a user starts it (imports and the estimator's set-up inside,
+the interpreter's start outside); each Dask run gets a fresh cluster, whose start is timed apart.
+
+The machine may be shared. Under the kernel's autogroup scheduling each session gets an equal
+share of the cores, so while other sessions are busy two processes of this one get no more CPU
+than one: before each pair, the cores that 1 and 2 spinning processes get are printed
+(:func:`cores_here`), and beside each wall time the CPU time (user+sys) of every process. The
+CPU-bound estimate is the speed-up if each worker had a core of its own: the one process's CPU
+time over the busiest worker's plus its share of the client's (client, scheduler and nannies).
+The per-worker set-up (imports, the estimator, the first frame's compiled kernels) is timed on
+a fresh cluster. The outputs are compared byte for byte.
 
 ``memory``: one dataset whose ``--frames`` frames all link to one mask file (``--empty``: an
 all-background mask, so each frame is only read and answered ``empty-mask``, to reach many
@@ -21,6 +27,7 @@ Python memory (tracemalloc) and its resident set size, for each size given.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import resource
 import shutil
@@ -30,7 +37,7 @@ import time
 import tracemalloc
 from pathlib import Path
 
-from poseflex_classic.batch import Job, run_batch
+from poseflex_classic.batch import Job, local_cluster, run_batch
 from poseflex_classic.cli import main
 
 
@@ -45,54 +52,98 @@ def make_inputs(root: Path, k: int, n: int) -> list[Path]:
 
 
 def cluster(n):
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
     t0 = time.perf_counter()
-    c = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None)
+    c = local_cluster(n)  # as ``--workers N`` starts it
     client = Client(c)
     client.wait_for_workers(n)
     return c, client, time.perf_counter() - t0
 
 
 def _cpu_seconds() -> float:
-    """This process's user and system CPU time."""
+    """This process's user and system CPU time (all its threads)."""
     r = resource.getrusage(resource.RUSAGE_SELF)
     return r.ru_utime + r.ru_stime
 
 
-def _setup_probe(job) -> float:
-    """On a fresh worker: seconds to import the estimator's code and build it (the set-up)."""
-    t0 = time.perf_counter()
-    from poseflex_classic import batch
+def _spin(seconds: float) -> None:
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        sum(range(1000))
 
-    _, scene = batch._flex_source(job)
-    batch._build(job, scene)
-    return time.perf_counter() - t0
+
+def cores_here(n: int, seconds: float = 2.0) -> float:
+    """CPU cores that ``n`` spinning processes of this session get now (CPU seconds / wall).
+
+    On a shared machine with the kernel's autogroup scheduling each session gets an equal share
+    of the cores: while other sessions are busy, two processes of this one get no more CPU than
+    one, and no parallel speed-up can show in wall time.
+    """
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    ps = [ctx.Process(target=_spin, args=(seconds,)) for _ in range(n)]
+    for p in ps:
+        p.start()
+    for p in ps:
+        p.join()
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return (after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime) / wall
+
+
+def _setup_probe(job) -> tuple[float, float]:
+    """On a fresh worker: wall and CPU seconds to import the estimator's code, build it and
+    estimate its first frame (numba loads its cached kernels then), less a second frame's time."""
+    from poseflex_classic import batch
+    from poseflex_classic.batch import Task
+
+    c0, t0 = _cpu_seconds(), time.perf_counter()
+    batch.run_task(job, Task(0, 0, 1, 1))
+    c1, t1 = _cpu_seconds(), time.perf_counter()
+    batch.run_task(job, Task(0, 1, 2, 1))
+    c2, t2 = _cpu_seconds(), time.perf_counter()
+    return (t1 - t0) - (t2 - t1), (c1 - c0) - (c2 - c1)
+
+
+def _serial_child(paths: list[str], method: str, out: str) -> None:
+    """In a fresh process: the batch without workers, its wall and CPU seconds on stdout."""
+    jobs = [Job("flex", p, method) for p in paths]
+    c0, t0 = _cpu_seconds(), time.perf_counter()
+    run_batch(jobs, out)
+    print(json.dumps({"wall": time.perf_counter() - t0, "cpu": _cpu_seconds() - c0}))
 
 
 def _serial(jobs, out):
-    """One process, as ``estimate flex ... --out-dir`` without workers; its set-up inside."""
-    from poseflex_classic import batch
+    """One process as a user starts it (a fresh interpreter: imports and set-up inside; the
+    interpreter's start outside, as the cluster's start is outside the Dask run)."""
+    import subprocess
+    import sys
 
-    batch._estimator.cache_clear()  # each run builds its estimator (from the disk cache), as a new process would
-    c0, t0 = _cpu_seconds(), time.perf_counter()
-    run_batch(jobs, out)
-    return time.perf_counter() - t0, _cpu_seconds() - c0
+    cmd = [sys.executable, __file__, "_serial", "--method", jobs[0].method, "--out", str(out), *(j.path for j in jobs)]
+    r = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    got = json.loads(r.stdout.strip().splitlines()[-1])
+    return got["wall"], got["cpu"]
 
 
 def _dask(jobs, out, workers):
-    """A fresh local cluster (its start timed apart); wall time of the batch, the workers' CPU."""
+    """A fresh local cluster (its start timed apart): wall time of the batch, the CPU time of
+    each worker process, and of this process (client, scheduler and nannies)."""
     c, client, start = cluster(workers)
     try:
-        c0 = sum(client.run(_cpu_seconds).values())
+        c0, h0 = client.run(_cpu_seconds), _cpu_seconds()
         t0 = time.perf_counter()
         run_batch(jobs, out, client=client)
         wall = time.perf_counter() - t0
-        cpu = sum(client.run(_cpu_seconds).values()) - c0
+        here = _cpu_seconds() - h0
+        c1 = client.run(_cpu_seconds)
     finally:
         client.close()
         c.close()
-    return wall, cpu, start
+    return wall, [c1[w] - c0[w] for w in c1 if w in c0], here, start
 
 
 def speed(args) -> None:
@@ -100,13 +151,16 @@ def speed(args) -> None:
     inputs = make_inputs(root, args.inputs, args.frames)
     jobs = [Job("flex", str(d), args.method) for d in inputs]
     frames = args.inputs * args.frames
-    run_batch(jobs[:1], root / "warm")  # imports, the disk cache of the scene's set-up
+    _serial(jobs[:1], root / "warm")  # the disk caches of the scene's set-up (compiled model, kernels)
     print(f"method {args.method}, {args.inputs} inputs x {args.frames} frames = {frames} frames, {os.cpu_count()} cores; "
           f"{args.pairs} pairs, one process and {args.workers} Dask workers in turn")
-    print(" pair   load  one process (CPU)    Dask workers (CPU)   cluster start  speed-up")
-    ratios, d_walls, same = [], [], True
+    print("(cores: what 1 and 2 spinning processes of this session get just before the pair; "
+          "CPU: user+sys; Dask CPU: the busiest worker / all workers / client+scheduler+nannies)")
+    print(" pair  load  cores 1/2   one process wall (CPU)   Dask wall (CPU busiest / all / client)  speed-up  CPU-bound")
+    rows, same = [], True
     for k in range(args.pairs):
         load = os.getloadavg()[0]
+        spin = (cores_here(1), cores_here(2))
         order = ("serial", "dask") if k % 2 == 0 else ("dask", "serial")  # alternate who goes first
         got = {}
         for what in order:
@@ -114,27 +168,33 @@ def speed(args) -> None:
                 got[what] = _serial(jobs, root / "serial")
             else:
                 got[what] = _dask(jobs, root / "dask", args.workers)
-        (s_wall, s_cpu), (d_wall, d_cpu, start) = got["serial"], got["dask"]
-        ratios.append(s_wall / d_wall)
-        d_walls.append(d_wall)
+        (s_wall, s_cpu), (d_wall, d_cpus, d_here, start) = got["serial"], got["dask"]
+        # wall time if each worker had a core of its own: the busiest worker's CPU time, plus its
+        # share of the client's (on a machine of as many cores as workers)
+        bound = s_cpu / (max(d_cpus) + d_here / args.workers)
+        rows.append((s_wall / d_wall, bound, s_cpu, sum(d_cpus) + d_here, d_wall, start))
         same &= all(
             (root / "serial" / f"{d.name}.csv").read_bytes() == (root / "dask" / f"{d.name}.csv").read_bytes() for d in inputs
         )
-        print(f" {k + 1:4d} {load:6.1f}  {s_wall:6.1f} s ({s_cpu:5.1f} s)  {d_wall:6.1f} s ({d_cpu:5.1f} s)"
-              f"  {start:10.1f} s  {s_wall / d_wall:7.2f} x")
-    print(f"median speed-up:      {statistics.median(ratios):.2f} x (min {min(ratios):.2f}, max {max(ratios):.2f}); "
-          f"load average now {os.getloadavg()[0]:.1f}")
-    # the per-scene set-up on a fresh worker: imports and the estimator (from the disk cache)
+        print(f" {k + 1:4d} {load:5.1f}  {spin[0]:4.2f}/{spin[1]:4.2f}  {s_wall:10.1f} s ({s_cpu:5.1f} s)"
+              f"  {d_wall:10.1f} s ({max(d_cpus):5.1f} / {sum(d_cpus):5.1f} / {d_here:4.1f} s)"
+              f"  {s_wall / d_wall:7.2f} x  {bound:7.2f} x", flush=True)
+    med = [statistics.median(r[i] for r in rows) for i in range(6)]
+    print(f"median speed-up:      {med[0]:.2f} x wall (min {min(r[0] for r in rows):.2f}, max {max(r[0] for r in rows):.2f}); "
+          f"{med[1]:.2f} x CPU-bound estimate; load average now {os.getloadavg()[0]:.1f}")
+    print(f"CPU per frame:        one process {1000 * med[2] / frames:.0f} ms, Dask (all processes) {1000 * med[3] / frames:.0f} ms "
+          f"(x {med[3] / med[2]:.2f}); cluster start {med[5]:.1f} s apart")
+    # the per-worker set-up on a fresh cluster: imports, the estimator, the first frame's kernels
     c, client, _ = cluster(args.workers)
     try:
-        setup = client.run(_setup_probe, jobs[0])
+        setup = list(client.run(_setup_probe, jobs[0]).values())
     finally:
         client.close()
         c.close()
-    mean = statistics.mean(setup.values())
-    share = 100 * mean / statistics.median(d_walls)
-    print(f"per-worker set-up:    {mean:.1f} s (imports and the estimator, each fresh worker at once), "
-          f"{share:.0f} % of the median Dask run")
+    wall = statistics.mean(w for w, _ in setup)
+    cpu = statistics.mean(c for _, c in setup)
+    print(f"per-worker set-up:    {wall:.1f} s wall, {cpu:.1f} s CPU (imports, estimator, first frame's kernels; each fresh "
+          f"worker at once), {100 * wall / med[4]:.0f} % of the median Dask run")
     print(f"outputs identical:    {same}")
     if not args.data:
         shutil.rmtree(root)
@@ -186,6 +246,11 @@ def run() -> None:
     s.add_argument("--data", default=None, help="keep the datasets in this folder")
     s.add_argument("--pairs", type=int, default=3, help="one-process and Dask runs, in turn")
     s.set_defaults(func=speed)
+    c = sub.add_parser("_serial", help="(internal) the one-process run of speed, in a fresh process")
+    c.add_argument("paths", nargs="+")
+    c.add_argument("--method", default="fit")
+    c.add_argument("--out", required=True)
+    c.set_defaults(func=lambda a: _serial_child(a.paths, a.method, a.out))
     m = sub.add_parser("memory")
     m.add_argument("--frames", type=int, nargs="+", default=[1000, 20000])
     m.add_argument("--method", default="skeleton")

@@ -38,13 +38,23 @@ from pathlib import Path
 from ._version import __version__
 from .errors import InputError, UsageError
 
-__all__ = ["BatchReport", "Job", "plan_job", "run_batch", "run_task"]
+__all__ = ["BatchReport", "Job", "local_cluster", "plan_job", "run_batch", "run_task"]
 
 #: frames per task of a per-frame method (a task of a cold fit lasts about a second)
 CHUNK_FRAMES = 25
 #: tasks per video at most: a task decodes (grabs) every frame before its range, so a video of
-#: ``n`` frames in ``k`` tasks reads about ``n k / 2`` frames more than once through
+#: ``n`` frames in ``k`` tasks grabs about ``n (k - 1) / 2`` frames more than one read through
+#: (a 640x480 grab costs 0.4-0.5 ms of CPU, a fit ~40 ms: 8 tasks add ~4 %)
 VIDEO_TASKS = 8
+#: Dask settings of :func:`local_cluster`: no statistical profiler in the workers (it samples
+#: every 10 ms), the event loops' tick and system monitor at 1 s and 2 s (20 ms and 0.5 s by
+#: default). Idle, they cut the workers' CPU from ~19 to ~5 ms per second and the client's
+#: (scheduler, nannies) from ~28 to ~12; over a fit batch, the CPU of the whole cluster by ~15 %.
+QUIET_DASK = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "2s",
+}
 
 
 @dataclass(frozen=True)
@@ -280,6 +290,31 @@ def _split(text: str) -> tuple[str, str]:
 
 
 # --------------------------------------------------------------------------- the client
+
+
+def local_cluster(workers: int):
+    """A local Dask cluster of ``workers`` one-thread processes, as ``--workers N`` starts.
+
+    No dashboard; the scheduler's HTTP server on a free loopback port (another cluster on the
+    machine may hold Dask's default 8787); :data:`QUIET_DASK` for the scheduler, the nannies
+    and the workers, also a worker restarted after a loss (each nanny gets its own deep copy of
+    the settings: it keeps only a shallow one of Dask's, which the end of
+    ``dask.config.set`` would take back). Close it after use.
+    """
+    import copy
+
+    import dask
+    from distributed import LocalCluster
+
+    with dask.config.set(QUIET_DASK):
+        return LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+            config=copy.deepcopy(dask.config.config),
+        )
 
 
 class _Writer:

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from poseflex_classic.batch import Job, plan_job, run_batch
+from poseflex_classic.batch import QUIET_DASK, Job, local_cluster, plan_job, run_batch
 from poseflex_classic.cli import main
 from poseflex_classic.flex.eval.pipeline import estimate_dataset
 
@@ -39,14 +39,10 @@ def client():
 
     # a loaded 2-core machine can take long to start two worker processes
     with dask.config.set({"distributed.comm.timeouts.connect": "90s"}):
-        # no dashboard, and the scheduler's HTTP server on a free port: the default 8787 may be
-        # another cluster's (pytest -n 2 starts one per process), a warning that fails the test
-        kw = dict(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
-                  scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
         try:
-            cluster = distributed.LocalCluster(**kw)
+            cluster = local_cluster(2)
         except RuntimeError:  # one more try: a start that timed out is not what these tests check
-            cluster = distributed.LocalCluster(**kw)
+            cluster = local_cluster(2)
     c = distributed.Client(cluster)
     yield c
     c.close()
@@ -109,6 +105,11 @@ def test_serial_batch_equals_one_by_one(inputs, expected, tmp_path):
 
 @pytest.mark.slow
 def test_cluster_batch_equals_one_by_one(inputs, expected, client, tmp_path):
+    import dask
+
+    # the local cluster's workers run with its quiet settings (no profiler, slow ticks)
+    settings = client.run(lambda: {k: dask.config.get(k) for k in QUIET_DASK})
+    assert len(settings) == 2 and all(s == QUIET_DASK for s in settings.values())
     report = run_batch(_jobs(inputs), tmp_path, client=client, chunk=2, window=3)
     assert not report.failed
     for name, text in expected.items():
@@ -129,6 +130,10 @@ def test_a_worker_killed_mid_run_loses_no_frame_and_changes_no_value(inputs, exp
     report = run_batch(_jobs(inputs), tmp_path, client=client, chunk=1, window=4, on_result=kill_one)
     assert killed and not report.failed
     assert killed[0] not in client.run(os.getpid).values()  # that process is gone
+    import dask
+
+    settings = client.run(lambda: {k: dask.config.get(k) for k in QUIET_DASK})  # a restarted worker's too
+    assert all(s == QUIET_DASK for s in settings.values())
     for name, text in expected.items():
         assert (tmp_path / f"{name}.csv").read_text() == text
 
