@@ -112,8 +112,8 @@ class SkeletonEstimator(FlexEstimator):
 
     Global search (``search`` ["chain"]): :class:`.chain.ChainSearch`, a beam search along the
     arm's chain over the joint limits (``chain_step`` [0.1 rad] for the first bend, yaw and roll,
-    ``chain_bend_step`` [0.2] for later bends, ``chain_beam`` [200] partial chains kept, image
-    samples outside the view cost ``chain_out`` [2] radii after the chain entered the view and
+    ``chain_bend_step`` [0.2] for later bends, ``chain_beam`` [None: 100 per bend after the
+    first] partial chains kept, image samples outside the view cost ``chain_out`` [2] radii after the chain entered the view and
     ``chain_pre`` [2] before), scored against the mask's skeleton curve and depth; its
     ``n_grid`` best start the tube fit. On a damaged mask (rough outline, or pieces cut off by
     an occluder) the curve's far end is no tip and the ``grid_damaged`` [5] best poses of the
@@ -197,7 +197,7 @@ class SkeletonEstimator(FlexEstimator):
         "joint_hops": (),
         "search": "chain",
         "chain_step": 0.1,
-        "chain_beam": 200,
+        "chain_beam": None,
         "chain_out": 2.0,
         "chain_pre": 2.0,
         "chain_bend_step": 0.2,
@@ -264,8 +264,9 @@ class SkeletonEstimator(FlexEstimator):
             raise ValueError(f"search must be 'chain' or 'grid', got {self.search!r}")
         self._chain = None
         if self.search == "chain":
+            beam = 100 * max(scene.arm.n_segments - 1, 1)
             self._chain = ChainSearch(
-                scene, sc.radius_px, step=float(o["chain_step"]), beam=int(o["chain_beam"]),
+                scene, sc.radius_px, step=float(o["chain_step"]), beam=int(o["chain_beam"] or beam),
                 out_cost=float(o["chain_out"]), pre_cost=float(o["chain_pre"]), bend_step=o["chain_bend_step"],
             )  # fmt: skip
         self.T_robot_cam = invert_transform(scene.T_cam_robot)
