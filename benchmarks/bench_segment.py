@@ -10,8 +10,9 @@ strength 0.5, with the renderer's varied looks. The IoU is against the exact mas
 the blurred mask; under water and bubbles the whole arm, which shows through them); "with the
 scene" is :func:`segment_image` given the scene, "image only" is ``segment_arm(image)``, what an
 estimator's one input check calls today. Settings were chosen on the default scene's poses with
-seeds 0-60 and random scenes 0-5; report on other seeds (scene seeds from 2000, frame seeds
-from 500). Speed is CPU time (``time.process_time``) per 640x480 frame of the default scene with
+seeds 0-60 and random scenes 0-9; report on other seeds (scene seeds from 2000, frame seeds
+from 500; the issue-18 figures: ``--n 6 --scenes 5 --scene-seed 3000`` and ``--scenes 8
+--scene-seed 4000``). Speed is CPU time (``time.process_time``) per 640x480 frame of the default scene with
 OpenCV on one thread. Not run by the tests.
 """
 
