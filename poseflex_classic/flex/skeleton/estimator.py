@@ -99,7 +99,8 @@ class SkeletonEstimator(FlexEstimator):
     sigma exceeds ``max_bend_std`` [3 deg; applied to every parameter]; ``ok``: neither.
     On a clean mask (its outline's roughness, the pixels a 3x3 median flips per outline pixel,
     below ``rough_clean`` [0.006]) the limits are ``clean_excess_px`` [0.75] and
-    ``clean_missing_ok_px`` [0.5]. Thresholds calibrated on random scenes 1000-1007 with clean,
+    ``clean_missing_ok_px`` [0.5], and both counts together beyond ``clean_misfit_px`` [0.45] on
+    a whole clean mask are ``poor-fit``. Thresholds calibrated on random scenes 1000-1007 with clean,
     ``mask-noise:0.5`` and ``occlusion:0.5`` masks: the true pose's first count stayed below
     1.15, its second below 32 (occluded) and 0.25 (clean); roughness 0.000-0.004 clean,
     0.014-0.06 noisy, 0.007-0.07 occluded. Without a pose: ``bad-frame: <name>: <problem>`` (no mask nor image, or a
@@ -185,6 +186,7 @@ class SkeletonEstimator(FlexEstimator):
         "missing_ok_px": 5.0,
         "rough_clean": 0.006,
         "clean_excess_px": 0.75,
+        "clean_misfit_px": 0.45,
         "clean_missing_ok_px": 0.5,
         "noise_ratio": 1.5,
         "missing_weight": 0.5,
@@ -244,6 +246,7 @@ class SkeletonEstimator(FlexEstimator):
         self.missing_ok_px = float(o["missing_ok_px"])
         self.rough_clean = float(o["rough_clean"])
         self.clean_excess_px = float(o["clean_excess_px"])
+        self.clean_misfit_px = float(o["clean_misfit_px"])
         self.clean_missing_ok_px = float(o["clean_missing_ok_px"])
         self.noise_ratio = float(o["noise_ratio"])
         self.missing_weight = float(o["missing_weight"])
@@ -637,7 +640,11 @@ class SkeletonEstimator(FlexEstimator):
             # it as well (the search has no skeleton to go by), so every parameter is a guess
             span = np.r_[np.full(n, 2.0 * arm.bend_limit), 2.0 * arm.yaw_limit, 2.0 * np.pi]
             std = np.maximum(std, span / np.sqrt(12.0))
-        if excess_px > (self.clean_excess_px if clean else self.excess_px) or missing_px > self.missing_px:
+        # a clean, whole mask: a right pose's render differs from it by the render's own noise
+        # (both counts together up to 0.30 per outline pixel on random scenes 2000-2003, 0.38
+        # on the default scene's supersampled masks); more is a pose the search got wrong
+        beyond = clean and extras.get("n_pieces", 1) == 1 and excess_px + missing_px > self.clean_misfit_px
+        if excess_px > (self.clean_excess_px if clean else self.excess_px) or missing_px > self.missing_px or beyond:
             status = POOR_FIT
         elif not np.max(std) <= self.max_bend_std:
             status = UNCERTAIN
