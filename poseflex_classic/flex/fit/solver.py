@@ -962,7 +962,8 @@ class SilhouetteSolver:
         FitSolution
             The pick; ``misfit`` is set when the rendered masks decided it.
 
-        The search (grid, extra starts, rescans, escalation) was tuned on the unsmoothed image,
+        The search (grid, extra starts, rescans, escalation, then the hops along the pick's
+        weakest directions, :meth:`_hop`, on every frame) was tuned on the unsmoothed image,
         and smoothing changes which basins its short runs reach; the final solve from its pick
         on the smoothed image (:func:`~poseflex_classic.flex.mask.smooth_distance`, the mask's box
         grown by ``pad_px``) takes the pose to the bottom of its valley. That solve also carries
@@ -970,7 +971,7 @@ class SilhouetteSolver:
         as it is.
         """
         sdf = self.distance_image(obs) if sdf is None else sdf
-        pick = self._cold(sdf, obs, extra_starts or list)
+        pick = self._hop_select(self._cold(sdf, obs, extra_starts or list), sdf, obs)
         found = _mask_box(obs, 0)
         if found is None or (self.sdf_smooth_px <= 0 and self.bend_prior <= 0):
             return pick
@@ -1035,7 +1036,7 @@ class SilhouetteSolver:
             gross = self.far_misfit(pick.q, obs, sdf, band) > 0.25 * poor
             cands = [pick, *extra, *self._rescan_bends(best, sdf)]
             pick = self._select(cands, obs, ratio=np.inf if gross else None)
-        return self._hop_select(pick, sdf, obs)
+        return pick
 
     def _hop_select(self, pick: FitSolution, sdf, obs) -> FitSolution:
         """``pick``, or a solution of another valley along its weakest directions (:meth:`_hop`)
