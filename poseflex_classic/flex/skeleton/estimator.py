@@ -371,7 +371,8 @@ class SkeletonEstimator(FlexEstimator):
         """A stand-in for the skeleton path of a mask too short for one (None when the mask is
         smaller than an arm piece): from the root end (the short path's, else the middle of the
         mask's pixels on the image border, else its deepest point) through the mask's deepest
-        point (its distance transform's maximum) to where that line leaves the mask."""
+        point (its distance transform's maximum, the image border counting as the mask's edge) to
+        where that line leaves the mask."""
         if mask.sum() < self.min_piece_px:
             return None
         H, W = mask.shape
@@ -399,10 +400,10 @@ class SkeletonEstimator(FlexEstimator):
         ok = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
         ok &= np.cumprod(ok & mask[np.clip(vi, 0, H - 1), np.clip(ui, 0, W - 1)]).astype(bool)
         end = line[ok][-1] if ok.any() else c
-        n = max(int(np.ceil(np.linalg.norm(end - r))), 8)
-        uv = r + np.linspace(0.0, 1.0, n)[:, None] * (end - r)
         if np.linalg.norm(end - r) < 2.0:
             return None
+        n = max(int(np.ceil(np.linalg.norm(end - r))), 8)
+        uv = r + np.linspace(0.0, 1.0, n)[:, None] * (end - r)
         tip_out = bool(end[0] <= 1 or end[1] <= 1 or end[0] >= W - 2 or end[1] >= H - 2)
         return SkeletonPath(uv, on_border, tip_out, 1, n)
 
