@@ -697,7 +697,9 @@ def suggest_next_view(
     tilts about x and y, spin about the optical axis, within limits, the whole board inside the
     image). A candidate must keep the board inside the image even where the current lens is off
     by ``margin_sigma`` sigma at the board's outline: a chessboard that leaves the image is not
-    detected.
+    detected. Its outline must also stay within the radius up to which the current lens model
+    does not fold back (``Camera.max_valid_radius``): beyond it the model draws the board inside
+    the image where it is outside (a poor start's estimate can fold inside the image).
 
     1. Candidates: the board's centre aimed at each of ``positions = (cols, rows)`` pixels spread
        over the image, at each ``fill`` (board width over image width, which sets the distance),
@@ -706,7 +708,9 @@ def suggest_next_view(
        :func:`predicted_max_sigma`), on the coarser ``search_grid``, which spans the image widened
        by ``overscan`` of its size on each side: the largest sigma sits in the image corners,
        whose rays move when the lens is solved again with the new view (the 5 % and the 1-sigma
-       margin were chosen on strong-distortion trials, seeds 3000-3011 of the benchmark).
+       margin were chosen on strong-distortion trials, seeds 3000-3011 of the benchmark, and
+       checked again on seeds 3000-3039: 0 %, 10 % overscan and a 0.5 or 2-sigma margin did no
+       better).
     2. The best ``refine`` candidates with different aim pixels are polished by Nelder-Mead
        (scipy, bounded to the placeable space) over the continuous pose: aim pixel, fill, the two
        tilts and the spin.
@@ -735,13 +739,20 @@ def suggest_next_view(
     outline = _squares_outline(board)
     w, h = camera.size
 
+    r_valid = camera.max_valid_radius()
+
     def slack(poses) -> np.ndarray:
-        # the board must stay inside the image even where the lens is off by margin_sigma sigma
-        c = np.concatenate([project_points(camera, outline, T) for T in poses])
-        with np.errstate(invalid="ignore"):
+        # the board must stay inside the image even where the lens is off by margin_sigma sigma,
+        # and its outline within the radius where the lens model does not fold back (beyond it
+        # the model puts points inside the image that are outside)
+        pc = np.concatenate([outline @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3] for T in poses])
+        c = project_points(camera, pc)
+        with np.errstate(invalid="ignore", divide="ignore"):
             reach = margin_sigma * _largest_sigma(projection_covariance(camera, cov, c))
+            folded = ~(np.linalg.norm(pc[:, :2] / pc[:, 2:], axis=1) <= r_valid) | (pc[:, 2] <= 0)
         edge = np.minimum.reduce([c[:, 0], c[:, 1], w - 1 - c[:, 0], h - 1 - c[:, 1]])
-        return (edge - np.where(np.isfinite(reach), reach, 1e6) - 2.0).reshape(len(poses), -1)
+        sl = edge - np.where(np.isfinite(reach), reach, 1e6) - 2.0
+        return np.where(folded | np.isnan(sl), -1e6, sl).reshape(len(poses), -1)
 
     safe = np.all(slack(cands) > 0, axis=1)
     if safe.any():

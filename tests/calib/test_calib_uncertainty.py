@@ -111,6 +111,20 @@ def test_the_suggested_view_beats_random_views_and_helps_for_real(poses):
     assert got < min(after(T, 20 + i) for i, T in enumerate(random_views))
 
 
+def test_the_suggested_board_stays_where_the_lens_model_does_not_fold_back():
+    """Six centred views: the estimated polynomial folds back inside the image, so a board
+    beyond its valid radius would be drawn inside the image while it is outside."""
+    from calib._render import _squares_outline
+
+    start = random_board_poses(STRONG, BOARD, 6, rng=22, tilt=0.5, fill=0.45, spread=0.35)
+    cal = calibrate(_detections(STRONG, BOARD, start, 0.1, rng=1022), BOARD)
+    assert not np.all(np.isfinite(calib.projection_uncertainty(cal).sigma_px))  # folds in the image
+    T = calib.suggest_next_view(cal).T_cam_board
+    pc = _squares_outline(BOARD) @ T[:3, :3].T + T[:3, 3]
+    assert np.linalg.norm(pc[:, :2] / pc[:, 2:], axis=1).max() <= cal.camera.max_valid_radius()
+    assert board_inside(STRONG, BOARD, T, margin_px=0.0)
+
+
 def test_batched_prediction_is_the_one_by_one_covariance_update(poses):
     import cv2
 
