@@ -122,12 +122,16 @@ def _load_model(weights):
     path = shipped_weights() if weights is None else weights
     model = CNNModel.load(path)
     c, tr = model.config, model.config["train"]
-    cnn_from = c.get("cnn_from") or c
+    cnn_from = c
+    while cnn_from.get("cnn_from"):  # MLPs refitted (perhaps more than once): the CNNs' own training
+        cnn_from = cnn_from["cnn_from"]
+    ct = cnn_from["train"]
+    n_cnn = cnn_from.get("images_cnn", cnn_from["images"])
     line = (
-        f"model: {'the shipped weights' if weights is None else path} ({c['images']} rendered frames, CNN "
-        f"{cnn_from['train']['epochs']} epochs {cnn_from['train']['optimizer'].upper()} lr {cnn_from['train']['lr']} "
-        f"batch {cnn_from['train']['batch']}{', augmented' if cnn_from['train'].get('augment') else ''}; "
-        f"MLP {tr['mlp_epochs']} epochs lr {tr['mlp_lr']} batch {tr['mlp_batch']}; loaded in "
+        f"model: {'the shipped weights' if weights is None else path} (CNN: {n_cnn} rendered frames, "
+        f"{ct['epochs']} epochs {ct['optimizer'].upper()} lr {ct['lr']} batch {ct['batch']}"
+        f"{', augmented' if ct.get('augment') else ''}; MLP: {c.get('images_mlp', c['images'])} frames, "
+        f"{tr['mlp_epochs']} epochs lr {tr['mlp_lr']} batch {tr['mlp_batch']}; loaded in "
         f"{time.perf_counter() - t0:.2f} s)"
     )
     return model, line
