@@ -132,18 +132,30 @@ def _serial(jobs, out):
 def _dask(jobs, out, workers):
     """A fresh local cluster (its start timed apart): wall time of the batch, the CPU time of
     each worker process, and of this process (client, scheduler and nannies)."""
+    from distributed import get_task_stream
+
     c, client, start = cluster(workers)
     try:
         c0, h0 = client.run(_cpu_seconds), _cpu_seconds()
         t0 = time.perf_counter()
-        run_batch(jobs, out, client=client)
+        with get_task_stream(client) as stream:
+            run_batch(jobs, out, client=client)
         wall = time.perf_counter() - t0
         here = _cpu_seconds() - h0
         c1 = client.run(_cpu_seconds)
     finally:
         client.close()
         c.close()
-    return wall, [c1[w] - c0[w] for w in c1 if w in c0], here, start
+    return wall, [c1[w] - c0[w] for w in c1 if w in c0], here, start, _tail(stream.data)
+
+
+def _tail(stream) -> float:
+    """Seconds between the first worker's last task ending and the last worker's (one idles)."""
+    ends: dict[str, float] = {}
+    for t in stream:
+        stop = max(s["stop"] for s in t["startstops"] if s["action"] == "compute")
+        ends[t["worker"]] = max(ends.get(t["worker"], stop), stop)
+    return max(ends.values()) - min(ends.values()) if len(ends) > 1 else 0.0
 
 
 def speed(args) -> None:
@@ -155,8 +167,9 @@ def speed(args) -> None:
     print(f"method {args.method}, {args.inputs} inputs x {args.frames} frames = {frames} frames, {os.cpu_count()} cores; "
           f"{args.pairs} pairs, one process and {args.workers} Dask workers in turn")
     print("(cores: what 1 and 2 spinning processes of this session get just before the pair; "
-          "CPU: user+sys; Dask CPU: the busiest worker / all workers / client+scheduler+nannies)")
-    print(" pair  load  cores 1/2   one process wall (CPU)   Dask wall (CPU busiest / all / client)  speed-up  CPU-bound")
+          "CPU: user+sys; Dask CPU: the busiest worker / all workers / client+scheduler+nannies; "
+          "tail: one worker idle at the end)")
+    print(" pair  load  cores 1/2   one process wall (CPU)   Dask wall (CPU busiest / all / client)   tail  speed-up  CPU-bound")
     rows, same = [], True
     for k in range(args.pairs):
         load = os.getloadavg()[0]
@@ -168,7 +181,7 @@ def speed(args) -> None:
                 got[what] = _serial(jobs, root / "serial")
             else:
                 got[what] = _dask(jobs, root / "dask", args.workers)
-        (s_wall, s_cpu), (d_wall, d_cpus, d_here, start) = got["serial"], got["dask"]
+        (s_wall, s_cpu), (d_wall, d_cpus, d_here, start, tail) = got["serial"], got["dask"]
         # wall time if each worker had a core of its own: the busiest worker's CPU time, plus its
         # share of the client's (on a machine of as many cores as workers)
         bound = s_cpu / (max(d_cpus) + d_here / args.workers)
@@ -177,7 +190,7 @@ def speed(args) -> None:
             (root / "serial" / f"{d.name}.csv").read_bytes() == (root / "dask" / f"{d.name}.csv").read_bytes() for d in inputs
         )
         print(f" {k + 1:4d} {load:5.1f}  {spin[0]:4.2f}/{spin[1]:4.2f}  {s_wall:10.1f} s ({s_cpu:5.1f} s)"
-              f"  {d_wall:10.1f} s ({max(d_cpus):5.1f} / {sum(d_cpus):5.1f} / {d_here:4.1f} s)"
+              f"  {d_wall:10.1f} s ({max(d_cpus):5.1f} / {sum(d_cpus):5.1f} / {d_here:4.1f} s)  {tail:4.1f} s"
               f"  {s_wall / d_wall:7.2f} x  {bound:7.2f} x", flush=True)
     med = [statistics.median(r[i] for r in rows) for i in range(6)]
     print(f"median speed-up:      {med[0]:.2f} x wall (min {min(r[0] for r in rows):.2f}, max {max(r[0] for r in rows):.2f}); "
