@@ -10,7 +10,7 @@ exactly the values a one-by-one run gives. The work is cut into tasks that keep 
   one, and the static base is fitted to the whole sequence) get one whole input per task.
 
 Tasks run here, one after the other (no scheduler), or on a Dask cluster: a local one of
-``workers`` processes, or a running ``dask scheduler`` at ``scheduler``. Dask re-runs the tasks
+``workers`` processes (:func:`local_cluster`), or a running ``dask scheduler`` at ``scheduler``. Dask re-runs the tasks
 of a worker that is lost, and the tasks are pure functions of their input, so a lost worker
 loses no frame and changes no value. Each worker builds an estimator once per (method, scene,
 options) and reuses it (:func:`_estimator`, the last :data:`ESTIMATORS_KEPT` of them). The
