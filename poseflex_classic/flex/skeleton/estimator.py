@@ -112,16 +112,17 @@ class SkeletonEstimator(FlexEstimator):
     points with an untruncated width on both sides, so no closed-form pose).
 
     Global search (``search`` ["chain"]): :class:`.chain.ChainSearch`, a beam search along the
-    arm's chain over the joint limits (``chain_step`` [0.1 rad] for the first bend, yaw and roll,
-    ``chain_bend_step`` [0.2] for later bends, ``chain_beam`` [None: 100 per bend after the
-    first] partial chains kept, image samples outside the view cost ``chain_out`` [2] radii after the chain entered the view and
-    ``chain_pre`` [2] before), scored against the mask's skeleton curve and depth; its
-    ``n_grid`` best start the tube fit. On a damaged mask (rough outline, or pieces cut off by
-    an occluder) the curve's far end is no tip and the ``grid_damaged`` [5] best poses of the
-    tube-cost grid join the starts; ``search="grid"`` uses that grid alone (the search before
-    issue 17's chain search). Other fitted starts whose render fits the mask within ``alt_tol``
-    [0.1 px per outline pixel] of the answer's widen each sigma to their distance over sqrt(3).
-    ``compiled_render`` [True]: the render check without drawing the pose (:class:`.judge.RenderCheck`).
+    arm's chain over the joint limits (``chain_step`` [0.1 rad] for the first bend, yaw and
+    roll, ``chain_bend_step`` [0.2] for later bends, ``chain_beam`` [None: 100 per bend after
+    the first] partial chains kept, image samples outside the view cost ``chain_out`` [2] radii
+    after the chain entered the view and ``chain_pre`` [2] before), scored against the mask's
+    skeleton curve and depth; its ``n_grid`` best start the tube fit. On a damaged mask (rough
+    outline, or pieces cut off by an occluder) the curve's far end is no tip, the search keeps
+    ``n_damaged`` [8] starts and the ``grid_damaged`` [5] best poses of the tube-cost grid join
+    them; ``search="grid"`` uses that grid alone (the search before issue 17's chain search).
+    Other fitted starts whose render fits the mask within ``alt_tol`` [0.1 px per outline pixel]
+    of the answer's widen each sigma to their distance over sqrt(3). ``compiled_render`` [True]:
+    the render check without drawing the pose (:class:`.judge.RenderCheck`).
 
     Fit options (defaults in brackets): ``n_grid`` starts of the global search kept [5], ``max_iter`` [12],
     ``n_model`` backbone samples [37], ``hops`` restarts of each bend after the first [(0.4, 0.8)],
@@ -206,6 +207,7 @@ class SkeletonEstimator(FlexEstimator):
         "alt_tol": 0.1,
         "early_render": 0.25,
         "grid_damaged": 5,
+        "n_damaged": 8,
         "compiled_render": True,
     }
 
@@ -261,6 +263,7 @@ class SkeletonEstimator(FlexEstimator):
         self.alt_tol = float(o["alt_tol"])
         self.early_render = None if o["early_render"] is None else float(o["early_render"])
         self.grid_damaged = int(o["grid_damaged"])
+        self.n_damaged = int(o["n_damaged"])
         # the render check, compiled (``compiled_render`` False: the reference through an image)
         self._render = RenderCheck(scene, radius_px=sc.radius_px) if o["compiled_render"] else None
         if self.search not in ("chain", "grid"):
@@ -496,7 +499,8 @@ class SkeletonEstimator(FlexEstimator):
                     extra = np.argwhere(skeletonize(seen[y0 : y0 + h, x0 : x0 + w]))[:, ::-1] + [x0, y0]
                 grid += list(self._chain.search(
                     field, origin, bez.sample(self.n_samples), tip_px if tip_seen else None,
-                    tip_in_view=not path.tip_on_border, n_best=max(self.n_grid, 1), extra_px=extra,
+                    tip_in_view=not path.tip_on_border, n_best=max(self.n_grid if clean else self.n_damaged, 1),
+                    extra_px=extra,
                     on_curve=not extras["stub"],
                 ))  # fmt: skip
             n_old = max(self.n_grid, 1) if self._chain is None else (0 if clean else self.grid_damaged)
