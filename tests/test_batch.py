@@ -161,6 +161,23 @@ def test_cli_exit_status_says_how_many_inputs_failed(inputs, tmp_path, capsys):
     assert code == 2 and "--out-dir" in capsys.readouterr().err
 
 
+def test_cli_workers_start_the_quiet_local_cluster(inputs, expected, tmp_path, monkeypatch):
+    from poseflex_classic import batch
+
+    started = []
+
+    def spy(n):
+        started.append(n)
+        return local_cluster(n)
+
+    monkeypatch.setattr(batch, "local_cluster", spy)
+    out = tmp_path / "w"
+    args = ["estimate", "flex", str(inputs / "ds2"), "--out-dir", str(out), "--workers", "1", "--no-progress"]
+    assert main(args) == 0
+    assert started == [1]
+    assert (out / "ds2.csv").read_text() == expected["ds2"]
+
+
 def test_same_output_name_twice_is_bad_usage(inputs, tmp_path):
     with pytest.raises(ValueError, match="share an output name"):
         run_batch([Job("flex", str(inputs / "ds1"), "skeleton")] * 2, tmp_path)

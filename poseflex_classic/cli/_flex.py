@@ -179,15 +179,15 @@ def run_batch_command(args, kind: str, options: dict) -> int:
     try:
         if args.workers is not None or args.scheduler is not None:
             try:
-                from distributed import Client, LocalCluster
+                from distributed import Client
             except ImportError:
                 raise UsageError("--workers/--scheduler need Dask: pip install 'dask[distributed]'") from None
             if args.scheduler is not None:
                 client = Client(args.scheduler, timeout="20s")
             else:
-                cluster = LocalCluster(
-                    n_workers=args.workers, threads_per_worker=1, processes=True, dashboard_address=None
-                )
+                from ..batch import local_cluster
+
+                cluster = local_cluster(args.workers)  # quiet workers, the scheduler on a free port
                 client = Client(cluster)
         report = run_batch(jobs, args.out_dir, client=client, progress=not args.no_progress, command=command)
     finally:
