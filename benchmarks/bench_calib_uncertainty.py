@@ -255,12 +255,13 @@ def renders(lines: list[str], seeds: int, mc: int) -> None:
         ratio = np.median(sc["sigma"]) / np.median(sc["disp"])
         # the same poses, exact corners plus Gaussian noise at the measured level: how often does
         # an honest sigma give this set's ratio of medians?
-        mc_ratio = []
+        mc_ratio, mc_in3 = [], []
         for t in range(mc):
             c2 = calib.calibrate(detections(cam, board, poses, cal.covariance.noise_px, rng=50_000 + t), board)
             s2 = score(c2, cam)
             mc_ratio.append(np.median(s2["sigma"]) / np.median(s2["disp"]))
-        mc_ratio = np.array(mc_ratio)
+            mc_in3.append(np.mean(s2["in3"]))
+        mc_ratio, mc_in3 = np.array(mc_ratio), np.array(mc_in3)
         lines += [
             f"{name}: {sum(d.ok for d in dets)} of {n} views detected, RMS {cal.rms_px:.4f} px, "
             f"corner noise {cal.covariance.noise_px:.4f} px (render + detect {t_render:.0f} s)",
@@ -280,17 +281,30 @@ def renders(lines: list[str], seeds: int, mc: int) -> None:
             lines.append(
                 f"  Gaussian MC on these poses ({mc} draws, noise {cal.covariance.noise_px:.3f} px): ratio "
                 f"median {np.median(mc_ratio):.2f}, 90th percentile {np.percentile(mc_ratio, 90):.2f}, "
-                f"above 3 in {100 * np.mean(mc_ratio > 3):.0f} % of draws"
+                f"above 3 in {100 * np.mean(mc_ratio > 3):.0f} % of draws; within 3 sigma at under 90 % of "
+                f"the grid in {100 * np.mean(mc_in3 < 0.9):.0f} % of draws"
             )
         print("\n".join(lines[-7:]), flush=True)
         summary.append(
-            (name, ours.max_px / theirs.max_px, np.mean(sc["in3"]), ratio, m2, np.mean(mc_ratio > 3) if mc else np.nan)
+            (
+                name,
+                ours.max_px / theirs.max_px,
+                np.mean(sc["in3"]),
+                ratio,
+                m2,
+                np.mean(mc_ratio > 3) if mc else np.nan,
+                np.mean(mc_in3 < 0.9) if mc else np.nan,
+            )
         )
-    lines += ["", "summary (targets: <= 1.05, >= 90 %, <= 3; MC: share of Gaussian draws on the same poses above 3):"]
+    lines += [
+        "",
+        "summary (targets: <= 1.05, >= 90 %, <= 3; MC: share of Gaussian draws on the same poses with the "
+        "ratio above 3, and with under 90 % within 3 sigma: how often an honest sigma misses each target):",
+    ]
     lines += [
         f"  {n:32s} ours/OpenCV {r:.3f}  within 3 sigma {100 * f:5.1f} %  med sigma/med |d| {q:5.2f}  "
-        f"Mahalanobis^2 {m2:5.1f}  MC {100 * p:3.0f} %"
-        for n, r, f, q, m2, p in summary
+        f"Mahalanobis^2 {m2:5.1f}  MC {100 * p:3.0f} % / {100 * p3:3.0f} %"
+        for n, r, f, q, m2, p, p3 in summary
     ]
     lines.append("")
 
@@ -308,7 +322,7 @@ def next_view_trials(trials: int, lines: list[str], seed0: int) -> None:
         "TRUE image by 6 px)",
         f"seeds: trial t uses {seed0}+t (start), +100000 (its noise), +200000 (random views), "
         "+300000 and +400000 (the added views' noise); the search's settings were chosen on "
-        "seeds 3000-3011 (strong-640 starts), not used here",
+        "seeds 3000-3039 (all three starts), not used here",
         "",
         f"{'start':34s} {'trials':>6s} {'wins':>5s} {'rate':>5s} {'by prediction':>13s} "
         f"{'median after/best':>17s} {'outside':>7s} {'median before':>13s} {'search s':>8s}",
