@@ -390,3 +390,27 @@ def test_cli_sequence_same_bytes_and_track_smooth(tmp_path, capsys):
     assert main([*argv, "--no-progress"]) == 0
     assert len(read_pose_csv(out_v).frames) == 5
     assert main(["estimate", "flex", str(video), "--method", "track", "--no-progress"]) == 2
+
+
+def test_colour_frames_are_segmented_with_the_track_s_prediction_as_prior(scene, short_sequence, monkeypatch):
+    """Colour frames without masks: segmented by the tracker's own segmenter, with
+    ``segment_prior`` the best track's predicted render its prior once a track explains the
+    masks (issue 18); none before, none without the option."""
+    from poseflex_classic.flex.segment import iou
+
+    plan, frames = short_sequence
+    trk = TrackingEstimator(scene, segment_prior=True)
+    priors = []
+    call = trk.segmenter.__class__.__call__
+    monkeypatch.setattr(
+        trk.segmenter.__class__, "__call__", lambda s, im, prior=None: priors.append(prior) or call(s, im, prior)
+    )
+    res = list(trk.estimate_sequence([FlexFrame(f.name, image=f.image) for f in frames[:6]]))
+    assert len(priors) == 6 and priors[0] is None
+    assert all(p is not None and iou(p, f.clean_mask) > 0.7 for p, f in zip(priors[2:], frames[2:6], strict=True))
+    err = flex_errors_deg(plan.poses[:6], np.array([r.pose.as_array() for r in res]))
+    assert [r.status for r in res] == ["ok"] * 6 and np.median(np.max(err, axis=1)) < 5.0
+    priors.clear()
+    trk.segment_prior = False
+    list(trk.estimate_sequence([FlexFrame(f.name, image=f.image) for f in frames[:3]]))
+    assert priors == [None] * 3

@@ -39,7 +39,8 @@ from ..fit.solver import FitSolution, poses_close
 from ..mask import clean_mask
 from ..model.arm import PCCPose, canonical_array
 from ..model.scales import scene_scales
-from ..sim.render import render_coverage_box
+from ..segment import ArmSegmenter
+from ..sim.render import render_coverage_box, render_mask_coarse
 from .branches import BranchTracker, Measurement
 from .kalman import ACCEL_STD, GN_SIGMA_SCALE, SIGMA_FLOOR_DEG, TrackStep, _equivalent, _per_param, smooth_states
 
@@ -123,10 +124,23 @@ class TrackingEstimator(FlexEstimator):
         With the silhouette fit, the measurement sigma is its Gauss-Newton sigma times these
         factors per parameter (not the fit's own ``sigma_scale``, which is calibrated for single
         frames), then ``sigma_scale`` and the floor; tuned with the defaults above.
-    report_sigma_scale : float
-        Factor on the filter's one-sigma in the reported ``std`` (the filter itself is not
-        changed): the filter's sigma is overconfident by about this on the tuning sequences
-        (random scenes 1000-1001, sequence seed 900: 52-56 % of errors within one sigma).
+    report_sigma_scale, predicted_sigma_scale : float
+        Factors on the filter's one-sigma in the reported ``std`` of a measured row and of a
+        ``predicted`` one (the filter itself is not changed). On the tuning sequences (random
+        scenes 1000-1005, sequence seed 900) the filter's sigma after a measurement is
+        overconfident (with one factor of 1.3 for both, 50 % of the measured rows' errors within
+        one sigma) and its prediction through a gap underconfident (87 %): the factors that put
+        68 % within one sigma there are about 1.95 and 0.68.
+    segment_prior : bool
+        A colour frame without a mask is segmented here, by one
+        :class:`~poseflex_classic.flex.segment.ArmSegmenter` per sequence (its colour model carried
+        from frame to frame); with ``segment_prior`` the best track's predicted pose, rendered, is
+        its prior for the frame (issue 18: a soft prior, the image wins where clear), when that
+        track explained the last mask (misfit below ``bad_misfit``). The fit then sees that mask.
+        Off by default: on colour sequences (default scene and random scene 2004, sequence seed
+        600, 90 frames) the prior moved the worst-parameter median 4.92 -> 4.82 deg on one and
+        9.10 -> 12.60 on the other (a wrong track's render pulls the mask its way); the carried
+        colour model alone: 5.14 -> 4.92 and 9.33 -> 9.10 against one ``segment_arm`` per frame.
     fit : FlexEstimator, optional
         The per-frame measurement (default: a new ``SilhouetteFitEstimator(scene, **fit_options)``).
         With the silhouette fit, the tracker computes each frame's distance image once (cropped to
@@ -170,7 +184,9 @@ class TrackingEstimator(FlexEstimator):
         cold_starts: int = 6,
         cold_finish: int = 3,
         gn_sigma_scale=GN_SIGMA_SCALE,
-        report_sigma_scale: float = 1.3,
+        report_sigma_scale: float = 1.9,
+        predicted_sigma_scale: float = 0.7,
+        segment_prior: bool = False,
         fit=None,
         fit_options: dict | None = None,
     ) -> None:
@@ -209,6 +225,7 @@ class TrackingEstimator(FlexEstimator):
         self._obs = None  # the current frame's cleaned mask
         self.gn_sigma_scale = _per_param(gn_sigma_scale, self.d, "gn_sigma_scale")
         self.report_sigma_scale = float(report_sigma_scale)
+        self.predicted_sigma_scale = float(predicted_sigma_scale)
         if fit is None:
             fit = SilhouetteFitEstimator(scene, **{"warm_accept_px": np.inf, **(fit_options or {})})
         if not isinstance(fit, FlexEstimator) and not callable(getattr(fit, "estimate", None)):
@@ -223,6 +240,8 @@ class TrackingEstimator(FlexEstimator):
         area = getattr(fit, "min_area_px", None)
         self.min_area_px = float(0.25 * scales.straight_radius_px**2 if area is None else area)
         self._obs_count = 0
+        self.segment_prior = bool(segment_prior)
+        self.segmenter = ArmSegmenter(scene)
         self.bank = BranchTracker(
             n,
             max_hypotheses=max_hypotheses if self.solver is not None else 1,
@@ -245,6 +264,7 @@ class TrackingEstimator(FlexEstimator):
         self._disagree = self._unfit = 0
         self._cold_wait = self.cold_after
         self._usable = False
+        self.segmenter.reset()
 
     # ------------------------------------------------------------------ measurement
 
@@ -287,10 +307,27 @@ class TrackingEstimator(FlexEstimator):
         except (ValueError, ArithmeticError, RuntimeError) as exc:
             return FlexResult.failed(solver_failed(str(exc)[:60] or type(exc).__name__))
 
+    def _prior_mask(self) -> np.ndarray | None:
+        """The best track's predicted pose rendered (the segmenter's prior), or None when no track
+        explained the last mask."""
+        best = self.bank.best
+        if not self.segment_prior or best is None or not best.last_cost <= self.bad_misfit_px:  # NaN: none
+            return None
+        q = best.tracker.predict()[0][: self.d]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return render_mask_coarse(self.scene, canonical_array(q))
+
+    def _masked(self, frame: FlexFrame) -> FlexFrame:
+        """``frame`` with a mask: a colour frame without one is segmented here (``segment_prior``)."""
+        if frame.error or frame.mask is not None or frame.image is None:
+            return frame
+        seg = self.segmenter(frame.image, prior=self._prior_mask())
+        return FlexFrame(frame.name, mask=seg.mask, image=frame.image)
+
     def _prepare(self, frame: FlexFrame):
         """The frame's cleaned mask (``_obs``) and, with the silhouette fit, its distance image for
         warm solves; ``(sdf or None, status)``, ``_obs`` None when the frame has no usable mask
-        (the one input check)."""
+        (the one input check). ``frame`` has a mask (:meth:`_masked`) or none to be had."""
         self._obs = None  # the cleaned mask of this frame only
         mask = observed_mask(frame, self.scene.camera, segment=True, min_area_px=self.min_area_px, scene=self.scene)
         if isinstance(mask, FlexResult):
@@ -420,6 +457,7 @@ class TrackingEstimator(FlexEstimator):
         bank = self.bank
         best = bank.best
         direct = self.solver is not None
+        frame = self._masked(frame)  # the fit and the cold search see the mask segmented here
         sdf, reason = self._prepare(frame)
         if self._obs is None:
             self._usable = False
@@ -503,10 +541,12 @@ class TrackingEstimator(FlexEstimator):
         """:meth:`_step`, or on any exception the frame without a measurement (module notes)."""
         snap = self.bank.snapshot()
         counters = (self._last_check, self._disagree, self._unfit, self._cold_wait, self._usable)
+        colours = self.segmenter.model
         try:
             return self._step(frame)
         except Exception as exc:  # one frame's failure must not end the sequence
             self.bank.restore(snap)
+            self.segmenter.model = colours
             self._last_check, self._disagree, self._unfit, self._cold_wait, self._usable = counters
             self._unfit += 1
             reason = solver_failed(f"{type(exc).__name__}: {exc}"[:60])
@@ -535,7 +575,8 @@ class TrackingEstimator(FlexEstimator):
             return FlexResult.failed(fr.status if fr.status != OK else solver_failed("no track"), **extras)
         pose = PCCPose.from_array(canonical_array(x[:d]))
         # never reported as more uncertain than the joint range (an unmeasured parameter's variance is huge)
-        std = np.minimum(self.report_sigma_scale * np.sqrt(np.maximum(np.diag(P)[:d], 0.0)), self._prior_std)
+        k = self.report_sigma_scale if step.used else self.predicted_sigma_scale
+        std = np.minimum(k * np.sqrt(np.maximum(np.diag(P)[:d], 0.0)), self._prior_std)
         extras["state"] = np.asarray(x).copy()
         if step.used:
             return FlexResult(pose, "ok", fr.cost, std, extras)
