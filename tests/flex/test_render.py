@@ -135,3 +135,54 @@ def test_coarse_mask_equals_single_sample_coverage(a, b, g, d):
     q = np.array([a, b, g, d])
     full = render_coverage(scene, q, supersample=1, n_rim=16, step_mm=1.0) >= 0.5
     np.testing.assert_array_equal(render_mask_coarse(scene, q, n_rim=16, step_mm=1.0), full)
+
+
+def _cast_rays_direct(scene, q, uv, grow):
+    """The ray cast without the ray cache or the disc boxes: every ray against every disc."""
+    from poseflex_classic.camera import undistort_points
+    from poseflex_classic.flex.sim.render import tube_discs
+
+    centres, frames, s = tube_discs(scene, q)
+    tang = frames[:, :, 0]
+    r = scene.arm.radius + grow
+    d = np.column_stack([undistort_points(scene.camera, uv), np.ones(len(uv))])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.einsum("kj,kj->k", centres, tang)[None, :] / (d @ tang.T)
+        dist2 = t * t * np.sum(d * d, axis=1)[:, None] - 2.0 * t * (d @ centres.T) + np.sum(centres**2, axis=1)[None, :]
+    tt = np.where((dist2 <= r * r) & (t > 0.05) & np.isfinite(t), t, np.inf)
+    k = np.argmin(tt, axis=1)
+    depth = tt[np.arange(len(d)), k]
+    hit = np.isfinite(depth)
+    return np.where(hit, depth, np.nan), np.where(hit, s[k], np.nan)
+
+
+@pytest.mark.parametrize("which", [0, 1, 2])
+def test_cached_rays_and_disc_boxes_equal_a_direct_cast(which):
+    # the cast takes each pixel's ray from a per-camera cache and tests each block of pixels only
+    # against the discs whose box it meets: the hits must be those of every ray against every disc
+    from poseflex_classic.flex.sim import render
+    from poseflex_classic.flex.sim.random_scene import random_scene
+
+    scene = SCENE if which == 0 else random_scene(40 + which)
+    n = scene.arm.n_segments
+    rng = np.random.default_rng(which)
+    render._RAY_CACHE.clear()
+    for _ in range(2):  # the second pose meets a cache filled in part by the first
+        q = np.concatenate([rng.uniform(-1.2, 1.2, n), rng.uniform(-0.3, 0.3, 1), rng.uniform(-3, 3, 1)])
+        cov = render_coverage(scene, q)
+        ys, xs = np.nonzero(cov > 0)
+        H, W = scene.camera.shape
+        far = rng.integers([0, 0], [W, H], (300, 2))  # pixels anywhere, the arm's or not
+        uv = np.vstack([np.column_stack([xs, ys]), far]).astype(float)
+        uv = uv[rng.permutation(len(uv))]  # not in row order
+        d, nrm, s_hit = cast_rays(scene, q, uv, grow=0.25)
+        d_ref, s_ref = _cast_rays_direct(scene, q, uv, 0.25)
+        assert np.isfinite(d_ref).sum() > 0.9 * len(xs)
+        np.testing.assert_array_equal(d, d_ref)
+        np.testing.assert_array_equal(s_hit, s_ref)
+        assert np.array_equal(np.isnan(nrm[:, 0]), np.isnan(d))
+    from poseflex_classic.camera import undistort_points
+
+    np.testing.assert_array_equal(render._pixel_rays(scene.camera, uv), undistort_points(scene.camera, uv))
+    sub = uv[:50] + 0.3  # sub-pixel positions are undistorted directly
+    np.testing.assert_array_equal(render._pixel_rays(scene.camera, sub), undistort_points(scene.camera, sub))

@@ -16,6 +16,7 @@ disc's centre, the surface normal for shading.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import cv2
@@ -247,6 +248,70 @@ def render_mask(scene: Scene, pose, **kwargs) -> np.ndarray:
     return render_coverage(scene, pose, **kwargs) >= 0.5
 
 
+_TILE = 32  # pixels per side of the blocks of rays cached and cast together
+_RAY_CACHE: OrderedDict = OrderedDict()  # camera -> (rays (H, W, 2), tiles done (h, w))
+_RAY_CACHE_SIZE = 4
+
+
+def _pixel_rays(camera, uv):
+    """``undistort_points(camera, uv)``, from a per-camera cache when ``uv`` are whole pixels.
+
+    The undistorted ray of a pixel depends on the camera alone, so it is computed once, by
+    ``_TILE`` x ``_TILE`` blocks as frames first need them, and kept for the last
+    ``_RAY_CACHE_SIZE`` cameras (about 5 MB each at 640 x 480). ``cv2.undistortPoints`` treats
+    each point on its own, so the values are those of a direct call, bit for bit.
+    """
+    H, W = camera.shape
+    iu, iv = uv[:, 0].astype(np.int64), uv[:, 1].astype(np.int64)
+    whole = len(uv) > 0 and np.array_equal(iu, uv[:, 0]) and np.array_equal(iv, uv[:, 1])
+    if not whole or iu.min() < 0 or iv.min() < 0 or iu.max() >= W or iv.max() >= H:
+        return undistort_points(camera, uv)
+    key = (camera.K.tobytes(), np.asarray(camera.dist, float).tobytes(), H, W)
+    entry = _RAY_CACHE.get(key)
+    if entry is None:
+        entry = (np.zeros((H, W, 2)), np.zeros((-(-H // _TILE), -(-W // _TILE)), bool))
+        _RAY_CACHE[key] = entry
+        while len(_RAY_CACHE) > _RAY_CACHE_SIZE:
+            _RAY_CACHE.popitem(last=False)
+    else:
+        _RAY_CACHE.move_to_end(key)
+    grid, done = entry
+    need = np.zeros_like(done)
+    need[iv // _TILE, iu // _TILE] = True
+    need &= ~done
+    if need.any():
+        blocks = []
+        for ty, tx in zip(*np.nonzero(need), strict=True):
+            v, u = np.mgrid[ty * _TILE : min((ty + 1) * _TILE, H), tx * _TILE : min((tx + 1) * _TILE, W)]
+            blocks.append(np.column_stack([u.ravel(), v.ravel()]))
+        px = np.concatenate(blocks)
+        grid[px[:, 1], px[:, 0]] = undistort_points(camera, px.astype(float))
+        done |= need
+    return grid[iv, iu]
+
+
+def _disc_boxes(centres, r):
+    """Per disc, a box ``(x0, x1, y0, y1)`` in normalised image coordinates holding every ray
+    that meets the disc (infinite for discs reaching the near plane).
+
+    A ray ``(x, y, 1)`` meets a disc at a point within ``r`` of its centre, so inside the ball
+    around it; ``x / z`` over the ball's bounding cube (all at ``z > 0``) is extreme at a corner.
+    The ball is enlarged by a millionth so that rounding never leaves out a disc the ray test
+    would have kept.
+    """
+    rr = r * (1.0 + 1e-6) + 1e-9
+    c = centres
+    front = c[:, 2] - rr > _NEAR_MM
+    zs = np.where(front, c[:, 2], 1.0)[:, None] + np.array([-rr, rr])[None, :]  # (K, 2)
+    boxes = np.empty((len(c), 4))
+    for j in range(2):
+        ends = (c[:, j, None] + np.array([-rr, rr])[None, :])[:, :, None] / zs[:, None, :]  # (K, 2, 2)
+        ends = ends.reshape(len(c), 4)
+        boxes[:, 2 * j] = np.where(front, ends.min(axis=1), -np.inf)
+        boxes[:, 2 * j + 1] = np.where(front, ends.max(axis=1), np.inf)
+    return boxes
+
+
 def cast_rays(scene: Scene, pose, uv_px, *, step_mm: float = 0.25, grow: float = 0.0, chunk: int = 4096):
     """Cast the rays of pixels against the tube.
 
@@ -258,6 +323,8 @@ def cast_rays(scene: Scene, pose, uv_px, *, step_mm: float = 0.25, grow: float =
         Pixel coordinates.
     grow : float
         Extra radius (mm) so that boundary pixels still get a surface for shading.
+    chunk : int
+        At most this many rays are tested at once.
 
     Returns
     -------
@@ -267,28 +334,52 @@ def cast_rays(scene: Scene, pose, uv_px, *, step_mm: float = 0.25, grow: float =
         Unit outward surface normal at the hit, camera frame (NaN on a miss).
     s_hit : (N,) ndarray
         Arc length of the disc hit (mm), NaN on a miss.
+
+    Notes
+    -----
+    The rays are tested by ``_TILE``-pixel blocks of the image, each against the discs whose
+    box (:func:`_disc_boxes`) meets the block's rays: a disc left out could not have been hit,
+    and the first disc hit is that of a test against every disc.
     """
     uv = np.asarray(uv_px, dtype=float).reshape(-1, 2)
     centres, frames, s = tube_discs(scene, pose, step_mm=step_mm)
     tang = frames[:, :, 0]
     r = scene.arm.radius + grow
-    xy = undistort_points(scene.camera, uv)
+    xy = _pixel_rays(scene.camera, uv)
     rays = np.column_stack([xy, np.ones(len(xy))])  # z = 1: t is the depth itself
     N = len(rays)
     depth = np.full(N, np.nan)
     normal = np.full((N, 3), np.nan)
     s_hit = np.full(N, np.nan)
+    if N == 0:
+        return depth, normal, s_hit
     ct = np.einsum("kj,kj->k", centres, tang)  # (K,)
     cc = np.einsum("kj,kj->k", centres, centres)
-    for a in range(0, N, chunk):
-        d = rays[a : a + chunk]
-        dt = d @ tang.T  # (n, K)
-        dc = d @ centres.T
+    boxes = _disc_boxes(centres, r)
+    # group the rays by image block (stable: within a block, the callers' order)
+    with np.errstate(invalid="ignore"):
+        block = np.floor(uv[:, 1] / _TILE) * 1e6 + np.floor(uv[:, 0] / _TILE)
+    block = np.nan_to_num(block, nan=-1.0)
+    order = np.argsort(block, kind="stable")
+    cuts = np.nonzero(np.diff(block[order]))[0] + 1
+    groups = []
+    for g in np.split(order, cuts):
+        groups.extend(g[a : a + chunk] for a in range(0, len(g), chunk))
+    for ids in groups:
+        d = rays[ids]
+        x, y = d[:, 0], d[:, 1]
+        sel = np.nonzero(
+            (boxes[:, 0] <= x.max()) & (boxes[:, 1] >= x.min()) & (boxes[:, 2] <= y.max()) & (boxes[:, 3] >= y.min())
+        )[0]
+        if sel.size == 0 or not np.all(np.isfinite(d)):
+            sel = np.arange(len(centres))
+        dt = d @ tang[sel].T  # (n, m)
+        dc = d @ centres[sel].T
         dd = np.einsum("nj,nj->n", d, d)[:, None]
         with np.errstate(divide="ignore", invalid="ignore"):
-            t = ct[None, :] / dt
-            # |t d - c|^2 without forming the (n, K, 3) array
-            dist2 = t * t * dd - 2.0 * t * dc + cc[None, :]
+            t = ct[None, sel] / dt
+            # |t d - c|^2 without forming the (n, m, 3) array
+            dist2 = t * t * dd - 2.0 * t * dc + cc[None, sel]
         inside = (dist2 <= r * r) & (t > _NEAR_MM) & np.isfinite(t)
         tt = np.where(inside, t, np.inf)
         k = np.argmin(tt, axis=1)
@@ -297,7 +388,7 @@ def cast_rays(scene: Scene, pose, uv_px, *, step_mm: float = 0.25, grow: float =
         idx = np.nonzero(got)[0]
         if idx.size == 0:
             continue
-        kk = k[idx]
+        kk = sel[k[idx]]
         p = tk[idx, None] * d[idx]
         radial = p - centres[kk]
         radial -= np.einsum("nj,nj->n", radial, tang[kk])[:, None] * tang[kk]
@@ -307,9 +398,10 @@ def cast_rays(scene: Scene, pose, uv_px, *, step_mm: float = 0.25, grow: float =
         cap = is_end & (rn < 0.97 * scene.arm.radius)
         n_cap = np.where((kk == 0)[:, None], -tang[kk], tang[kk])
         nrm = np.where(cap[:, None], n_cap, n_side)
-        depth[a + idx] = tk[idx]
-        normal[a + idx] = nrm
-        s_hit[a + idx] = s[kk]
+        out = ids[idx]
+        depth[out] = tk[idx]
+        normal[out] = nrm
+        s_hit[out] = s[kk]
     return depth, normal, s_hit
 
 
@@ -513,7 +605,7 @@ def render_frame(
         uv = np.column_stack([xs, ys]).astype(float)
         d, nrm, _ = cast_rays(scene, pose, uv, grow=0.25)
         hit = np.isfinite(d)
-        xy = undistort_points(cam, uv[hit])
+        xy = _pixel_rays(cam, uv[hit])
         rays = np.column_stack([xy, np.ones(len(xy))])
         col = shade_arm(nrm[hit], d[hit], rays, look)
         a = cov[ys[hit], xs[hit], None]
