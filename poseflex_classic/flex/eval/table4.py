@@ -8,9 +8,10 @@ and the methods see **colour images only**:
 
 - ``skeleton`` gets ``FlexFrame(name, image=...)`` and segments the image itself (the one input
   check, ``observed_mask(segment=True)``, which calls ``segment_arm(image)`` without the scene);
-- ``fit`` does not segment images yet, so it gets the mask of :func:`segment_image` with the
-  scene (what ``poseflex segment`` writes); ``track`` the same masks on a 30 fps sequence with
-  no lost or occluded events of its own (the condition on every frame).
+- ``fit`` gets the mask of :func:`segment_image` with the scene (what ``poseflex segment``
+  writes; given an image, its own input check segments with the scene too); ``track`` the same
+  masks on a 30 fps sequence with no lost or occluded events of its own (the condition on every
+  frame).
 
 Beside them: the paper's SimPS and PoseEst figures on **its real data**, not ours (quoted for
 scale only), and the segmentation IoU per condition against the exact mask (the rotationally
