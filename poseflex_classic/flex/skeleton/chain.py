@@ -26,7 +26,7 @@ import numpy as np
 
 from ..model.arm import ArmConfig
 from ._kernel import chain_costs, chain_samples, cover_costs
-from .tube import _distortion8
+from .tube import kernel_geometry
 
 __all__ = ["ChainSearch"]
 
@@ -76,16 +76,7 @@ class ChainSearch:
         self.out_cost = float(out_cost)
         self.pre_cost = float(pre_cost)
         self.bend_limit, self.yaw_limit = float(arm.bend_limit), float(arm.yaw_limit)
-        T = np.asarray(scene.T_cam_robot, dtype=float)
-        self._args_geo = (
-            np.ascontiguousarray(arm.part_lengths, dtype=float),
-            np.ascontiguousarray(T[:3, :3]),
-            np.ascontiguousarray(T[:3, 3]),
-            np.asarray(cam.K, dtype=float),
-            _distortion8(cam),
-            float(arm.radius),
-            0.98 * float(cam.max_valid_radius()),
-        )
+        self._args_geo = kernel_geometry(scene)
         self.H, self.W = cam.shape
         lengths = arm.part_lengths
 

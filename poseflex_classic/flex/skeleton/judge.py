@@ -167,24 +167,19 @@ class RenderCheck:
     """
 
     def __init__(self, scene, *, radius_px: float = 20.0):
-        from .tube import _distortion8
+        from .tube import kernel_geometry
 
-        arm, cam = scene.arm, scene.camera
+        arm = scene.arm
         step = 0.5 * arm.radius
         k = max(int(np.ceil(arm.length / step)) + 1, 2)
         s = np.linspace(0.0, arm.length, k)
         part = arm.part_of(s)
-        T = np.asarray(scene.T_cam_robot, dtype=float)
+        lengths, *geometry = kernel_geometry(scene)
         self._args = (
-            np.ascontiguousarray(arm.part_lengths, dtype=float),
+            lengths,
             np.ascontiguousarray(part, dtype=np.int64),
             np.ascontiguousarray(s - arm.part_starts[part], dtype=float),
-            np.ascontiguousarray(T[:3, :3]),
-            np.ascontiguousarray(T[:3, 3]),
-            np.asarray(cam.K, dtype=float),
-            _distortion8(cam),
-            float(arm.radius),
-            0.98 * float(cam.max_valid_radius()),
+            *geometry,
             int(max(16, np.ceil(np.pi * np.sqrt(2.0 * radius_px)))),
         )
         self._mask = None

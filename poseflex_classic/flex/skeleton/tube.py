@@ -103,6 +103,22 @@ def _distortion8(camera) -> np.ndarray:
     return k
 
 
+def kernel_geometry(scene) -> tuple:
+    """The scene as the compiled kernels take it: ``(part_lengths, R, t, K, dist8, radius,
+    r_max)``, ``R, t`` of ``T_cam_robot`` and ``r_max`` just inside the lens's valid radius."""
+    arm, cam = scene.arm, scene.camera
+    T = np.asarray(scene.T_cam_robot, dtype=float)
+    return (
+        np.ascontiguousarray(arm.part_lengths, dtype=float),
+        np.ascontiguousarray(T[:3, :3]),
+        np.ascontiguousarray(T[:3, 3]),
+        np.asarray(cam.K, dtype=float),
+        _distortion8(cam),
+        float(arm.radius),
+        0.98 * float(cam.max_valid_radius()),
+    )
+
+
 def mask_residuals(
     arm: ArmConfig,
     T_cam_robot,
