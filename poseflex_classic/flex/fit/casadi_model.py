@@ -74,6 +74,16 @@ def _rotation_yaw_roll(yaw, roll):
     return Re @ Ry
 
 
+def _arc_step(x, y, heading, theta, u, length):
+    """The planar backbone after ``u`` more mm along a part of ``length`` mm bent by ``theta``:
+    ``(x, y, heading)`` advanced along the arc (numeric or symbolic ``u``)."""
+    phi = theta * (u / length)
+    dx = u * ca_sinc(phi)
+    dy = u * 0.5 * phi * ca_sinc(0.5 * phi) ** 2
+    ch, sh = ca.cos(heading), ca.sin(heading)
+    return x + ch * dx - sh * dy, y + sh * dx + ch * dy, heading + phi
+
+
 def arm_points_symbolic(arm, q, s):
     """Backbone points and unit tangents (robot frame) at fixed arc lengths ``s``.
 
@@ -101,13 +111,7 @@ def arm_points_symbolic(arm, q, s):
             u = float(np.clip(sk - sp, 0.0, lp))
             if u <= 0.0:
                 continue
-            phi = theta[p] * (u / lp)
-            dx = u * ca_sinc(phi)
-            dy = u * 0.5 * phi * ca_sinc(0.5 * phi) ** 2
-            ch, sh = ca.cos(heading), ca.sin(heading)
-            x = x + ch * dx - sh * dy
-            y = y + sh * dx + ch * dy
-            heading = heading + phi
+            x, y, heading = _arc_step(x, y, heading, theta[p], u, lp)
         pts.append(R @ ca.vertcat(x, y, 0))
         tans.append(R @ ca.vertcat(ca.cos(heading), ca.sin(heading), 0))
     return pts, tans
@@ -151,13 +155,7 @@ def _chain_symbolic(arm, q, s):
     x, y, heading = 0.0, 0.0, 0.0
     for p, (lp, sp) in enumerate(zip(arm.part_lengths, arm.part_starts, strict=True)):
         u = ca.fmin(ca.fmax(s - float(sp), 0.0), float(lp))
-        phi = theta[p] * (u / float(lp))
-        dx = u * ca_sinc(phi)
-        dy = u * 0.5 * phi * ca_sinc(0.5 * phi) ** 2
-        ch, sh = ca.cos(heading), ca.sin(heading)
-        x = x + ch * dx - sh * dy
-        y = y + sh * dx + ch * dy
-        heading = heading + phi
+        x, y, heading = _arc_step(x, y, heading, theta[p], u, float(lp))
     R = _rotation_yaw_roll(q[n], q[n + 1])
     return R @ ca.vertcat(x, y, 0), R @ ca.vertcat(ca.cos(heading), ca.sin(heading), 0)
 
