@@ -414,3 +414,25 @@ def test_colour_frames_are_segmented_with_the_track_s_prediction_as_prior(scene,
     trk.segment_prior = False
     list(trk.estimate_sequence([FlexFrame(f.name, image=f.image) for f in frames[:3]]))
     assert priors == [None] * 3
+
+
+def test_velocity_damping_stops_the_drift_of_a_parameter_the_measurement_no_longer_sees():
+    # a bend moving at 1 rad/s, measured for 20 frames, then only echoed (sigma 100 rad) for 20
+    T = 40
+    t = np.arange(T) / 30.0
+    truth = np.zeros((T, 4))
+    truth[:, 0] = 0.3 + 0.5 * t
+    truth[:, 1] = 0.2 + 1.0 * t
+    z = truth.copy()
+    z[20:, 1] = truth[19, 1]  # an echo: the fit's solve stays where it started
+    sig = np.broadcast_to(np.radians([0.5, 0.5, 0.5, 0.5]), z.shape).copy()
+    sig[20:, 1] = 100.0
+    drift = {}
+    for damp in (0.0, 1.0):
+        q = _state_q(filter_measurements(z, sig, vel_damp=damp))
+        drift[damp] = q[-1, 1] - q[19, 1]
+        assert np.allclose(q[20:, 0], truth[20:, 0], atol=np.radians(1.0))  # the measured bend is tracked
+    assert drift[0.0] > np.radians(30)  # plain constant velocity: carried on at ~1 rad/s
+    assert abs(drift[1.0]) < 0.2 * drift[0.0]
+    with pytest.raises(ValueError):
+        PoseTracker(2, vel_damp=1.5)

@@ -118,6 +118,16 @@ class TrackingEstimator(FlexEstimator):
         Frames between cold checks (0: never).
     check_ratio : float
         A cold-check basin is spawned when its cost is below this times the best track's.
+    vel_damp : float
+        Damping of each parameter's rate by how little its measurement weighs (the Kalman gain
+        ``k``: the rate is scaled by ``1 - vel_damp (1 - k)``), so a rate is not carried along a
+        direction the fit barely measures (see :class:`~poseflex_classic.flex.track.kalman.PoseTracker`).
+    pick_every, pick_ratio : int, float
+        Every ``pick_every`` frames (0: never) where the best track explains the mask, the fit's
+        own cold pick replaces it (re-initialisation) when the pick is another pose whose misfit
+        is below ``pick_ratio`` times the track's warm fit's. Chosen on random scenes 2000-2003
+        (sequence seed 500, 150 frames, with ``vel_damp=0.5``): fit-good frames off by > 5 deg
+        27 -> 11 of 279 (longest run 10 -> 6); ``vel_damp`` alone 20, the pick alone 17.
     cold_starts, cold_finish : int
         Grid starts refined briefly, and distinct basins refined fully, by the cold search.
     gn_sigma_scale : float or array_like
@@ -187,6 +197,9 @@ class TrackingEstimator(FlexEstimator):
         report_sigma_scale: float = 1.9,
         predicted_sigma_scale: float = 0.7,
         segment_prior: bool = False,
+        vel_damp: float = 0.5,
+        pick_every: int = 10,
+        pick_ratio: float = 0.5,
         fit=None,
         fit_options: dict | None = None,
     ) -> None:
@@ -198,6 +211,8 @@ class TrackingEstimator(FlexEstimator):
         self._prior_std = np.array([scene.arm.bend_limit] * n + [scene.arm.yaw_limit, np.pi / np.sqrt(3)])
         self.smooth = bool(smooth)
         self.sigma_scale = float(sigma_scale)
+        self.pick_every = int(pick_every)
+        self.pick_ratio = float(pick_ratio)
         self.sigma_floor = np.radians(_per_param(sigma_floor_deg, self.d, "sigma_floor_deg"))
         self.cold_after = int(cold_after)
         self.unresolved_sigma = np.radians(float(unresolved_sigma_deg))
@@ -252,6 +267,7 @@ class TrackingEstimator(FlexEstimator):
             dt=1.0 / fps,
             accel_std=accel_std,
             gate_prob=gate_prob,
+            vel_damp=vel_damp,
             max_rejects=2**31,  # re-initialisation is decided here, on the misfit (see the notes)
         )
         self.tracker = self.bank.template  # F, Q, d of the model (for smoothing and callers)
@@ -504,6 +520,21 @@ class TrackingEstimator(FlexEstimator):
                     if m is not None:
                         bank.spawn(m)
                         step = bank._prune()
+                elif direct and self.pick_every and bank.k - self._last_check >= self.pick_every:
+                    self._last_check = bank.k
+                    # the mask agrees, but with scores clipped at good_misfit a wrong basin that also
+                    # fits ties with the right one: the fit's own cold pick takes over the best track
+                    # when it explains the mask clearly better than the track's warm fit
+                    mine = next((mi for h, mi in zip(bank.hyps, ms, strict=False) if h is b), None)
+                    m = self._fit_pick(frame)
+                    if (
+                        m is not None
+                        and mine is not None
+                        and mine.z is not None
+                        and not poses_close(m.z, mine.z, 0.05)
+                        and m.misfit < self.pick_ratio * mine.misfit
+                    ):
+                        step = bank.reinitialise(b, m)
         b = bank.best
         fr = b.fits[-1] if b is not None else bank.pre_fits[-1]
         # ``is None``, not falsiness: an ``uncertain`` fit is a measurement, though not ``ok``

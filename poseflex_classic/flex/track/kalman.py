@@ -221,6 +221,11 @@ class PoseTracker:
         Measurements beyond this chi-square quantile are rejected.
     max_rejects : int
         Consecutive rejections after which the next measurement re-initialises the track.
+    vel_damp : float
+        In [0, 1]: after an update each parameter's rate is scaled by ``1 - vel_damp (1 - k)``,
+        ``k = P_ii / (P_ii + R_ii)`` the measurement's weight on it (the covariance likewise), so
+        a parameter the measurement barely sees (``k`` near 0: an echo of the prediction) does not
+        keep drifting at its old rate. 0: the plain constant-velocity filter.
 
     Attributes
     ----------
@@ -238,6 +243,7 @@ class PoseTracker:
         vel_std0: float = 1.0,
         gate_prob: float = 0.999,
         max_rejects: int = 6,
+        vel_damp: float = 0.0,
     ) -> None:
         if n_segments < 1:
             raise ValueError(f"n_segments must be >= 1, got {n_segments}")
@@ -248,6 +254,9 @@ class PoseTracker:
         self.vel_std0 = float(vel_std0)
         self.gate = gate_threshold(d, gate_prob)
         self.max_rejects = int(max_rejects)
+        if not 0.0 <= vel_damp <= 1.0:
+            raise ValueError(f"vel_damp must be in [0, 1], got {vel_damp}")
+        self.vel_damp = float(vel_damp)
         self.reset()
 
     def reset(self) -> None:
@@ -310,7 +319,18 @@ class PoseTracker:
             return TrackStep(x_prior, P_prior, x_prior, P_prior, False, "gated", d2)
         self.rejects = 0
         self.x, self.P = kf_update(x_prior, P_prior, za, R, self.H)
+        if self.vel_damp:
+            self._damp(P_prior, R)
         return TrackStep(x_prior, P_prior, self.x.copy(), self.P.copy(), True, "ok", d2)
+
+    def _damp(self, P_prior, R) -> None:
+        """Scale the rates by how little the measurement weighed (see ``vel_damp``)."""
+        d = self.d
+        p = np.diag(P_prior)[:d]
+        k = p / (p + np.diag(R))  # the measurement's weight per parameter: 1 measured, 0 not
+        a = np.concatenate([np.ones(d), 1.0 - self.vel_damp * (1.0 - k)])
+        self.x = a * self.x
+        self.P = self.P * np.outer(a, a)
 
 
 def filter_measurements(zs, Rs, *, n_segments: int | None = None, **tracker_options) -> list[TrackStep]:
