@@ -106,12 +106,17 @@ def test_a_wrong_pose_is_judged_poor_fit(est):
 
 
 def test_a_colour_frame_without_mask_is_segmented(est):
-    f = next(simulate_frames(SCENE, group="G3", n=1, seed=5))
+    # on a frame whose exact mask decides the pose (its fit says ok): a frame whose own mask
+    # leaves the pose open moves by tens of degrees with a few pixels of the outline
+    for f in simulate_frames(SCENE, group="G3", n=6, seed=5):
+        r_mask = est.estimate(FlexFrame("m", mask=f.mask))
+        if r_mask.status == "ok":
+            break
+    assert r_mask.status == "ok", "no frame whose mask decides the pose"
     r = est.estimate(FlexFrame("c", image=f.image))
     assert r.has_pose, r.status
-    r_mask = est.estimate(FlexFrame("m", mask=f.mask))
     err = np.degrees(np.abs(r.pose.as_array() - r_mask.pose.as_array()))
-    assert err[0] < 5.0 and err[2] < 5.0, err
+    assert err[0] < 5.0 and err[2] < 5.0, (f.name, err)
 
 
 def test_scene_scales_set_the_pixel_thresholds(est):
