@@ -198,7 +198,6 @@ class ChainSearch:
             else:
                 Q, S, c = Qn, Sn, cn
         c = self._finish(ctx, S, c)
-        self.last = (Q, c)
         order = np.argsort(c, kind="stable")
         picked: list[int] = []
         for i in order[: 50 * n_best]:

@@ -477,17 +477,16 @@ class SkeletonEstimator(FlexEstimator):
             # the grid cannot do better and is skipped; otherwise the grid's starts are fitted
             # and the cheaper of the two fits is kept
             fit = run(starts)
+        # a clean, whole mask; else damaged: a rough outline, or pieces cut off by an occluder
+        # (whose edge ends the skeleton curve, so its far end is no tip)
+        clean = self._missing_w == 1.0 and extras.get("n_pieces", 1) == 1 and not extras["stub"]
         skip_grid = fit is not None and fit.cost <= self.early_cost
         if fit is not None and not skip_grid and self.early_render is not None:
             # ... or where its render matches a clean, whole mask to the render noise (the
             # tube cost's noise level differs between scenes, the render's per outline pixel not)
-            whole = self._missing_w == 1.0 and extras.get("n_pieces", 1) == 1 and not extras["stub"]
-            skip_grid = whole and self._score(fit.q, seen) <= self.early_render
+            skip_grid = clean and self._score(fit.q, seen) <= self.early_render
         extras["grid_skipped"] = skip_grid
         if not skip_grid and (self.n_grid > 0 or not starts):
-            # a damaged mask: a rough outline, or pieces cut off by an occluder (whose edge ends
-            # the skeleton curve, so its far end is no tip)
-            clean = self._missing_w == 1.0 and extras.get("n_pieces", 1) == 1 and not extras["stub"]
             grid = []
             if self._chain is not None:
                 # on a damaged mask the mask's far end may be an occluder's edge: no tip term

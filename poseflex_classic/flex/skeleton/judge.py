@@ -167,8 +167,10 @@ class RenderCheck:
     """
 
     def __init__(self, scene, *, radius_px: float = 20.0):
+        from ._kernel import render_counts
         from .tube import kernel_geometry
 
+        self._counts = render_counts
         arm = scene.arm
         step = 0.5 * arm.radius
         k = max(int(np.ceil(arm.length / step)) + 1, 2)
@@ -187,11 +189,9 @@ class RenderCheck:
     def split(self, q, mask) -> tuple[int, int, int]:
         """``(excess, missing, outline length)`` of pose ``q`` against ``mask``, as
         :func:`render_split`; the mask's own terms are kept for the next call with it."""
-        from ._kernel import render_counts
-
         if self._mask is None or self._mask[0] is not mask:
             m = np.ascontiguousarray(np.asarray(mask, bool)).view(np.uint8)
             self._mask = (mask, m, int(np.count_nonzero(m)), boundary_length_px(mask))
         _, m, total, L = self._mask
-        e, mi = render_counts(np.ascontiguousarray(q, dtype=float), *self._args, m, total)
+        e, mi = self._counts(np.ascontiguousarray(q, dtype=float), *self._args, m, total)
         return int(e), int(mi), L
