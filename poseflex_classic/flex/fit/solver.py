@@ -1057,12 +1057,8 @@ class SilhouetteSolver:
         """
         if self.n_hop <= 0 or self.hop_directions <= 0 or sol.jacobian is None:
             return []
-        res, J, act = sol.residuals, sol.jacobian, sol.active
-        c = self.huber_px
-        a = np.abs(res)
-        wr = self._w * act * np.where(a <= c, 1.0, c / np.maximum(a, 1e-12))
         k = self._nq - 1
-        A = (J[:, :k] * wr[:, None]).T @ J[:, :k]
+        _, A = self._bend_yaw_curvature(sol)
         if not np.all(np.isfinite(A)):
             return []
         _, V = np.linalg.eigh(A)
@@ -1290,15 +1286,22 @@ class SilhouetteSolver:
         status = POOR_FIT if misfit > tol else (UNCERTAIN if loose else OK)
         return FitJudgement(status, std, float(misfit), float(tol), spread)
 
-    def _weak_direction(self, sol: FitSolution):
-        """The unit step (rad) along which the solution's Gauss-Newton curvature is least, in the
-        bends and the yaw, and the (scaled) one-sigma along it; ``(None, 0)`` without one."""
+    def _bend_yaw_curvature(self, sol: FitSolution):
+        """The Huber weights of ``sol``'s active residuals and the Gauss-Newton curvature they
+        give in the bends and the yaw (not the roll): ``(wr (P,), A (n + 1, n + 1))``."""
         res, J, act = sol.residuals, sol.jacobian, sol.active
         c = self.huber_px
         a = np.abs(res)
         wr = self._w * act * np.where(a <= c, 1.0, c / np.maximum(a, 1e-12))
+        k = self._nq - 1
+        return wr, (J[:, :k] * wr[:, None]).T @ J[:, :k]
+
+    def _weak_direction(self, sol: FitSolution):
+        """The unit step (rad) along which the solution's Gauss-Newton curvature is least, in the
+        bends and the yaw, and the (scaled) one-sigma along it; ``(None, 0)`` without one."""
+        res, act = sol.residuals, sol.active
         k = self._nq - 1  # not the roll: its range is the circle, probed above
-        A = (J[:, :k] * wr[:, None]).T @ J[:, :k]
+        wr, A = self._bend_yaw_curvature(sol)
         if not np.all(np.isfinite(A)):
             return None, 0.0
         lam, V = np.linalg.eigh(A)
