@@ -13,7 +13,9 @@ Tasks run here, one after the other (no scheduler), or on a Dask cluster: a loca
 ``workers`` processes (:func:`local_cluster`), or a running ``dask scheduler`` at ``scheduler``. Dask re-runs the tasks
 of a worker that is lost, and the tasks are pure functions of their input, so a lost worker
 loses no frame and changes no value. Each worker builds an estimator once per (method, scene,
-options) and reuses it (:func:`_estimator`, the last :data:`ESTIMATORS_KEPT` of them). The
+options) and reuses it (:func:`_estimator`, the last :data:`ESTIMATORS_KEPT` of them); the
+client imports no estimator's code: the workers say which methods are temporal (:class:`_Methods`),
+importing what their first tasks need while the client reads the inputs' frame lists. The
 client keeps at most a window of tasks in flight and writes each input's rows in order as they
 arrive, so its memory does not grow with the number of frames.
 
@@ -109,12 +111,23 @@ class BatchReport:
 # --------------------------------------------------------------------------- the work
 
 
-def _is_temporal(job: Job) -> bool:
-    if job.kind == "markers":
-        return True
-    from .estimators import get_flex
+def _temporal(kind: str, method: str) -> bool:
+    """Whether ``method`` estimates a whole sequence at once; imports its estimator's code."""
+    from .estimators import get_flex, get_markers
 
-    return bool(get_flex(job.method).temporal)
+    if kind == "markers":
+        get_markers(method)
+        return True
+    return bool(get_flex(method).temporal)
+
+
+def _check_method(kind: str, method: str) -> None:
+    """An unknown method is bad usage (:class:`~poseflex_classic.errors.OptionError` naming the
+    known ones), found without importing any estimator's code."""
+    from .estimators import available, get_flex, get_markers
+
+    if method not in available(kind):
+        (get_markers if kind == "markers" else get_flex)(method)
 
 
 def _flex_source(job: Job):
@@ -131,29 +144,44 @@ def _flex_source(job: Job):
     return ds, scene or ds.scene
 
 
-def plan_job(index: int, job: Job, *, chunk: int = CHUNK_FRAMES) -> list[Task]:
+def plan_job(index: int, job: Job, *, chunk: int = CHUNK_FRAMES, temporal: bool | None = None) -> list[Task]:
     """The tasks of one input (reads only its frame list, not its frames).
+
+    ``temporal`` (None: ask the method, importing its code) says whether the method needs the
+    whole input in one task.
 
     Raises
     ------
     InputError
         If the input cannot be read (its own failed output, not the batch's end).
     """
-    from .estimators import get_flex, get_markers
-    from .flex.io.dataset import FlexDataset
+    _check_method(job.kind, job.method)
+    n, video = _count(job)
+    if temporal is None:
+        temporal = _temporal(job.kind, job.method)
+    return _cut(index, n, video, temporal, chunk)
 
-    (get_markers if job.kind == "markers" else get_flex)(job.method)  # an unknown method: usage
+
+def _count(job: Job) -> tuple[int, bool]:
+    """The input's number of frames, and whether it is a video (reads its frame list)."""
     if job.kind == "markers":
         from .markers.dataset import iter_frames
 
         names, _ = iter_frames(job.path)
-        return [Task(index, 0, None, len(names))]
+        return len(names), False
+    from .flex.io.dataset import FlexDataset
+
     source, _ = _flex_source(job)
-    n = len(source)
-    if _is_temporal(job) or n <= 0:
+    return len(source), not isinstance(source, FlexDataset)
+
+
+def _cut(index: int, n: int, video: bool, whole: bool, chunk: int) -> list[Task]:
+    """Tasks of at most ``chunk`` frames, as even as can be (none a small rest); one task for a
+    temporal method (``whole``) or an empty input."""
+    if whole or n <= 0:
         return [Task(index, 0, None, max(n, 0))]
-    k = -(-n // chunk)  # tasks of at most ``chunk`` frames, as even as can be (none a small rest)
-    if not isinstance(source, FlexDataset):
+    k = -(-n // chunk)
+    if video:
         k = min(k, VIDEO_TASKS)  # a video's task reads from its start: few tasks, not n**2 reads
     cuts = [round(i * n / k) for i in range(k + 1)]
     return [Task(index, a, b, b - a) for a, b in pairwise(cuts)]
@@ -275,8 +303,6 @@ def _run_task(job: Job, task: Task) -> tuple[str, str]:
     if len(results) != len(names):  # an estimator must never drop a frame
         raise RuntimeError(f"{job.method} returned {len(results)} results for {len(names)} frames")
     return _split(write_pose_csv(None, names, results, n_segments=scene.arm.n_segments, estimate=True))
-
-
 
 
 def _reason(exc: BaseException) -> str:
@@ -404,18 +430,23 @@ def run_batch(
         raise UsageError(f"chunk must be >= 1, got {chunk}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    for job in jobs:
+        _check_method(job.kind, job.method)
+    methods = _Methods(jobs, client)  # with a cluster, its workers import the methods' code now
     report = BatchReport()
-    writers: dict[int, _Writer] = {}
-    tasks: list[tuple[int, Task]] = []
+    counts: dict[int, tuple[int, bool]] = {}
     for i, job in enumerate(jobs):
-        path = out / f"{job.name}.csv"
         try:
-            plan = plan_job(i, job, chunk=chunk)
+            counts[i] = _count(job)
         except (InputError, FileNotFoundError, NotADirectoryError, PermissionError) as exc:
             report.failed[job.path] = _reason(exc)
-            _Writer(path, 0, _meta(job, command)).close(error=report.failed[job.path])
-            continue
-        writers[i] = _Writer(path, len(plan), _meta(job, command))
+            _Writer(out / f"{job.name}.csv", 0, _meta(job, command)).close(error=report.failed[job.path])
+    writers: dict[int, _Writer] = {}
+    tasks: list[tuple[int, Task]] = []
+    for i, (n, video) in counts.items():
+        job = jobs[i]
+        plan = _cut(i, n, video, methods.temporal(job.kind, job.method), chunk)
+        writers[i] = _Writer(out / f"{job.name}.csv", len(plan), _meta(job, command))
         tasks += [(k, t) for k, t in enumerate(plan)]
     total = sum(t.n_frames for _, t in tasks)
     bar = tqdm(total=total, desc="estimate", unit="frame", disable=not progress)
@@ -455,6 +486,40 @@ def run_batch(
             w.close(error="interrupted")
     report.outputs = [out / f"{j.name}.csv" for j in jobs]
     return report
+
+
+class _Methods:
+    """Whether each method of a batch is temporal (:func:`_temporal`).
+
+    Without a client the answer comes from here (the estimators' code is imported now, which
+    the tasks here need anyway). With a Dask client it comes from the workers: each is sent a
+    task that imports the methods' code, the set-up its first task needs anyway, while the
+    client reads the inputs' frame lists; the client imports none of it (a fit's code took
+    the client ~0.3 s of CPU, all of it before the first task left, the workers idle).
+    """
+
+    def __init__(self, jobs: Sequence[Job], client=None) -> None:
+        self.known: dict[tuple[str, str], bool] = {}
+        self.asked: dict[tuple[str, str], list] = {}
+        if client is None:
+            return
+        workers = list(client.scheduler_info().get("workers", {}))
+        for key in dict.fromkeys((j.kind, j.method) for j in jobs):
+            where = [{"workers": [w], "allow_other_workers": True} for w in workers] or [{}]
+            self.asked[key] = [client.submit(_temporal, *key, pure=False, **w) for w in where]
+
+    def temporal(self, kind: str, method: str) -> bool:
+        key = (kind, method)
+        if key not in self.known:
+            asked = self.asked.get(key)
+            if asked:
+                from distributed import wait
+
+                done, _ = wait(asked, return_when="FIRST_COMPLETED")
+                self.known[key] = bool(next(iter(done)).result())  # a worker's error raises here
+            else:
+                self.known[key] = _temporal(kind, method)
+        return self.known[key]
 
 
 def _run_on(client, jobs, tasks, finish, window) -> None:

@@ -138,6 +138,25 @@ def test_a_worker_killed_mid_run_loses_no_frame_and_changes_no_value(inputs, exp
         assert (tmp_path / f"{name}.csv").read_text() == text
 
 
+@pytest.mark.slow
+def test_with_a_cluster_the_workers_say_which_methods_are_temporal(inputs, client, tmp_path, monkeypatch):
+    from poseflex_classic import estimators
+
+    here = run_batch([Job("flex", str(inputs / "ds2"), "track")], tmp_path / "here", chunk=2)
+    assert not here.failed
+
+    def imported(name):
+        raise AssertionError(f"the client imported {name}'s code")
+
+    monkeypatch.setattr(estimators, "get_flex", imported)  # the client's only; the workers have their own
+    done = []
+    jobs = [Job("flex", str(inputs / "ds2"), "track"), Job("flex", str(inputs / "ds1"), "skeleton")]
+    report = run_batch(jobs, tmp_path / "there", client=client, chunk=2, on_result=done.append)
+    assert not report.failed
+    assert done[-1] == 1 + 4  # track: the whole input in one task; skeleton: 7 frames in 4
+    assert (tmp_path / "there" / "ds2.csv").read_text() == (tmp_path / "here" / "ds2.csv").read_text()
+
+
 def test_bad_inputs_are_their_own_failed_outputs(inputs, expected, tmp_path):
     bad = tmp_path / "broken"
     bad.mkdir()
