@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -144,3 +145,38 @@ def test_random_scene_frames_that_once_failed(scene_seed, corrupt, seed, n, inde
     f = next(islice(simulate_frames(scene, group="G3", n=n, seed=seed, corrupt=corrupt), index, None))
     truth = f.mask if corrupt and corrupt.startswith("blur") else f.clean_mask
     assert iou(segment_arm(f.image, scene), truth) > floor
+
+
+def _two_tone_arm(smear):
+    """Red tissue, a bright grey arm entering from the bottom and a thin darker grey part (the
+    shaded, farther tip) going up, smeared sideways by ``smear`` px; and the half-coverage mask."""
+    rng = np.random.default_rng(3)
+    H, W = 480, 640
+    cover = np.zeros((H, W), np.float32)
+    cover[300:, 250:390] = 1.0  # bright proximal part at the entry
+    cover[80:300, 305:335] = 1.0  # thin dark distal part
+    dark = np.zeros((H, W), np.float32)
+    dark[80:300, 305:335] = 1.0
+    tissue = np.stack([rng.normal(170, 6, (H, W)), rng.normal(60, 4, (H, W)), rng.normal(55, 4, (H, W))], -1)
+    metal = np.where(dark[..., None] > 0, 70.0, 150.0) * np.array([1.0, 1.02, 1.05])
+    img = cover[..., None] * metal + (1 - cover[..., None]) * tissue
+    k = np.ones((1, smear), np.float32) / smear
+    img = cv2.filter2D(img.astype(np.float32), -1, k, borderType=cv2.BORDER_REFLECT)
+    exact = cv2.filter2D(cover, -1, k, borderType=cv2.BORDER_REFLECT) >= 0.5
+    return np.clip(np.round(img), 0, 255).astype(np.uint8), exact
+
+
+def test_a_smeared_darker_tip_keeps_its_width():
+    # the boundary threshold is half way between the local metal and tissue: a darker part of
+    # the arm smeared by rotational blur is as wide as its half-coverage mask (before: one to
+    # two pixels thinner on each side, from the brighter entry's global threshold)
+    from poseflex_classic.flex.segment import ArmEntry
+
+    img, exact = _two_tone_arm(9)
+    entry = ArmEntry(uv_px=np.array([320.0, 479.0]), radius_px=70.0, far_radius_px=15.0)
+    mask = segment_image(img, entry=entry).mask
+    tip = np.zeros_like(exact)
+    tip[100:280] = True
+    missed = (exact & ~mask & tip).sum() / (2 * 180)  # px per row and side
+    added = (mask & ~exact & tip).sum() / (2 * 180)
+    assert missed < 0.5 and added < 0.5, (missed, added)

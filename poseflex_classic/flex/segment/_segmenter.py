@@ -30,13 +30,18 @@ One frame goes through five steps, every size taken from the scene and the image
    those pieces (a bubble cutting the arm in two); holes are filled. A veil lying mostly on
    tissue (or on its own fringe) stays out.
 
-Rotational blur needs nothing special: the score is linear in the colours, so a blurred edge
-crosses zero where the arm covers about half the pixel, as the blurred mask does.
+Rotational blur: the score is linear in the colours, so a blurred edge crosses the boundary
+threshold where the arm covers about half the pixel, as the blurred mask does, if the metal
+there is as bright as where the arm enters. A darker part (the shaded, farther tip) would need
+more than half a pixel, and its smeared edge would come out too thin; so the full-resolution
+boundary also takes a pixel that scores below half way between the most metal-like arm pixel
+and the mean tissue within the thinnest radius around it (no brighter than either: a veil's
+fringe is).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -89,6 +94,7 @@ class ColourModel:
     c_mean: float = 0.0
     c_core: float | None = None
     mix_top: float = 255.0
+    level_at_entry: bool = False
 
     def rgb_coefficients(self) -> np.ndarray:
         """``(4, 3)`` weights of R, G, B: the scores (labelling, boundary, beyond the metal, clearly
@@ -167,6 +173,7 @@ def _fit_model(rgb, rg, intensity, metal, core=None) -> ColourModel | None:
         mix_top=float(
             max(np.percentile(intensity[ref], _MIX_PERCENTILE), np.percentile(intensity[~metal], _MIX_PERCENTILE))
         ),
+        level_at_entry=core is not None and ref is core,
     )
 
 
@@ -370,8 +377,14 @@ def segment_image(
     else:
         blurred = cv2.GaussianBlur(img, (0, 0), sigma)
         ent, ruv, pri = entry, root_uv, prior
+    if ent is not None and not model.level_at_entry:
+        model = _level_at_entry(blurred, model, ent)
     light = _light_ratio(small, model, entry_small, blurred.shape[:2])
-    out = _segment_work(blurred, model, ent, ruv, pri, far / f, sigma / f, prior_band_px(entry, W) / f, light)
+    out = _segment_work(
+        blurred, model, ent, ruv, pri, far / f, sigma / f, prior_band_px(entry, W) / f, light, refine=f > 1
+    )
+    if out is not None:
+        out, mid = out
     if out is None:
         return Segmentation(empty, model, "no-arm")
     if entry is None and root_uv is None and _guess:
@@ -395,10 +408,33 @@ def segment_image(
     ys, xs = ys + v0, xs + u0
     coef = model.rgb_coefficients()
     ok = ((rgb @ coef[1]) < 0) | ((rgb @ coef[2]) < 0)
+    if mid is not None:
+        ok |= (rgb @ coef[0]) < mid[np.minimum(ys // f, mid.shape[0] - 1), np.minimum(xs // f, mid.shape[1] - 1)]
     ok &= rgb.sum(1) > 3.0 * _lit_floor(cv2.cvtColor(blurred, cv2.COLOR_RGB2GRAY))
     mask = inner.view(bool)
     mask[ys[ok], xs[ok]] = True
     return Segmentation(mask, model, "")
+
+
+def _level_at_entry(blurred, model, entry: ArmEntry) -> ColourModel:
+    """The metal's level where the arm enters, on the (half-size) work image, when the colour copy
+    had too few metal pixels there (the arm enters at a corner, or is thin): all the metal's
+    pixels would mix in a veil or bubbles as grey as the metal and brighter."""
+    H, W = blurred.shape[:2]
+    (u, v), rad = entry.uv_px, max(0.7 * entry.radius_px, 2.0)
+    u0, u1 = int(max(u - rad, 0)), int(min(u + rad + 1, W))
+    v0, v1 = int(max(v - rad, 0)), int(min(v + rad + 1, H))
+    if u1 <= u0 or v1 <= v0:
+        return model
+    yy, xx = np.ogrid[v0:v1, u0:u1]
+    disc = (xx - u) ** 2 + (yy - v) ** 2 <= rad * rad
+    patch = blurred[v0:v1, u0:u1].astype(np.float32)
+    grey = patch.sum(2) / 3.0
+    score = cv2.transform(patch, model.rgb_coefficients()[:1]).reshape(grey.shape)
+    metal = (score < 0) & disc & (grey > _lit_floor(blurred.mean(2)))
+    if metal.sum() < 20:
+        return model
+    return replace(model, metal_level=float(np.median(grey[metal])), level_at_entry=True)
 
 
 def _lit_floor(grey) -> float:
@@ -423,8 +459,10 @@ def _light_ratio(small, model, entry_small, shape):
     if entry_small is not None:
         (u, v), rad = entry_small
         yy, xx = np.mgrid[: small.shape[0], : small.shape[1]]
-        disc = metal & ((xx - u) ** 2 + (yy - v) ** 2 <= rad * rad)
-        if disc.sum() >= 20:
+        disc = (xx - u) ** 2 + (yy - v) ** 2 <= rad * rad
+        if (metal & disc).sum() >= 20:
+            ref = metal & disc
+        elif model.level_at_entry and disc.any():
             ref = disc
     vals = light[ref & np.isfinite(light)]
     if vals.size == 0:
@@ -434,11 +472,14 @@ def _light_ratio(small, model, entry_small, shape):
     return cv2.resize(ratio, (shape[1], shape[0]), interpolation=cv2.INTER_LINEAR)
 
 
-def _segment_work(blurred, model, entry, root_uv, prior, far, sigma, band, light=None):
-    """Steps 2-5 on the (possibly half-size) blurred image: the arm's filled mask or None."""
+def _segment_work(blurred, model, entry, root_uv, prior, far, sigma, band, light=None, refine=False):
+    """Steps 2-5 on the (possibly half-size) blurred image: None, or the arm's filled mask and
+    (``refine``: for the boundary's refinement at full resolution) the local half-contrast
+    threshold of :func:`_half_contrast`, None without one."""
     H, W = blurred.shape[:2]
     fb = blurred.astype(np.float32)
-    scores = cv2.transform(fb, model.rgb_coefficients()) < 0
+    raw = cv2.transform(fb, model.rgb_coefficients())
+    scores = raw < 0
     grey = cv2.cvtColor(blurred, cv2.COLOR_RGB2GRAY)
     lit = grey > _lit_floor(grey)
     beyond = scores[..., 2]
@@ -482,10 +523,54 @@ def _segment_work(blurred, model, entry, root_uv, prior, far, sigma, band, light
         arm = _shown_through(arm, aside, strong, labels, stats[:, cv2.CC_STAT_AREA] >= 0.25 * min_area)
     grow = int(np.ceil(2 * sigma))
     arm |= cv2.dilate(arm.view(np.uint8), np.ones((2 * grow + 1,) * 2, np.uint8)).view(bool) & edge_metal
+    mid = None
+    if refine:
+        mid = _half_contrast(
+            np.ascontiguousarray(raw[..., 0]), grey, arm & ~aside, lit & ~aside & ~arm, max(2.0 * sigma, far)
+        )
     contours, _ = cv2.findContours(arm.view(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     out = np.zeros((H, W), np.uint8)
     cv2.drawContours(out, contours, -1, 1, thickness=-1)
-    return out.view(bool)
+    return out.view(bool), mid
+
+
+def _half_contrast(score, grey, arm, ok, radius):
+    """Where a pixel is half the local metal, half the local tissue: the mean of the most
+    metal-like score of the arm within ``radius`` and the tissue's mean score there (``ok``
+    pixels of positive score clear of the arm); ``-inf``-like where either is missing or the
+    pixel is brighter than both (a blend is not: a veil's fringe is).
+
+    The score is linear in RGB, so a pixel the arm covers by half scores half way between
+    the metal and the tissue beside it; the global boundary threshold assumes the metal's
+    brightness where the arm enters, and a darker (farther, shaded) part of the arm then needs
+    more than half a pixel to pass it, so its blurred edge comes out too thin."""
+    H, W = score.shape
+    r = int(np.ceil(radius))
+    big = np.float32(1e9)
+    out = np.full((H, W), -big, np.float32)
+    x, y, w, h = cv2.boundingRect(arm.view(np.uint8))
+    if w == 0:
+        return None
+    u0, v0, u1, v1 = max(x - 2 * r, 0), max(y - 2 * r, 0), min(x + w + 2 * r, W), min(y + h + 2 * r, H)
+    s, a = score[v0:v1, u0:u1], arm[v0:v1, u0:u1]
+    g = grey[v0:v1, u0:u1]
+    k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
+    metal_s = s.copy()
+    metal_s[~a] = big
+    metal_min = cv2.erode(metal_s, k)
+    clear = ok[v0:v1, u0:u1] & ~cv2.dilate(a.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool) & (s > 0)
+    cf = clear.astype(np.float32)
+    ksz = (2 * r + 1, 2 * r + 1)
+    den = cv2.boxFilter(cf, -1, ksz, normalize=False)
+    num = cv2.boxFilter(s * cf, -1, ksz, normalize=False)
+    tissue_grey = cv2.boxFilter(g.astype(np.float32) * cf, -1, ksz, normalize=False)
+    dn = np.maximum(den, 1.0)
+    top = np.maximum(cv2.dilate(g * a.view(np.uint8), k).astype(np.float32), tissue_grey / dn)
+    good = (metal_min < big) & (den >= 3) & (g <= _MIX_MARGIN * top)
+    if not good.any():
+        return None
+    out[v0:v1, u0:u1] = np.where(good, 0.5 * (metal_min + num / dn), -big)
+    return out
 
 
 def prior_band_px(entry: ArmEntry | None, width: int) -> float:
