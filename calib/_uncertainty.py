@@ -678,6 +678,74 @@ def _candidate_poses(camera: Camera, board: Board, fills, tilts, positions) -> t
     return poses, np.array(params, float).reshape(-1, 6)
 
 
+def _folds_inside(camera: Camera) -> bool:
+    """Whether the lens model folds back inside the image: some pixel has no ray.
+
+    The radial polynomial reaches its largest distorted radius at ``Camera.max_valid_radius``;
+    if that falls short of the image corners (in the model's normalised coordinates), the model
+    maps no ray onto the outer part of the image, which no real lens does.
+    """
+    k = np.zeros(8)
+    k[: min(8, camera.dist.size)] = camera.dist[:8]
+    r = camera.max_valid_radius()
+    r2 = r * r
+    rd = r * (1 + k[0] * r2 + k[1] * r2**2 + k[4] * r2**3) / (1 + k[5] * r2 + k[6] * r2**2 + k[7] * r2**3)
+    w, h = camera.size
+    du = max(camera.cx, w - 1 - camera.cx) / camera.fx
+    dv = max(camera.cy, h - 1 - camera.cy) / camera.fy
+    return bool(rd < np.hypot(du, dv))
+
+
+def _planning_calibration(cal, cov: IntrinsicsCovariance, k3_sigma: float = 2.0):
+    """The calibration the next-view search plans with, and whether it is not ``cal`` itself.
+
+    A poor start (boards only in the middle, strong distortion) leaves k3 undetermined, and its
+    estimate often bends the lens wildly outside the corners the boards covered: it folds back
+    inside the image (the model draws no ray onto the outer image, so a board cannot be aimed
+    there and the sigma there is undefined), or its sigma runs to 1e6 px. The linear prediction
+    at such a lens means little: "after" was predicted 1-1.5 px where solving again gave 3-30.
+    When the lens folds inside the image, or ``|k3|`` is under ``k3_sigma`` of its sigma, the
+    search plans with the same views solved again with fewer radial terms (k3 fixed at 0, then
+    k2 too), the first fit that does not fold inside the image. The information is still that of
+    ``cal``'s model (its flags, k3 free), taken at this tamer lens and its board poses.
+    """
+    import dataclasses
+
+    import cv2
+
+    from ._solve import _residuals, _rms, _solve
+
+    weak = False
+    if "k3" in cov.names:
+        i = cov.names.index("k3")
+        weak = bool(abs(cal.camera.dist[4]) < k3_sigma * np.sqrt(max(cov.cov[i, i], 0.0)))
+    if cal.release_object or not (weak or _folds_inside(cal.camera)):
+        return cal, False
+    obj = cal.board.object_points()
+    objs = [obj[v.ids] for v in cal.views]
+    imgs = [v.uv_px for v in cal.views]
+    fix = cv2.CALIB_FIX_K3 | cv2.CALIB_FIX_K4 | cv2.CALIB_FIX_K5 | cv2.CALIB_FIX_K6
+    for extra in (fix, fix | cv2.CALIB_FIX_K2):
+        flags = (cal.flags & ~cv2.CALIB_RATIONAL_MODEL) | extra
+        try:
+            _, K, dist, rvecs, tvecs, _, _ = _solve(objs, imgs, cal.camera.size, flags)
+        except cv2.error:
+            continue
+        d = np.zeros(cal.camera.dist.size)
+        d[: min(5, d.size)] = dist[: min(5, d.size)]
+        camera = Camera(K, d, *cal.camera.size, cal.camera.name)
+        if _folds_inside(camera):
+            continue
+        views = tuple(
+            dataclasses.replace(
+                v, rvec=rv, tvec=tv, residual_px=(res := _residuals(o, v.uv_px, K, d, rv, tv)), rms_px=_rms(res)
+            )
+            for v, o, rv, tv in zip(cal.views, objs, rvecs, tvecs, strict=True)
+        )
+        return dataclasses.replace(cal, camera=camera, views=views, covariance=None), True
+    return cal, False
+
+
 def suggest_next_view(
     cal,
     *,
@@ -690,6 +758,8 @@ def suggest_next_view(
     search_grid: tuple[int, int] = (20, 15),
     overscan: float = 0.05,
     covariance: IntrinsicsCovariance | None = None,
+    plan_lens: bool = True,
+    k3_sigma: float = 2.0,
 ) -> ViewSuggestion | None:
     """From the current views, the board pose that would lower the largest sigma the most.
 
@@ -701,6 +771,12 @@ def suggest_next_view(
     does not fold back (``Camera.max_valid_radius``): beyond it the model draws the board inside
     the image where it is outside (a poor start's estimate can fold inside the image).
 
+    0. With ``plan_lens``, where the lens folds back inside the image or ``|k3|`` is under
+       ``k3_sigma`` of its sigma, the search plans with the views solved again without k3 (and
+       without k2 if that still folds; see :func:`_planning_calibration`): its geometry and the
+       linear prediction are taken there, ``max_sigma_px`` (now) is still ``cal``'s. Chosen on
+       seeds 3000-3039 of the benchmark's next-view trials: 96/120 -> 101/120 wins for the fold
+       rule alone, 104/120 with the k3 rule too.
     1. Candidates: the board's centre aimed at each of ``positions = (cols, rows)`` pixels spread
        over the image, at each ``fill`` (board width over image width, which sets the distance),
        tilted about x and y by each pair of ``tilts`` (radians). Each is scored by the largest
@@ -720,6 +796,8 @@ def suggest_next_view(
     -------
     ViewSuggestion, or None when no candidate fits inside the image.
     """
+    import dataclasses
+
     from scipy.optimize import minimize
 
     from poseflex_classic.camera import project_points
@@ -727,6 +805,17 @@ def suggest_next_view(
     from ._render import PLACEABLE, _board_centre, _squares_outline, board_pose_towards
 
     cov = covariance if covariance is not None else intrinsics_covariance(cal)
+    xs, ys = image_grid(cal.camera.size, grid)
+    xx, yy = np.meshgrid(xs, ys)
+    now = _max_sigma(
+        _projection_jacobian(cal.camera, np.stack([xx.ravel(), yy.ravel()], axis=1), cov.basis, clamp=True), cov.cov
+    )
+    if plan_lens:
+        plan, replanned = _planning_calibration(cal, cov, k3_sigma)
+        if replanned:
+            c = intrinsics_covariance(plan)
+            cov = dataclasses.replace(c, noise_px=cov.noise_px, cov=c.cov * (cov.noise_px / c.noise_px) ** 2)
+            cal = plan
     camera = cal.camera
     board = cal.board
     f0, f1 = PLACEABLE["fill"]
@@ -767,7 +856,6 @@ def suggest_next_view(
         return _projection_jacobian(camera, np.stack([xx.ravel(), yy.ravel()], axis=1), cov.basis, clamp=True)
 
     G_full, G_search = jac_on(grid), jac_on(search_grid, overscan)
-    now = _max_sigma(G_full, cov.cov)
     obj = board.object_points()
 
     def scores(poses, G) -> np.ndarray:

@@ -111,18 +111,37 @@ def test_the_suggested_view_beats_random_views_and_helps_for_real(poses):
     assert got < min(after(T, 20 + i) for i, T in enumerate(random_views))
 
 
-def test_the_suggested_board_stays_where_the_lens_model_does_not_fold_back():
-    """Six centred views: the estimated polynomial folds back inside the image, so a board
-    beyond its valid radius would be drawn inside the image while it is outside."""
+def test_a_start_that_folds_inside_the_image_is_planned_with_a_tamer_lens():
+    """Six centred views: the estimated polynomial folds back inside the image (no ray reaches
+    its outer part). The search plans with the views solved again without k3, a lens that maps
+    the whole image and is nearer the truth; the board stays inside that lens's valid radius and
+    inside the true image."""
     from calib._render import _squares_outline
+    from calib._uncertainty import _folds_inside, _planning_calibration
 
     start = random_board_poses(STRONG, BOARD, 6, rng=22, tilt=0.5, fill=0.45, spread=0.35)
     cal = calibrate(_detections(STRONG, BOARD, start, 0.1, rng=1022), BOARD)
     assert not np.all(np.isfinite(calib.projection_uncertainty(cal).sigma_px))  # folds in the image
-    T = calib.suggest_next_view(cal).T_cam_board
-    pc = _squares_outline(BOARD) @ T[:3, :3].T + T[:3, 3]
-    assert np.linalg.norm(pc[:, :2] / pc[:, 2:], axis=1).max() <= cal.camera.max_valid_radius()
-    assert board_inside(STRONG, BOARD, T, margin_px=0.0)
+    assert _folds_inside(cal.camera) and not _folds_inside(STRONG)
+    plan, replanned = _planning_calibration(cal, cal.covariance)
+    assert replanned and not _folds_inside(plan.camera) and plan.camera.dist[4] == 0.0
+    assert plan.flags == cal.flags and len(plan.views) == len(cal.views)
+    xs, ys = image_grid(STRONG.size, (20, 15))
+    uv = np.stack([a.ravel() for a in np.meshgrid(xs, ys)], axis=1)
+    d_plan = np.linalg.norm(calib.lens_displacement(STRONG, plan.camera, uv), axis=1)
+    d_est = np.linalg.norm(calib.lens_displacement(STRONG, cal.camera, uv), axis=1)
+    assert np.all(np.isfinite(d_plan)) and np.nanmax(d_plan) < np.nanmax(np.where(np.isfinite(d_est), d_est, np.nan))
+
+    for plan_lens, camera in ((True, plan.camera), (False, cal.camera)):
+        T = calib.suggest_next_view(cal, plan_lens=plan_lens).T_cam_board
+        pc = _squares_outline(BOARD) @ T[:3, :3].T + T[:3, 3]
+        assert np.linalg.norm(pc[:, :2] / pc[:, 2:], axis=1).max() <= camera.max_valid_radius()
+        assert board_inside(STRONG, BOARD, T, margin_px=0.0)
+    # boards out to the corners determine k3 (3 sigma): the search plans with the lens itself
+    spread = random_board_poses(STRONG, BOARD, 16, rng=5, spread=0.8)
+    good = calibrate(_detections(STRONG, BOARD, spread, 0.02, rng=5), BOARD)
+    assert _planning_calibration(good, good.covariance) == (good, False)
+    assert _planning_calibration(good, good.covariance, k3_sigma=4.0)[1]
 
 
 def test_batched_prediction_is_the_one_by_one_covariance_update(poses):
