@@ -14,8 +14,11 @@ and the methods see **colour images only**:
   frame).
 
 Beside them: the paper's SimPS and PoseEst figures on **its real data**, not ours (quoted for
-scale only), and the segmentation IoU per condition against the exact mask (the rotationally
-blurred mask under blur; under water and bubbles the whole arm, which shows through them).
+scale only), the segmentation IoU per condition against the exact mask (the rotationally
+blurred mask under blur; under water and bubbles the whole arm, which shows through them), and
+how honest each method's rows are: of the rows it calls ``ok``, how many are off by more than
+5 deg in some parameter (where the segmentation left the pose open, an honest row says
+``poor-fit`` or ``uncertain``).
 """
 
 from __future__ import annotations
@@ -61,6 +64,20 @@ def _pooled(truth, pred) -> dict:
     }
 
 
+def _honesty(truth, pred, statuses, tol_deg: float = 5.0) -> tuple[int, int]:
+    """Rows with status ``ok`` and a pose, and how many of them are off by more than ``tol_deg``
+    in some parameter."""
+    from .metrics import flex_errors_deg
+
+    t = np.atleast_2d(np.asarray(truth, float))
+    p = np.atleast_2d(np.asarray(pred, float))
+    ok = np.array([st == "ok" for st in statuses], bool) & np.all(np.isfinite(p), axis=1)
+    if not ok.any():
+        return 0, 0
+    err = flex_errors_deg(t[ok], p[ok])
+    return int(ok.sum()), int(np.sum(np.any(err > tol_deg, axis=1)))
+
+
 def _scenes(quick: bool, scene_seed: int, n_random: int | None):
     from ..model.scene import default_scene
     from ..sim.random_scene import random_scene
@@ -79,9 +96,9 @@ def run_table4(
     Returns
     -------
     dict
-        ``{"errors": {condition: {method: (truth list, pred list)}}, "iou": {condition:
-        {"scene": [...], "image-only": [...]}}, "ms": {"segment": [...]}, "scenes": [names]}``,
-        pooled over the scenes.
+        ``{"errors": {condition: {method: (truth list, pred list)}}, "status": {condition:
+        {method: [row status, ...]}}, "iou": {condition: {"scene": [...], "image-only": [...]}},
+        "ms": {"segment": [...]}, "scenes": [names]}``, pooled over the scenes.
     """
     from tqdm import tqdm
 
@@ -92,6 +109,7 @@ def run_table4(
 
     scenes = scenes if scenes is not None else _scenes(quick, 2000, None)
     errors: dict = {c: {} for c, _, _ in TABLE4_CONDITIONS}
+    status: dict = {c: {} for c, _, _ in TABLE4_CONDITIONS}
     ious: dict = {c: {"scene": [], "image-only": []} for c, _, _ in TABLE4_CONDITIONS}
     seg_ms: list = []
     bar = tqdm(
@@ -123,6 +141,7 @@ def run_table4(
                 errors[label].setdefault(m, ([], []))
                 errors[label][m][0].extend(truth)
                 errors[label][m][1].extend(_pred(r, len(truth[0])) for r in res)
+                status[label].setdefault(m, []).extend(r.status for r in res)
             if tracker is not None:
                 plan = plan_sequence(
                     2 * n, scene.arm.n_segments, seed=seed + 100 * si + k, lost=0.0, partial=0.0, blur=0.0
@@ -133,9 +152,16 @@ def run_table4(
                 errors[label].setdefault("track (seg. mask)", ([], []))
                 errors[label]["track (seg. mask)"][0].extend(f.pose.as_array() for f in seq)
                 errors[label]["track (seg. mask)"][1].extend(_pred(r, len(truth[0])) for r in res)
+                status[label].setdefault("track (seg. mask)", []).extend(r.status for r in res)
             bar.update()
     bar.close()
-    return {"errors": errors, "iou": ious, "ms": {"segment": seg_ms}, "scenes": [s for s, _ in scenes]}
+    return {
+        "errors": errors,
+        "status": status,
+        "iou": ious,
+        "ms": {"segment": seg_ms},
+        "scenes": [s for s, _ in scenes],
+    }
 
 
 def _pred(result, d: int):
@@ -204,6 +230,17 @@ def table4_section(
             cells.append(f"{_fmt(s['mean'])} / {_fmt(s['median'])}")
         ref = [f"{a:.2f} / {b:.2f}" for a, b in (paper["SimPS"], paper["PoseEst"])]
         lines.append(col.ljust(12) + "".join(c.rjust(22) for c in cells) + ref[0].rjust(18) + ref[1].rjust(18))
+    lines += [
+        "",
+        "rows called ok / of them off by more than 5 deg in some parameter (an honest row says poor-fit or uncertain):",
+        "condition".ljust(12) + "".join(m.rjust(30) for m in methods),
+    ]
+    for label, _, _ in TABLE4_CONDITIONS:
+        cells = []
+        for m in methods:
+            n_ok, n_off = _honesty(*errs[label][m], out["status"][label][m])
+            cells.append(f"{n_ok:3d} / {n_off:3d}")
+        lines.append(label.ljust(12) + "".join(c.rjust(30) for c in cells))
     lines += ["", "segmentation IoU against the exact mask (median / min over frames; all scenes):"]
     lines.append("condition".ljust(12) + "with the scene".rjust(22) + "image only (skeleton's)".rjust(26))
     for label, _, _ in TABLE4_CONDITIONS:
