@@ -86,6 +86,19 @@ def test_skeleton_path_prunes_spur_and_survives_loop():
     assert path.uv_px[0, 1] > 110 and path.uv_px[-1, 1] < 30  # through the loop to its far end
 
 
+def test_skeleton_path_thinned_at_a_coarser_grid_keeps_the_axis():
+    """A wide tube's skeleton at ``min_scale`` 3 follows the same axis as at full resolution."""
+    m = np.zeros((200, 240), bool)
+    v, u = np.mgrid[:200, :240]
+    m |= (np.abs(u - (60 + 0.004 * (200 - v) ** 2)) < 14) & (v > 40)  # a curved band from the bottom
+    fine, coarse = skeleton_path(m), skeleton_path(m, min_scale=3)
+    assert coarse.scale == 3 and fine.scale == 1 and coarse.root_on_border
+    d = np.min(np.linalg.norm(coarse.uv_px[:, None] - fine.uv_px[None], axis=-1), axis=1)
+    assert d.max() <= 3 * np.sqrt(2) and d.mean() < 1.5  # within a coarse cell of the fine axis
+    assert abs(arc_length_px(coarse.uv_px)[-1] - arc_length_px(fine.uv_px)[-1]) < 10.0
+    assert coarse.uv_px[-1, 1] < 50 and fine.uv_px[-1, 1] < 50  # both reach the far end
+
+
 def test_skeleton_path_of_a_closed_ring_runs_half_way_round():
     loop = np.zeros((60, 60), bool)
     loop[10:50, 10:50] = True
@@ -252,12 +265,14 @@ def test_empty_and_missing_input_give_failed_rows(estimator):
     assert estimator.safe_estimate(FlexFrame("t", mask=tiny)).status == NO_ARM
 
 
-def test_compiled_fit_matches_numpy_loop():
-    """The compiled Levenberg-Marquardt loop takes the same steps as the numpy one."""
+@pytest.mark.parametrize("xtol", [1e-5, 3e-3])
+def test_compiled_fit_matches_numpy_loop(xtol):
+    """The compiled Levenberg-Marquardt loop takes the same steps as the numpy one (with a loose
+    ``xtol`` starts come to rest at different iterations)."""
     q = np.array([0.7, -0.5, 0.15, 1.0])
     field, origin, cover = _fit_inputs(q)
-    starts = q + np.array([[0.2, -0.3, 0.05, 0.4], [-0.1, 0.4, -0.05, -0.3]])
-    kw = dict(curve_px=cover, origin_px=origin, max_iter=6, coarse_iter=3, n_multi=2)
+    starts = q + np.array([[0.2, -0.3, 0.05, 0.4], [-0.1, 0.4, -0.05, -0.3], [0.01, 0.0, 0.0, 0.01]])
+    kw = dict(curve_px=cover, origin_px=origin, max_iter=6, coarse_iter=3, n_multi=6, xtol=xtol)
     args = (SCENE.arm, SCENE.T_cam_robot, SCENE.camera, field, starts)
     fast = fit_pcc_to_mask(*args, compiled=True, **kw)
     slow = fit_pcc_to_mask(*args, compiled=False, **kw)

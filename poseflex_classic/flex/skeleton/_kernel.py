@@ -250,13 +250,16 @@ def _tube(Q, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig
                 box[m, 1] = max(max(uv[i0, 0], uv[i1, 0]), max(uv[i2, 0], uv[i3, 0]))
                 box[m, 2] = min(min(uv[i0, 1], uv[i1, 1]), min(uv[i2, 1], uv[i3, 1]))
                 box[m, 3] = max(max(uv[i0, 1], uv[i1, 1]), max(uv[i2, 1], uv[i3, 1]))
+        zmin = 1e30  # the nearest sample that can hide a generator (none nearer: no test)
+        for m in range(1, M):
+            zmin = min(zmin, Pc[m, 2])
         acc = 0.0
         for idx in range(2 * M):
             if not ok[idx]:
                 continue
             pu, pv = uv[idx, 0], uv[idx, 1]
             gv = -bilinear(field, pu - ou, pv - ov)  # inside > 0
-            if occl and gv > 0.0:
+            if occl and gv > 0.0 and zmin < zg[idx] - 2.0 * radius:
                 for m in range(M - 1):
                     if (
                         Pc[m + 1, 2] < zg[idx] - 2.0 * radius
@@ -348,7 +351,9 @@ def lm_fit(
 
     Same steps as its numpy reference ``tube._lm_numpy``: Cauchy-weighted normal equations with Marquardt
     damping, stages of decreasing loss scale ``stage_c`` with ``stage_it`` iterations each,
-    every start iterated until iteration ``n_multi``, then only the cheapest. Returns the
+    every start iterated until iteration ``n_multi``, then only the cheapest; a start rests for
+    the rest of a stage once its step falls below ``xtol`` (or its damping exceeds 1e6), the stage
+    ends when every start rests. Returns the
     final poses ``(S, p)``, residuals ``(S, R)``, Jacobians ``(S, R, p)`` and the iteration
     count.
     """
@@ -364,16 +369,19 @@ def lm_fit(
         for s in range(S):
             cost[s] = _robust(r0[s], c)
         lam = np.full(S, 1e-2)
+        live = np.ones(S, np.bool_)  # a start whose step fell below xtol (or whose damping blew up) rests
         for _ in range(stage_it[st]):
             it += 1
             if it == n_multi + 1 and S > 1:
                 kb = int(np.argmin(cost))
                 X, r0, J = X[kb : kb + 1].copy(), r0[kb : kb + 1].copy(), J[kb : kb + 1].copy()
-                cost, lam = cost[kb : kb + 1].copy(), lam[kb : kb + 1].copy()
+                cost, lam, live = cost[kb : kb + 1].copy(), lam[kb : kb + 1].copy(), live[kb : kb + 1].copy()
                 S = 1
-            Xn = np.empty((S, p))
-            mxs = np.empty(S)
-            for s in range(S):
+            act = np.nonzero(live)[0]
+            Xn = np.empty((act.shape[0], p))
+            mxs = np.empty(act.shape[0])
+            for a in range(act.shape[0]):
+                s = act[a]
                 Hm = np.zeros((p, p))
                 g = np.zeros(p)
                 for q in range(NR):
@@ -401,25 +409,24 @@ def lm_fit(
                 step = np.linalg.solve(A, -g)
                 mx = 0.0
                 for j in range(p):
-                    Xn[s, j] = min(max(X[s, j] + step[j], lo[j]), hi[j])
+                    Xn[a, j] = min(max(X[s, j] + step[j], lo[j]), hi[j])
                     mx = max(mx, abs(step[j]))
-                mxs[s] = mx
+                mxs[a] = mx
             rn, Jn = _evaluate(Xn, h, lengths, part, u_s, R, t, K, k, field, ou, ov, W, H, radius, C, sig_edge, sig_cover, occl)
-            for s in range(S):
-                cn = _robust(rn[s], c)
+            for a in range(act.shape[0]):
+                s = act[a]
+                cn = _robust(rn[a], c)
                 if cn < cost[s]:
-                    X[s] = Xn[s]
-                    r0[s] = rn[s]
-                    J[s] = Jn[s]
+                    X[s] = Xn[a]
+                    r0[s] = rn[a]
+                    J[s] = Jn[a]
                     cost[s] = cn
                     lam[s] = max(lam[s] / 5.0, 1e-7)
                 else:
                     lam[s] = lam[s] * 8.0
-            small = True
-            for s in range(S):
-                if not (mxs[s] < xtol or lam[s] > 1e6):
-                    small = False
-            if small:
+                if mxs[a] < xtol or lam[s] > 1e6:
+                    live[s] = False
+            if not live.any():
                 break
     return X, r0, J, it
 
@@ -550,6 +557,9 @@ def render_counts(q, lengths, part, u_s, R, t, K, k, radius, rmax, n_rim, mask, 
     a pixel set when its centre lies inside a hull; discs behind the camera or beyond the lens'
     monotonic radius ``rmax`` are left out with their pieces. ``mask`` is the observed mask
     (uint8, image size) with ``mask_total`` pixels set.
+
+    Each hull is scanned edge by edge (the rows each edge crosses: two per row of a convex
+    hull) and its row spans set at once; the count visits each row's touched columns only.
     """
     H, W = mask.shape
     M = part.shape[0]
@@ -601,11 +611,17 @@ def render_counts(q, lengths, part, u_s, R, t, K, k, radius, rmax, n_rim, mask, 
     y0, y1 = max(0, math.ceil(vmin)), min(H - 1, math.floor(vmax))
     if x1 < x0 or y1 < y0:
         return mask_total, 0
-    canvas = np.zeros((y1 - y0 + 1, x1 - x0 + 1), np.bool_)
+    nrow = y1 - y0 + 1
+    ncol = x1 - x0 + 1
+    canvas = np.zeros((nrow, ncol), np.bool_)
+    rlo = np.full(nrow, ncol, np.int64)  # each row's first and last column touched
+    rhi = np.full(nrow, -1, np.int64)
     px = np.zeros(2 * n_rim)
     py = np.zeros(2 * n_rim)
     hx = np.zeros(2 * n_rim + 1)
     hy = np.zeros(2 * n_rim + 1)
+    xl = np.empty(nrow)
+    xr = np.empty(nrow)
     for m in range(M - 1):
         if not (ok[m] and ok[m + 1]):
             continue
@@ -617,28 +633,38 @@ def render_counts(q, lengths, part, u_s, R, t, K, k, radius, rmax, n_rim, mask, 
         for i in range(nh):
             ylo, yhi = min(ylo, hy[i]), max(yhi, hy[i])
         ra, rb = max(y0, math.ceil(ylo)), min(y1, math.floor(yhi))
-        for yy in range(ra, rb + 1):
-            xl, xr = 1e30, -1e30
-            for i in range(nh):
-                j2 = i + 1 if i + 1 < nh else 0
-                ya, yb = hy[i], hy[j2]
-                if (ya <= yy <= yb) or (yb <= yy <= ya):
-                    if ya == yb:
-                        xa, xb = hx[i], hx[j2]
-                    else:
-                        xa = hx[i] + (hx[j2] - hx[i]) * (yy - ya) / (yb - ya)
-                        xb = xa
-                    xl, xr = min(xl, min(xa, xb)), max(xr, max(xa, xb))
-            ca_, cb_ = max(x0, math.ceil(xl)), min(x1, math.floor(xr))
-            for xx in range(ca_, cb_ + 1):
-                canvas[yy - y0, xx - x0] = True
-    inter = 0
-    missing = 0
-    for yy in range(y1 - y0 + 1):
-        for xx in range(x1 - x0 + 1):
-            if canvas[yy, xx]:
-                if mask[yy + y0, xx + x0]:
-                    inter += 1
+        if rb < ra:
+            continue
+        for r_ in range(ra - y0, rb - y0 + 1):
+            xl[r_], xr[r_] = 1e30, -1e30
+        for i in range(nh):
+            j2 = i + 1 if i + 1 < nh else 0
+            ya, yb = hy[i], hy[j2]
+            ea, eb = max(ra, math.ceil(min(ya, yb))), min(rb, math.floor(max(ya, yb)))
+            for yy in range(ea, eb + 1):
+                if ya == yb:
+                    xa, xb = hx[i], hx[j2]
                 else:
-                    missing += 1
-    return mask_total - inter, missing
+                    xa = hx[i] + (hx[j2] - hx[i]) * (yy - ya) / (yb - ya)
+                    xb = xa
+                r_ = yy - y0
+                xl[r_], xr[r_] = min(xl[r_], min(xa, xb)), max(xr[r_], max(xa, xb))
+        for r_ in range(ra - y0, rb - y0 + 1):
+            if xr[r_] < x0 or xl[r_] > x1:
+                continue
+            ca_, cb_ = max(x0, math.ceil(xl[r_])) - x0, min(x1, math.floor(xr[r_])) - x0
+            if cb_ < ca_:
+                continue
+            canvas[r_, ca_ : cb_ + 1] = True
+            rlo[r_] = min(rlo[r_], ca_)
+            rhi[r_] = max(rhi[r_], cb_)
+    inter = 0
+    area = 0
+    for r_ in range(nrow):
+        row = mask[r_ + y0]
+        for xx in range(rlo[r_], rhi[r_] + 1):
+            if canvas[r_, xx]:
+                area += 1
+                if row[xx + x0]:
+                    inter += 1
+    return mask_total - inter, area - inter

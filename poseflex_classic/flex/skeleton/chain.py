@@ -198,19 +198,14 @@ class ChainSearch:
             else:
                 Q, S, c = Qn, Sn, cn
         c = self._finish(ctx, S, c)
-        order = np.argsort(c, kind="stable")
+        order = np.argsort(c, kind="stable")[: 50 * n_best]
+        # greedily the cheapest chains at least a cell apart (roll on the circle)
         picked: list[int] = []
-        for i in order[: 50 * n_best]:
-            q = Q[i]
-            far = True
-            for p in picked:
-                dq = np.abs(Q[p] - q)
-                dq[-1] = abs(np.angle(np.exp(1j * dq[-1])))
-                if np.all(dq <= 1.5 * self.step):
-                    far = False
-                    break
-            if far:
-                picked.append(int(i))
-                if len(picked) == n_best:
-                    break
+        free = np.ones(len(order), bool)
+        while len(picked) < n_best and free.any():
+            i = order[int(np.argmax(free))]
+            picked.append(int(i))
+            dq = np.abs(Q[order] - Q[i])
+            dq[:, -1] = np.abs(np.angle(np.exp(1j * dq[:, -1])))
+            free &= ~np.all(dq <= 1.5 * self.step, axis=1)
         return Q[picked]

@@ -101,10 +101,10 @@ def _padded_crop(m: np.ndarray, on_border: bool | None):
     return padded, (y0 - pads["top"] - 1, x0 - pads["left"] - 1), root_side
 
 
-def _thin(padded: np.ndarray, max_pixels: int):
-    """Skeleton of the padded crop, down-sampled by the smallest integer factor that leaves at
-    most ``max_pixels`` pixels; the skeleton (bool) and the factor."""
-    scale = 1
+def _thin(padded: np.ndarray, max_pixels: int, min_scale: int = 1):
+    """Skeleton of the padded crop, down-sampled by the smallest integer factor (at least
+    ``min_scale``) that leaves at most ``max_pixels`` pixels; the skeleton (bool) and the factor."""
+    scale = max(int(min_scale), 1)
     while padded.size / scale**2 > max_pixels:
         scale += 1
     if scale > 1:
@@ -137,7 +137,9 @@ def _wider_end(graph, m, u, v) -> int:
     return a if widths[0] >= widths[1] else b
 
 
-def skeleton_path(mask, *, on_border: bool | None = None, max_pixels: int = 30000) -> SkeletonPath | None:
+def skeleton_path(
+    mask, *, on_border: bool | None = None, max_pixels: int = 30000, min_scale: int = 1
+) -> SkeletonPath | None:
     """Main path of the skeleton of a (clean) arm mask, root end first.
 
     Parameters
@@ -149,6 +151,8 @@ def skeleton_path(mask, *, on_border: bool | None = None, max_pixels: int = 3000
     max_pixels : int
         The bounding box is down-sampled by an integer factor until it holds at most this many
         pixels before thinning (thinning time grows with the box's area).
+    min_scale : int
+        The least down-sampling factor (a wide tube keeps its shape at a coarser grid).
 
     Returns
     -------
@@ -169,7 +173,7 @@ def skeleton_path(mask, *, on_border: bool | None = None, max_pixels: int = 3000
     if crop is None:
         return None
     padded, (off_r, off_c), root_side = crop
-    sk, scale = _thin(padded, max_pixels)
+    sk, scale = _thin(padded, max_pixels, min_scale)
     n_sk = int(sk.sum())
     if n_sk < 2:
         return None

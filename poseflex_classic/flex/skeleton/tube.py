@@ -344,7 +344,8 @@ def _lm_numpy(evaluate, X, lo, hi, stages, n_multi, xtol):
 
     Cauchy-weighted normal equations with Marquardt damping; stages ``[(loss scale,
     iterations), ...]``; every start iterated until iteration ``n_multi``, then only the
-    cheapest. Returns poses, residuals, Jacobians and the iteration count.
+    cheapest; a start rests for the rest of a stage once its step falls below ``xtol`` (or its
+    damping exceeds 1e6). Returns poses, residuals, Jacobians and the iteration count.
     """
     p = X.shape[1]
     r0, J = evaluate(X)
@@ -352,28 +353,31 @@ def _lm_numpy(evaluate, X, lo, hi, stages, n_multi, xtol):
     for c, n_it in stages:
         cost = 0.5 * c**2 * np.log1p((r0 / c) ** 2).sum(-1)
         lam = np.full(len(X), 1e-2)
+        live = np.ones(len(X), bool)  # a start whose step fell below xtol (or damping blew up) rests
         for _ in range(n_it):
             it += 1
             if it == n_multi + 1 and len(X) > 1:  # keep only the best start from here on
                 k = int(np.argmin(cost))
-                X, r0, J, cost, lam = X[[k]], r0[[k]], J[[k]], cost[[k]], lam[[k]]
-            w = 1.0 / (1.0 + (r0 / c) ** 2)
-            JW = np.swapaxes(J, 1, 2) * w[:, None, :]
-            Hm = JW @ J
-            g = (JW @ r0[..., None])[..., 0]
+                X, r0, J, cost, lam, live = X[[k]], r0[[k]], J[[k]], cost[[k]], lam[[k]], live[[k]]
+            a = np.nonzero(live)[0]
+            w = 1.0 / (1.0 + (r0[a] / c) ** 2)
+            JW = np.swapaxes(J[a], 1, 2) * w[:, None, :]
+            Hm = JW @ J[a]
+            g = (JW @ r0[a][..., None])[..., 0]
             diag = np.einsum("sii->si", Hm)
-            damp = lam[:, None, None] * (diag[:, :, None] * np.eye(p) + 1e-6 * np.eye(p))
+            damp = lam[a][:, None, None] * (diag[:, :, None] * np.eye(p) + 1e-6 * np.eye(p))
             step = np.linalg.solve(Hm + damp, -g[..., None])[..., 0]
-            Xn = np.clip(X + step, lo, hi)
+            Xn = np.clip(X[a] + step, lo, hi)
             rn, Jn = evaluate(Xn)
             cn = 0.5 * c**2 * np.log1p((rn / c) ** 2).sum(-1)
-            ok = cn < cost
-            X = np.where(ok[:, None], Xn, X)
-            r0 = np.where(ok[:, None], rn, r0)
-            J = np.where(ok[:, None, None], Jn, J)
-            cost = np.where(ok, cn, cost)
-            lam = np.where(ok, np.maximum(lam / 5.0, 1e-7), lam * 8.0)
-            if np.all((np.abs(step).max(-1) < xtol) | (lam > 1e6)):
+            ok = cn < cost[a]
+            X[a] = np.where(ok[:, None], Xn, X[a])
+            r0[a] = np.where(ok[:, None], rn, r0[a])
+            J[a] = np.where(ok[:, None, None], Jn, J[a])
+            cost[a] = np.where(ok, cn, cost[a])
+            lam[a] = np.where(ok, np.maximum(lam[a] / 5.0, 1e-7), lam[a] * 8.0)
+            live[a] = ~((np.abs(step).max(-1) < xtol) | (lam[a] > 1e6))
+            if not live.any():
                 break
     return X, r0, J, it
 
