@@ -180,3 +180,19 @@ def test_a_smeared_darker_tip_keeps_its_width():
     missed = (exact & ~mask & tip).sum() / (2 * 180)  # px per row and side
     added = (mask & ~exact & tip).sum() / (2 * 180)
     assert missed < 0.5 and added < 0.5, (missed, added)
+
+
+def test_unsure_pixels_are_the_undecided_ones():
+    from poseflex_classic.flex.segment import ArmEntry
+
+    img, exact = _two_tone_arm(1)
+    entry = ArmEntry(uv_px=np.array([320.0, 479.0]), radius_px=70.0, far_radius_px=15.0)
+    assert segment_image(img, entry=entry).unsure is None  # only when asked for
+    clean = segment_image(img, entry=entry, unsure=True)
+    assert clean.unsure.shape == exact.shape and clean.unsure[exact].mean() < 0.05
+    veiled = img.copy()  # a bright grey blob (water, a bubble) against the arm's side
+    cv2.circle(veiled, (345, 200), 12, (250, 250, 250), -1)
+    res = segment_image(veiled, entry=entry, unsure=True)
+    blob = np.zeros_like(exact)
+    cv2.circle(blob.view(np.uint8), (345, 200), 10, 1, -1)
+    assert res.unsure[blob & ~exact].mean() > 0.5 and not res.mask[blob & ~exact].all()

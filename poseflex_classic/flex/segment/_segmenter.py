@@ -112,11 +112,13 @@ class ColourModel:
 
 @dataclass(frozen=True, eq=False)
 class Segmentation:
-    """A segmented frame: ``mask`` (H, W) bool, the ``model`` used (None when no arm), ``reason``."""
+    """A segmented frame: ``mask`` (H, W) bool, the ``model`` used (None when no arm), ``reason``;
+    ``unsure`` (H, W) bool when asked for (:func:`segment_image` ``unsure=True``), else None."""
 
     mask: np.ndarray
     model: ColourModel | None
     reason: str = ""
+    unsure: np.ndarray | None = None
 
 
 def _odd(x: float) -> int:
@@ -291,6 +293,7 @@ def segment_image(
     prior=None,
     model: ColourModel | None = None,
     entry: ArmEntry | None = None,
+    unsure: bool = False,
     _guess: bool = True,
 ) -> Segmentation:
     """Segment the arm in one colour image; the mask, the colour model and a reason if empty.
@@ -320,6 +323,14 @@ def segment_image(
         refitted on, in place of the Otsu split.
     entry : ArmEntry, optional
         Precomputed ``arm_entry(scene)``.
+    unsure : bool
+        Also return the pixels the segmenter could not decide (``Segmentation.unsure``): the
+        mask's pixels that are metal-coloured but not clearly so (a veil over the tissue
+        beside the arm is such), and the bright grey pixels set aside (veil, bubbles,
+        highlights) within the arm's thinnest radius of the mask (the arm may go on under
+        them). A fit could leave these pixels out of its residual. On water frames (random
+        scenes 1000-1007, 64 G3 frames) it covered half the pixels wrongly taken for the arm
+        (24-95 % a frame) and 3 % of the right ones; 9 % under blur (the smeared edge).
 
     Returns
     -------
@@ -380,8 +391,9 @@ def segment_image(
     if ent is not None and not model.level_at_entry:
         model = _level_at_entry(blurred, model, ent)
     light = _light_ratio(small, model, entry_small, blurred.shape[:2])
+    doubt = [] if unsure else None
     out = _segment_work(
-        blurred, model, ent, ruv, pri, far / f, sigma / f, prior_band_px(entry, W) / f, light, refine=f > 1
+        blurred, model, ent, ruv, pri, far / f, sigma / f, prior_band_px(entry, W) / f, light, refine=f > 1, doubt=doubt
     )
     if out is not None:
         out, mid = out
@@ -391,9 +403,13 @@ def segment_image(
         guessed = _entry_from_border(out)
         if guessed is not None:  # once more, as if the scene had said where the arm enters
             guessed = ArmEntry(guessed.uv_px * f, guessed.radius_px * f, guessed.far_radius_px * f)
-            return segment_image(img, entry=guessed, prior=prior, model=carried, _guess=False)
+            return segment_image(img, entry=guessed, prior=prior, model=carried, unsure=unsure, _guess=False)
+    unsure_px = None
+    if doubt:
+        unsure_px = doubt[0] if f == 1 else cv2.resize(doubt[0].view(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST)
+        unsure_px = unsure_px.view(bool)
     if f == 1:
-        return Segmentation(out, model, "")
+        return Segmentation(out, model, "", unsure_px)
     # full resolution: the half-coverage boundary test on the pixels near the half-size boundary
     up = cv2.resize(out.view(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST)
     box = np.ones((2 * f + 1, 2 * f + 1), np.uint8)
@@ -413,7 +429,7 @@ def segment_image(
     ok &= rgb.sum(1) > 3.0 * _lit_floor(cv2.cvtColor(blurred, cv2.COLOR_RGB2GRAY))
     mask = inner.view(bool)
     mask[ys[ok], xs[ok]] = True
-    return Segmentation(mask, model, "")
+    return Segmentation(mask, model, "", unsure_px)
 
 
 def _level_at_entry(blurred, model, entry: ArmEntry) -> ColourModel:
@@ -472,10 +488,11 @@ def _light_ratio(small, model, entry_small, shape):
     return cv2.resize(ratio, (shape[1], shape[0]), interpolation=cv2.INTER_LINEAR)
 
 
-def _segment_work(blurred, model, entry, root_uv, prior, far, sigma, band, light=None, refine=False):
+def _segment_work(blurred, model, entry, root_uv, prior, far, sigma, band, light=None, refine=False, doubt=None):
     """Steps 2-5 on the (possibly half-size) blurred image: None, or the arm's filled mask and
     (``refine``: for the boundary's refinement at full resolution) the local half-contrast
-    threshold of :func:`_half_contrast`, None without one."""
+    threshold of :func:`_half_contrast`, None without one. ``doubt``: a list the undecided
+    pixels (see ``segment_image(unsure=True)``) are appended to."""
     H, W = blurred.shape[:2]
     fb = blurred.astype(np.float32)
     raw = cv2.transform(fb, model.rgb_coefficients())
@@ -531,6 +548,10 @@ def _segment_work(blurred, model, entry, root_uv, prior, far, sigma, band, light
     contours, _ = cv2.findContours(arm.view(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     out = np.zeros((H, W), np.uint8)
     cv2.drawContours(out, contours, -1, 1, thickness=-1)
+    if doubt is not None:  # the caller asked for the pixels not decided
+        reach = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * round(max(far, 1.0)) + 1,) * 2)
+        near_arm = cv2.dilate(out, reach).view(bool)
+        doubt.append((out.view(bool) & ~strong) | (aside & near_arm & ~out.view(bool)))
     return out.view(bool), mid
 
 
