@@ -115,3 +115,24 @@ def test_another_estimator_as_the_fit_measures_every_frame_and_is_scored_by_its_
     assert np.median(np.max(err, axis=1)) < 10.0
     with pytest.raises(TypeError):
         TrackingEstimator(scene, fit=object())
+
+
+def test_the_fit_s_cold_pick_takes_a_track_out_of_a_wrong_basin_that_fits_the_mask():
+    # random scene 1006 (a tuning seed): with the second bend straight the arm renders within
+    # 0.54 px of the mask of a -12.5 deg bend (good_misfit there is 1.4 px), so a track started
+    # there is never gated nor re-acquired; the fit's cold pick (0.13 px) takes it over
+    from poseflex_classic.flex.sim.random_scene import random_scene
+
+    scene = random_scene(1006, name="random-scene-1006")
+    right = np.radians([33.7, -12.5, -8.7, 91.9])
+    wrong = np.radians([32.8, 0.0, -8.5, 91.9])
+    frames = [FlexFrame(f"{i}", mask=render_mask(scene, wrong if i < 3 else right)) for i in range(13)]
+    err = {}
+    for every in (0, 10):
+        trk = TrackingEstimator(scene, pick_every=every)
+        res = list(trk.estimate_sequence(frames))
+        assert all(r.status == "ok" for r in res)
+        assert max(r.extras["misfit_px"] for r in res[3:]) < trk.good_misfit_px  # the wrong basin fits
+        err[every] = flex_errors_deg(np.repeat(right[None], 13, 0), np.array([r.pose.as_array() for r in res]))
+    assert np.all(err[0][3:, 1] > 10.0)  # without the pick: locked on the straight bend for good
+    assert np.all(err[10][10:].max(axis=1) < 3.0)  # the pick at frame 10 re-initialised it

@@ -436,3 +436,38 @@ def test_velocity_damping_stops_the_drift_of_a_parameter_the_measurement_no_long
     assert abs(drift[1.0]) < 0.2 * drift[0.0]
     with pytest.raises(ValueError):
         PoseTracker(2, vel_damp=1.5)
+
+
+class _Stub:
+    """A fit that reports given poses and one-sigmas, frame by frame (no init: called cold)."""
+
+    def __init__(self, poses, stds):
+        self.poses, self.stds, self.i = poses, stds, -1
+
+    def estimate(self, frame):
+        self.i = int(frame.name)
+        return FlexResult(PCCPose.from_array(self.poses[self.i]), "ok", 1.0, self.stds[self.i], {"rms_px": 0.1})
+
+
+def test_the_reported_sigma_spans_the_frame_s_own_fit_and_the_track_s_departure_from_it(scene):
+    # 10 frames measured tightly, then 6 whose fit says 4 deg more in the first bend with a 6 deg
+    # sigma: the filter moves only part of the way and, fusing them, would report about 1 deg
+    truth = sample_trajectory(16, rng=5)
+    z = truth.copy()
+    z[10:, 0] += np.radians(4.0)
+    std = np.full(truth.shape, np.radians(0.3))
+    std[10:, 0] = np.radians(6.0)
+    frames = [FlexFrame(f"{i}", mask=render_mask(scene, canonical_array(q))) for i, q in enumerate(truth)]
+    out = {}
+    for w in (0.0, 1.0):
+        trk = TrackingEstimator(scene, fit=_Stub(z, std), fit_sigma_weight=w, fit_gap_weight=8.0 * w)
+        out[w] = list(trk.estimate_sequence(frames))
+        assert [r.status for r in out[w]] == ["ok"] * 16
+    plain = np.degrees([r.std[0] for r in out[0.0][10:]])
+    honest = np.degrees([r.std[0] for r in out[1.0][10:]])
+    gap = np.degrees(np.abs([r.extras["fit_pose"].as_array()[0] - r.pose.as_array()[0] for r in out[1.0][10:]]))
+    assert np.all(plain < 2.0), plain  # the filter alone: overconfident about what the fit barely sees
+    assert np.all(honest >= 6.0 - 1e-9), honest  # never surer than the frame's own fit
+    assert np.all(honest >= 8.0 * gap - 1e-9) and gap.max() > 0.5, (honest, gap)
+    tight = np.degrees(out[1.0][5].std[[1, 2, 3]])  # a tightly measured frame stays tight
+    assert np.all((tight >= 0.3 - 1e-9) & (tight < 2.0)), tight

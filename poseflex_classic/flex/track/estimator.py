@@ -42,7 +42,16 @@ from ..model.scales import scene_scales
 from ..segment import ArmSegmenter
 from ..sim.render import render_coverage_box, render_mask_coarse
 from .branches import BranchTracker, Measurement
-from .kalman import ACCEL_STD, GN_SIGMA_SCALE, SIGMA_FLOOR_DEG, TrackStep, _equivalent, _per_param, smooth_states
+from .kalman import (
+    ACCEL_STD,
+    GN_SIGMA_SCALE,
+    SIGMA_FLOOR_DEG,
+    TrackStep,
+    _equivalent,
+    _per_param,
+    align_measurement,
+    smooth_states,
+)
 
 __all__ = ["TrackingEstimator"]
 
@@ -134,13 +143,17 @@ class TrackingEstimator(FlexEstimator):
         With the silhouette fit, the measurement sigma is its Gauss-Newton sigma times these
         factors per parameter (not the fit's own ``sigma_scale``, which is calibrated for single
         frames), then ``sigma_scale`` and the floor; tuned with the defaults above.
-    report_sigma_scale, predicted_sigma_scale : float
-        Factors on the filter's one-sigma in the reported ``std`` of a measured row and of a
-        ``predicted`` one (the filter itself is not changed). On the tuning sequences (random
-        scenes 1000-1005, sequence seed 900) the filter's sigma after a measurement is
-        overconfident (with one factor of 1.3 for both, 50 % of the measured rows' errors within
-        one sigma) and its prediction through a gap underconfident (87 %): the factors that put
-        68 % within one sigma there are about 1.95 and 0.68.
+    report_sigma_scale, predicted_sigma_scale, fit_sigma_weight, fit_gap_weight : float
+        The reported ``std`` (the filter itself is not changed): the filter's one-sigma times
+        ``report_sigma_scale`` on a measured row and ``predicted_sigma_scale`` on a ``predicted``
+        one; on a measured row added in quadrature, ``fit_sigma_weight`` times the frame's own
+        fit sigma (the filter fuses frames whose errors are correlated, a bias or a wrong basin,
+        so it is never surer than one frame; an unresolved parameter gets its range) and
+        ``fit_gap_weight`` times the gap between the track and that fit (a track that departs
+        from its measurement is unsure by the departure). Chosen on random scenes 1000-1007
+        (sequence seed 900, 150 frames) for 68 % of errors within one sigma: 63.2 -> 68.1 %
+        (measured rows 62.6 -> 67.6, predicted 64.9 -> 69.4), rows with an error above 10 deg
+        that say ``ok`` with a sigma below a third of it 81 -> 35 of 193 (was 1.9, 0.7, 0, 0).
     segment_prior : bool
         A colour frame without a mask is segmented here, by one
         :class:`~poseflex_classic.flex.segment.ArmSegmenter` per sequence (its colour model carried
@@ -194,8 +207,10 @@ class TrackingEstimator(FlexEstimator):
         cold_starts: int = 6,
         cold_finish: int = 3,
         gn_sigma_scale=GN_SIGMA_SCALE,
-        report_sigma_scale: float = 1.9,
-        predicted_sigma_scale: float = 0.7,
+        report_sigma_scale: float = 1.3,
+        predicted_sigma_scale: float = 0.8,
+        fit_sigma_weight: float = 1.0,
+        fit_gap_weight: float = 8.0,
         segment_prior: bool = False,
         vel_damp: float = 0.5,
         pick_every: int = 10,
@@ -241,6 +256,8 @@ class TrackingEstimator(FlexEstimator):
         self.gn_sigma_scale = _per_param(gn_sigma_scale, self.d, "gn_sigma_scale")
         self.report_sigma_scale = float(report_sigma_scale)
         self.predicted_sigma_scale = float(predicted_sigma_scale)
+        self.fit_sigma_weight = float(fit_sigma_weight)
+        self.fit_gap_weight = float(fit_gap_weight)
         if fit is None:
             fit = SilhouetteFitEstimator(scene, **{"warm_accept_px": np.inf, **(fit_options or {})})
         if not isinstance(fit, FlexEstimator) and not callable(getattr(fit, "estimate", None)):
@@ -607,7 +624,16 @@ class TrackingEstimator(FlexEstimator):
         pose = PCCPose.from_array(canonical_array(x[:d]))
         # never reported as more uncertain than the joint range (an unmeasured parameter's variance is huge)
         k = self.report_sigma_scale if step.used else self.predicted_sigma_scale
-        std = np.minimum(k * np.sqrt(np.maximum(np.diag(P)[:d], 0.0)), self._prior_std)
+        var = k**2 * np.maximum(np.diag(P)[:d], 0.0)
+        if step.used and fr.pose is not None and fr.std is not None:
+            # the frame's own fit: the track is never surer than its measurement alone (the filter
+            # fuses frames whose errors are correlated: a bias, a wrong basin, an unresolved bend),
+            # and a track that departs from its measurement is unsure by that departure
+            ms = np.asarray(fr.std, dtype=float)
+            ms = np.where(np.isnan(ms), 0.0, np.minimum(ms, self._prior_std))  # inf (unresolved): the range
+            za, _ = align_measurement(fr.pose.as_array(), np.asarray(x[:d], dtype=float))
+            var = var + (self.fit_sigma_weight * ms) ** 2 + (self.fit_gap_weight * (za - x[:d])) ** 2
+        std = np.minimum(np.sqrt(var), self._prior_std)
         extras["state"] = np.asarray(x).copy()
         if step.used:
             return FlexResult(pose, "ok", fr.cost, std, extras)
