@@ -94,6 +94,14 @@ def _residuals_ref(est, q, sdf, covered):
     res = val.astype(float)
     J = du[:, None] * Juv[0::2] + dv[:, None] * Juv[1::2]
     inside = (uv[0] >= 0) & (uv[0] <= W - 1) & (uv[1] >= 0) & (uv[1] <= H - 1)
+    # beyond the edge: charged past edge_slack times the distance beyond it (its farthest side)
+    beyond = np.stack([-uv[0], uv[0] - (W - 1), -uv[1], uv[1] - (H - 1)])
+    side = np.argmax(beyond, axis=0)
+    d = beyond[side, np.arange(uv.shape[1])]
+    out = ~inside
+    sign = np.array([[-1.0, 0.0], [1.0, 0.0], [0.0, -1.0], [0.0, 1.0]])[side]  # d's gradient in (u, v)
+    res[out] -= est.edge_slack * d[out]
+    J[out] -= est.edge_slack * (sign[out, :1] * Juv[0::2][out] + sign[out, 1:] * Juv[1::2][out])
     one = covered | ~inside
     one[:M] |= one[M : 2 * M] | one[2 * M : 3 * M]
     free = ~one[:M]
@@ -126,7 +134,7 @@ def test_residuals_and_lm_pieces_match_numpy(est, q, obs):
     np.testing.assert_allclose(J, J_r, atol=1e-7)
     np.testing.assert_array_equal(act, act_r)
     c, w = est.huber_px, est.weights
-    cost_r = np.sum(w * act_r * _huber_ref(res_r, c)) + np.sum(w * (1 - act_r)) * 0.5 * c * c
+    cost_r = np.sum(w * act_r * _huber_ref(res_r, c)) + est.inactive_charge * np.sum(w * (1 - act_r)) * 0.5 * c * c
     assert est.cost(res, act) == pytest.approx(cost_r, rel=1e-12, abs=1e-9)
     a = np.abs(res_r)
     wr = w * act_r * np.where(a <= c, 1.0, c / np.maximum(a, 1e-12))

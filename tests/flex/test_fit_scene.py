@@ -1,6 +1,7 @@
 """The fit on any scene: the start table over the joint limits, its private cache, the honest
 row statuses (SPEC section 5) and colour frames without masks."""
 
+import dataclasses
 import os
 
 import numpy as np
@@ -9,13 +10,13 @@ import pytest
 from poseflex_classic.estimators import FlexFrame
 from poseflex_classic.flex.eval.scenes import g3_masks
 from poseflex_classic.flex.fit.estimator import SilhouetteFitEstimator
-from poseflex_classic.flex.fit.solver import SilhouetteSolver, boundary_pixels, poses_close
+from poseflex_classic.flex.fit.solver import SHORT_ITER, SilhouetteSolver, boundary_pixels, poses_close
 from poseflex_classic.flex.mask import clean_mask
 from poseflex_classic.flex.model.arm import ArmConfig
 from poseflex_classic.flex.model.scene import default_scene
 from poseflex_classic.flex.sim.random_scene import random_scene
 from poseflex_classic.flex.sim.render import render_mask
-from poseflex_classic.flex.sim.simulate import simulate_frames
+from poseflex_classic.flex.sim.simulate import sample_poses, simulate_frames
 
 SCENE = default_scene()
 
@@ -157,3 +158,41 @@ def test_the_start_table_ranks_as_its_full_scores_with_covers_computed_lazily(es
             if len(picked) == 6:
                 break
         np.testing.assert_array_equal(np.array(s.grid_starts(sdf, 6, obs=obs)), np.array(picked))
+
+
+def test_a_wrong_pose_the_outline_prefers_loses_to_the_render_of_the_right_one(est):
+    # the outline cost can prefer a wrong pose (here made three times cheaper than the right
+    # one, beyond select_ratio): the pose whose render explains the mask wins the final pick
+    s = est.solver
+    q = np.array([0.7, 0.5, 0.2, 0.3])
+    obs = clean_mask(render_mask(SCENE, q))
+    sdf = s.distance_image(obs)
+    right = s.solve(q, sdf)
+    wrong = dataclasses.replace(s.solve(q + [0.3, -0.9, 0.0, 0.6], sdf, max_iter=2), cost=right.cost / 3.0)
+    assert right.cost > s.select_ratio * wrong.cost
+    assert s.pixel_misfit(wrong.q, obs) > 2.0 * s.pixel_misfit(right.q, obs) + s.render_margin * boundary_pixels(obs)
+    assert poses_close(s._select([wrong, right], obs).q, right.q, 0.02)
+    # without the render term the outline's pick stands
+    old = SilhouetteSolver.__new__(SilhouetteSolver)
+    old.__dict__.update(s.__dict__, render_margin=0.0)
+    assert poses_close(old._select([wrong, right], obs).q, wrong.q, 0.02)
+    # a candidate rendering about as well (within the margin) does not overturn the cheaper one
+    near = dataclasses.replace(s.solve(q + [0.0, 0.06, 0.0, 0.0], sdf, max_iter=0), cost=right.cost * 3.0)
+    assert poses_close(s._select([right, near], obs).q, right.q, 0.02)
+
+
+def test_a_table_pose_next_to_the_lens_does_not_cover_the_mask():
+    # random scene 1005 (two segments, the camera 5.4 mm from the root): table poses yawed
+    # against the limit put a part of the tube next to the lens, hundreds of pixels wide, which
+    # "covered" every mask sample; they outranked every pose in view and the cold search
+    # ended out of the view (misfit: the whole mask)
+    scene = random_scene(1005, n_segments=2)
+    pose_seed = np.random.SeedSequence(5).spawn(1)[0]
+    q = sample_poses("G3", 30, 2, np.random.default_rng(pose_seed))[13]  # g3_masks(scene, 30, 5)[0][13]
+    obs = clean_mask(render_mask(scene, q))
+    s = SilhouetteSolver(scene)
+    sdf = s.distance_image(obs)
+    start = s.grid_starts(sdf, 1, obs=obs)[0]
+    assert s.solve(start, sdf, max_iter=SHORT_ITER).n_active > 0
+    pick = s.cold_search(obs, sdf=sdf)
+    assert s.pixel_misfit(pick.q, obs) < 0.2 * obs.sum()

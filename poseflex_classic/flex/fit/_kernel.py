@@ -75,7 +75,7 @@ def _bilinear(img, u, v):
 
 
 @njit(cache=True)
-def residuals(x, nq, M, sdf, covered, W, H, pad, r2max):
+def residuals(x, nq, M, sdf, covered, W, H, pad, r2max, edge_slack=0.0):
     """Residuals (px), Jacobian and active flags of one pose from the model's packed output.
 
     ``x`` is the dense packed column of :attr:`SilhouetteModel.silhouette` (``uv``, ``J_uv``,
@@ -83,6 +83,10 @@ def residuals(x, nq, M, sdf, covered, W, H, pad, r2max):
     tube. A point beyond the image's edge, like a hidden one, need only lie inside the mask
     (one-sided); a centre's half-width term needs both its edge points seen. Active: in front
     of the camera, inside the distortion's valid radius and within ``pad / 2`` of the image.
+
+    Beyond the image's edge the distance image continues the mask by replication, straight out
+    from the edge; an arm leaving the image at an angle runs beside that: a point ``d`` px beyond
+    the edge is charged only past ``edge_slack d`` (px) of it.
     """
     P = 3 * M + 1
     o_J = 2 * P
@@ -104,6 +108,18 @@ def residuals(x, nq, M, sdf, covered, W, H, pad, r2max):
             J[i, k] = du * x[o_J + k * 2 * P + 2 * i] + dv * x[o_J + k * 2 * P + 2 * i + 1]
         inside = (u >= 0.0) and (u <= W - 1) and (v >= 0.0) and (v <= H - 1)
         one[i] = covered[i] or not inside
+        if not inside and edge_slack > 0.0:
+            # how far beyond the edge (the farthest of the four sides), and its direction
+            d, su, sv = -u, -1.0, 0.0
+            if u - (W - 1) > d:
+                d, su, sv = u - (W - 1), 1.0, 0.0
+            if -v > d:
+                d, su, sv = -v, 0.0, -1.0
+            if v - (H - 1) > d:
+                d, su, sv = v - (H - 1), 0.0, 1.0
+            res[i] -= edge_slack * d
+            for k in range(nq):
+                J[i, k] -= edge_slack * (su * x[o_J + k * 2 * P + 2 * i] + sv * x[o_J + k * 2 * P + 2 * i + 1])
         near = (u >= -e) and (u <= W - 1 + e) and (v >= -e) and (v <= H - 1 + e)
         ok[i] = (x[o_z + i] > 0.5) and (x[o_r2 + i] < r2max) and near
     act = np.empty(P)

@@ -98,6 +98,10 @@ class FitSolution:
         One-sigma per parameter (rad), set by :meth:`SilhouetteSolver.with_sigma`.
     misfit : float, optional
         Pixels where the rendered and observed masks differ, where the search computed it.
+    rivals : tuple of (q, cost, misfit)
+        The other distinct solutions the cold search compared by their rendered masks (empty
+        after a warm solve); :meth:`SilhouetteSolver.judge` widens the sigma to span those that
+        explain the mask about as well.
     """
 
     q: np.ndarray
@@ -110,6 +114,7 @@ class FitSolution:
     status: str = OK
     sigma: np.ndarray | None = None
     misfit: float | None = None
+    rivals: tuple = ()
 
     @property
     def ok(self) -> bool:
@@ -262,7 +267,20 @@ class SilhouetteSolver:
     select_ratio : float
         Distinct basins whose cost is within this factor of the lowest are told apart by their
         rendered masks (:meth:`pixel_misfit`).
-    n_escalate, escalate_misfit, escalate_outline, escalate_rounds : float
+    render_margin : float
+        A candidate beyond ``select_ratio`` whose rendered mask differs from the observed one
+        in fewer pixels than the pick's by more than this many times the mask's outline pixels
+        wins (:meth:`_render_override`; 0: the outline cost's ratio alone). Random scenes
+        1000-1015 (two segments, tuning): misses 46 -> 31 of 480 frames with the next two.
+    edge_slack : float
+        A point ``d`` px beyond the image's edge is charged only past ``edge_slack d`` px from
+        the mask replicated beyond the edge (an arm leaving the image at an angle runs beside
+        that replication; :func:`~poseflex_classic.flex.fit._kernel.residuals`).
+    inactive_charge : float
+        The fixed charge of a point out of the view, times ``huber_px^2 / 2``. With the full
+        charge a wrong pose that keeps more of the arm in the image beats the right one when
+        the arm leaves the view; the mask's cover term (``cover_samples``) keeps poses from
+        leaving the view to escape the outline's cost.
         When the cold pick's rendered mask differs from the observed one in more than
         ``escalate_misfit`` times the mask's area or ``escalate_outline`` times its outline
         pixels (:func:`boundary_pixels`; a right pose differs by about 0.3 of them on clean
@@ -326,6 +344,9 @@ class SilhouetteSolver:
         "skip_grid_px": None,
         "exact_cover": True,
         "select_ratio": 1.6,
+        "render_margin": 0.25,
+        "edge_slack": 1.0,
+        "inactive_charge": 0.3,
         "n_escalate": 8,
         "escalate_misfit": 0.08,
         "escalate_outline": 0.7,
@@ -392,6 +413,9 @@ class SilhouetteSolver:
         self.skip_grid_px = float(0.025 * r_px if o["skip_grid_px"] is None else o["skip_grid_px"])
         self.exact_cover = bool(o["exact_cover"])
         self.select_ratio = float(o["select_ratio"])
+        self.render_margin = float(o["render_margin"])
+        self.edge_slack = float(o["edge_slack"])
+        self.inactive_charge = float(o["inactive_charge"])
         self.n_escalate = int(o["n_escalate"])
         self.escalate_misfit = float(o["escalate_misfit"])
         self.escalate_outline = float(o["escalate_outline"])
@@ -433,6 +457,7 @@ class SilhouetteSolver:
         self._w = self.weights
         self._buffers = []
         self._samples_of = []
+        self._compared = None  # (q, cost, misfit) of the solutions a cold search compares
         self._evaluate = self._make_evaluator(self.model.silhouette)
         self._evaluate_batch = self._make_batch_evaluator()
         H, W = self.scene.camera.shape
@@ -585,7 +610,10 @@ class SilhouetteSolver:
                     warnings.warn(f"fit: cannot cache the start table in {folder}: {exc}", RuntimeWarning, stacklevel=2)
                     break
         self._table = tuple(np.ascontiguousarray(table[k]) for k in ("uv", "add", "flags"))
-        self._table_half = np.ascontiguousarray(table["half"])
+        half = table["half"]
+        # the cover term's tube: a part next to the lens (a half-width beyond half the image)
+        # covers the mask from out of the view, as in cover_cost
+        self._table_half = np.ascontiguousarray(np.where(half < 0.5 * min(self._W, self._H), half, -1e9))
 
     def table_costs(self, sdf, *, far_px: float | None = None) -> np.ndarray:
         """``(G,)`` costs of the start table's poses (:attr:`grid`) on ``sdf``, from the table's
@@ -719,13 +747,25 @@ class SilhouetteSolver:
         if covered is None:
             covered = self._covered_exact(q, x) if self.exact_cover else self._covered_capsules(x)
         res, J, act = _k.residuals(
-            x, self._nq, self.model.n_samples, sdf, covered, self._W, self._H, float(self.pad_px), self.r2_max
+            x,
+            self._nq,
+            self.model.n_samples,
+            sdf,
+            covered,
+            self._W,
+            self._H,
+            float(self.pad_px),
+            self.r2_max,
+            self.edge_slack,
         )
         return res, J, act, covered, x
 
     def _cost(self, res, act):
         """Huber cost over the active points, plus a fixed charge per inactive point."""
-        return _k.huber_cost(res, act, self._w, self.huber_px)
+        cost = _k.huber_cost(res, act, self._w, self.huber_px)
+        if self.inactive_charge != 1.0:
+            cost -= (1.0 - self.inactive_charge) * 0.5 * self.huber_px**2 * float(np.sum(self._w * (1.0 - act)))
+        return cost
 
     def score_poses(self, Q, sdf) -> np.ndarray:
         """Costs of many poses ``Q (N, n + 2)`` on ``sdf`` in batched calls, without solving.
@@ -971,14 +1011,23 @@ class SilhouetteSolver:
         as it is.
         """
         sdf = self.distance_image(obs) if sdf is None else sdf
-        pick = self._hop_select(self._cold(sdf, obs, extra_starts or list), sdf, obs)
+        self._compared = []
+        try:
+            pick = self._hop_select(self._cold(sdf, obs, extra_starts or list), sdf, obs)
+            rivals = []
+            for q, cost, misfit in self._compared:
+                if not _close(q, pick.q, 0.02) and not any(_close(q, r[0], 0.02) for r in rivals):
+                    rivals.append((q, cost, misfit))
+        finally:
+            self._compared = None
+        pick = dataclasses.replace(pick, rivals=tuple(rivals))
         found = _mask_box(obs, 0)
         if found is None or (self.sdf_smooth_px <= 0 and self.bend_prior <= 0):
             return pick
         _, (r0, r1, c0, c1) = found
         box = (r0, r1 + 1 + 2 * self.pad_px, c0, c1 + 1 + 2 * self.pad_px)  # in the padded image
         fin = self.solve(pick.q, smooth_distance(sdf, self.sdf_smooth_px, box), prior=True)
-        return fin if np.isfinite(fin.cost) else pick
+        return dataclasses.replace(fin, rivals=pick.rivals) if np.isfinite(fin.cost) else pick
 
     def _cold(self, sdf, obs, extra_starts) -> FitSolution:
         """Best solution from the coarse grid, the extra starts and the bend rescan.
@@ -1117,11 +1166,50 @@ class SilhouetteSolver:
         for c in sorted(near, key=lambda r: r.cost):
             if not any(_close(c.q, d.q, 0.02) for d in distinct):
                 distinct.append(c)
-        if len(distinct) == 1 or obs is None:
+        if obs is None:
             return dataclasses.replace(distinct[0], misfit=None)
+        if len(distinct) == 1:
+            pick = dataclasses.replace(distinct[0], misfit=distinct[0].misfit)
+        else:
+            scores = [self.pixel_misfit(c.q, obs) if c.misfit is None else c.misfit for c in distinct]
+            self._compare(distinct, scores)
+            k = int(np.argmin(scores))
+            pick = dataclasses.replace(distinct[k], misfit=scores[k])
+        return self._render_override(pick, cands, obs)
+
+    def _compare(self, sols, misfits) -> None:
+        """Note solutions whose rendered masks were compared (a cold search's rivals)."""
+        if getattr(self, "_compared", None) is not None:
+            self._compared.extend((np.array(c.q, dtype=float), float(c.cost), float(m)) for c, m in zip(sols, misfits))
+
+    def _render_override(self, pick: FitSolution, cands: list[FitSolution], obs) -> FitSolution:
+        """``pick``, or the candidate beyond the cost ratio whose rendered mask explains ``obs``
+        better by more than ``render_margin`` outline pixels (:func:`boundary_pixels`).
+
+        The outline cost can prefer a wrong pose whose render differs from the mask several
+        times more than the right one's (a tube's side lying along the outline of another part):
+        the rendered mask is the direct test, the outline cost only the precise one near it.
+        """
+        if self.render_margin <= 0:
+            return pick
+        others = [c for c in cands if not _close(c.q, pick.q, 0.02)]
+        if not others:
+            return pick
+        margin = self.render_margin * boundary_pixels(obs)
+        m_pick = self.pixel_misfit(pick.q, obs) if pick.misfit is None else pick.misfit
+        pick = dataclasses.replace(pick, misfit=m_pick)
+        if m_pick <= margin:
+            return pick
+        distinct = []
+        for c in sorted(others, key=lambda r: r.cost):
+            if not any(_close(c.q, d.q, 0.02) for d in distinct):
+                distinct.append(c)
         scores = [self.pixel_misfit(c.q, obs) if c.misfit is None else c.misfit for c in distinct]
+        self._compare([pick, *distinct], [m_pick, *scores])
         k = int(np.argmin(scores))
-        return dataclasses.replace(distinct[k], misfit=scores[k])
+        if scores[k] < m_pick - margin:
+            return dataclasses.replace(distinct[k], misfit=scores[k])
+        return pick
 
     def pixel_misfit(self, q, obs) -> float:
         """Pixels where the mask rendered at ``q`` and the observed mask ``obs`` disagree.
