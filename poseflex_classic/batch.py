@@ -26,12 +26,14 @@ reason in its ``.meta.json``); the batch goes on.
 from __future__ import annotations
 
 import datetime as _dt
+import gc
 import hashlib
 import io
 import json
 import os
 import pickle
 from collections.abc import Callable, Sequence
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from functools import lru_cache
 from itertools import pairwise
@@ -115,14 +117,38 @@ class BatchReport:
 # --------------------------------------------------------------------------- the work
 
 
+@contextmanager
+def _setting_up():
+    """Python's cycle collector paused over a set-up (imports, an estimator's build).
+
+    Importing an estimator's code grows the heap several times over (a fit's, with numba,
+    casadi, skan with pandas and networkx: from ~50 to ~200 thousand objects), and each growth
+    by a quarter set off a full collection that found next to nothing: three of them, ~0.2 s of
+    a fit build's 0.85 s of CPU. What survives a set-up is long-lived; it goes straight to the
+    oldest generation (``gc.freeze`` then ``gc.unfreeze``), collectable as before, without the
+    young generations' passes over it. Nothing changes where the collector is off already.
+    """
+    if not gc.isenabled():
+        yield
+        return
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.freeze()
+        gc.unfreeze()
+        gc.enable()
+
+
 def _temporal(kind: str, method: str) -> bool:
     """Whether ``method`` estimates a whole sequence at once; imports its estimator's code."""
     from .estimators import get_flex, get_markers
 
-    if kind == "markers":
-        get_markers(method)
-        return True
-    return bool(get_flex(method).temporal)
+    with _setting_up():
+        if kind == "markers":
+            get_markers(method)
+            return True
+        return bool(get_flex(method).temporal)
 
 
 def _check_method(kind: str, method: str) -> None:
@@ -221,9 +247,10 @@ def _estimator(kind: str, method: str, options_json: str, scene: _Keyed):
     from .estimators import get_markers, make_flex
 
     options = json.loads(options_json)
-    if kind == "markers":
-        return get_markers(method)(scene.obj, **options)
-    return make_flex(method, scene.obj, **options)
+    with _setting_up():
+        if kind == "markers":
+            return get_markers(method)(scene.obj, **options)
+        return make_flex(method, scene.obj, **options)
 
 
 def _build(job: Job, scene):

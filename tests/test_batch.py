@@ -247,6 +247,42 @@ def test_estimator_cache_is_bounded_and_keyed_by_content(monkeypatch):
         batch._estimator.cache_clear()
 
 
+def test_an_estimator_is_built_with_the_cycle_collector_paused(monkeypatch):
+    import gc
+    import weakref
+
+    from poseflex_classic import batch, estimators
+
+    seen = []
+
+    class Cycle:
+        pass
+
+    def build(method, scene, **options):
+        seen.append(gc.isenabled())
+        a, b = Cycle(), Cycle()
+        a.b, b.a = b, a  # garbage only the collector can free
+        return weakref.ref(a)
+
+    monkeypatch.setattr(estimators, "make_flex", build)
+    batch._estimator.cache_clear()
+    try:
+        assert gc.isenabled()
+        ref = batch._build(Job("flex", "unused", "fit"), _Thing(0))
+        assert seen == [False] and gc.isenabled()  # paused over the build, on again after it
+        assert not gc.get_freeze_count()  # the set-up's survivors are not frozen ...
+        gc.collect()
+        assert ref() is None  # ... and still collectable
+        gc.disable()
+        try:
+            batch._build(Job("flex", "unused", "fit"), _Thing(1))
+            assert seen == [False, False] and not gc.isenabled()  # off stays off
+        finally:
+            gc.enable()
+    finally:
+        batch._estimator.cache_clear()
+
+
 @pytest.mark.skipif(not os.path.exists("/proc/self/stat"), reason="glibc/Linux page-fault counts")
 def test_untrim_malloc_stops_a_page_fault_per_array():
     """Under Dask's MALLOC_TRIM_THRESHOLD_ every 1 MiB array faults its pages in afresh; not after."""
