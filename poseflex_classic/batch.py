@@ -54,6 +54,9 @@ VIDEO_TASKS = 8
 #: every 10 ms), the event loops' tick and system monitor at 1 s and 2 s (20 ms and 0.5 s by
 #: default). Idle, they cut the workers' CPU from ~19 to ~5 ms per second and the client's
 #: (scheduler, nannies) from ~28 to ~12; over a fit batch, the CPU of the whole cluster by ~15 %.
+#: The memory monitors (a worker's and its nanny's, the nanny ending a worker above 95 % of its
+#: limit) every second, not every 100 ms: idle, the workers' CPU 5.7 -> 2.5 ms per second, the
+#: client's 13 -> 6.
 #: And a worker holds only the task it runs (worker saturation 1.0; Dask's 1.1 gives a
 #: one-thread worker a second one to wait behind the first): at the end no task waits on a busy
 #: worker while the other idles (a fit batch's tail, 8 x 40 frames at load 14: 0.34 -> 0.07 s).
@@ -61,6 +64,7 @@ QUIET_DASK = {
     "distributed.worker.profile.enabled": False,
     "distributed.admin.tick.interval": "1s",
     "distributed.admin.system-monitor.interval": "2s",
+    "distributed.worker.memory.monitor-interval": "1s",
     "distributed.scheduler.worker-saturation": 1.0,
 }
 

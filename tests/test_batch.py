@@ -111,6 +111,8 @@ def test_cluster_batch_equals_one_by_one(inputs, expected, client, tmp_path):
     settings = client.run(lambda: {k: dask.config.get(k) for k in QUIET_DASK})
     assert len(settings) == 2 and all(s == QUIET_DASK for s in settings.values())
     assert client.run_on_scheduler(lambda dask_scheduler: dask_scheduler.WORKER_SATURATION) == 1.0
+    nannies = client.cluster.workers.values()  # in this process: their memory monitors every second
+    assert [n.periodic_callbacks["memory_monitor"].callback_time for n in nannies] == [1000, 1000]
     report = run_batch(_jobs(inputs), tmp_path, client=client, chunk=2, window=3)
     assert not report.failed
     for name, text in expected.items():
