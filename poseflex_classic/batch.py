@@ -538,7 +538,7 @@ class _Methods:
         self.asked: dict[tuple[str, str], list] = {}
         if client is None:
             return
-        workers = list(client.scheduler_info().get("workers", {}))
+        workers = list(client.nthreads())
         for key in dict.fromkeys((j.kind, j.method) for j in jobs):
             where = [{"workers": [w], "allow_other_workers": True} for w in workers] or [{}]
             self.asked[key] = [client.submit(_temporal, *key, pure=False, **w) for w in where]
