@@ -196,3 +196,25 @@ def test_a_table_pose_next_to_the_lens_does_not_cover_the_mask():
     assert s.solve(start, sdf, max_iter=SHORT_ITER).n_active > 0
     pick = s.cold_search(obs, sdf=sdf)
     assert s.pixel_misfit(pick.q, obs) < 0.2 * obs.sum()
+
+
+def test_a_rival_that_renders_the_mask_as_well_makes_the_row_uncertain(est):
+    s = est.solver
+    q = np.array([0.7, 0.5, 0.2, 0.3])
+    obs = clean_mask(render_mask(SCENE, q))
+    sdf = s.distance_image(obs)
+    right = s.solve(q, sdf)
+    m = s.pixel_misfit(right.q, obs)
+    assert s.judge(right, obs, sdf).status == "ok"
+    other = q + [0.0, -0.5, 0.0, 0.0]
+    # a rival the mask tells apart (its render misses twice as much) leaves the row ok
+    far = dataclasses.replace(right, rivals=((other, right.cost, 2.0 * m),))
+    assert s.judge(far, obs, sdf).status == "ok"
+    # one whose render explains the mask as well: uncertain, the distal bend's sigma spans both
+    tied = dataclasses.replace(right, rivals=((other, right.cost, m),))
+    v = s.judge(tied, obs, sdf)
+    assert v.status == "uncertain" and v.std[1] >= 0.25 and v.std[0] < 0.1
+    # the same pose written the other way round (first bend negative, roll + pi) is no rival
+    twin = np.array([-0.7, -0.5, 0.2, 0.3 + np.pi])
+    same = dataclasses.replace(right, rivals=((twin, right.cost, m),))
+    assert s.judge(same, obs, sdf).status == "ok"

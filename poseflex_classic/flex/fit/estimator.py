@@ -116,6 +116,11 @@ class SilhouetteFitEstimator(FlexEstimator):
         ``probe_sigma`` (rad) is probed across its range, and one whose cost allows a range
         wider than ``spread_min`` (rad) makes the row ``uncertain`` with a sigma of at least
         that range's ``W / sqrt(12)``.
+    rival_tol : float
+        A rival solution of the cold search whose rendered mask misses the mask in at most
+        ``1 + rival_tol`` times the answer's pixels makes the row ``uncertain``, with a sigma of
+        at least half the difference in every parameter where they differ by more than
+        ``spread_min`` (:meth:`~poseflex_classic.flex.fit.solver.SilhouetteSolver.judge`).
 
     A frame without a mask is segmented from its colour image
     (:func:`~poseflex_classic.flex.base.observed_mask` with ``segment=True``).
@@ -140,6 +145,7 @@ class SilhouetteFitEstimator(FlexEstimator):
         "poor_fit_misfit": 1.0,
         "probe_sigma": 0.03,
         "spread_min": 0.15,
+        "rival_tol": 0.08,
     }
 
     def __init__(self, scene, **options) -> None:
@@ -151,7 +157,7 @@ class SilhouetteFitEstimator(FlexEstimator):
         r_px = self.solver.scales.straight_radius_px
         self.min_area_px = float(0.25 * r_px**2 if o["min_area_px"] is None else o["min_area_px"])
         self.warm_accept_px = float(0.1 * r_px if o["warm_accept_px"] is None else o["warm_accept_px"])
-        self._judge = {k: float(o[k]) for k in ("poor_fit_misfit", "probe_sigma", "spread_min")}
+        self._judge = {k: float(o[k]) for k in ("poor_fit_misfit", "probe_sigma", "spread_min", "rival_tol")}
         self._skeleton = self._make_skeleton() if o["use_skeleton"] else None
 
     def _make_skeleton(self):

@@ -39,7 +39,7 @@ import numpy as np
 from ..._cache import cache_dir, cache_key, trusted_file
 from ..base import OK, POOR_FIT, UNCERTAIN, solver_failed
 from ..mask import _mask_box, mask_signed_distance, signed_distance_crop, smooth_distance
-from ..model.arm import PCCPose
+from ..model.arm import PCCPose, canonical_array
 from ..model.scales import scene_scales
 from ..sim.render import _NEAR_MM, render_coverage_box
 from . import _kernel as _k
@@ -1276,6 +1276,7 @@ class SilhouetteSolver:
         probe_sigma: float = 0.03,
         spread_min: float = 0.15,
         n_probe: int = 41,
+        rival_tol: float = 0.08,
     ) -> FitJudgement:
         """The row's status and one-sigma for solution ``sol`` of the cleaned mask ``obs``.
 
@@ -1300,6 +1301,13 @@ class SilhouetteSolver:
         spread_min : float
             A probed range wider than this (rad) makes the row ``uncertain``, with the
             parameter's sigma at least ``W / sqrt(12)``.
+        rival_tol : float
+            A rival of the cold search (:attr:`FitSolution.rivals`) whose rendered mask differs
+            from the observed one in at most ``rival_tol`` times the solution's pixels more (of
+            those, less the outline's noise, :func:`outline_roughness`: a noisy outline's
+            flipped pixels are missed by every pose alike; at least a tenth of them), and
+            whose pose differs in some parameter by more than ``spread_min``, makes the row
+            ``uncertain`` with that parameter's sigma at least half the difference (0: off).
         """
         sigma = self.sigma(sol) if sol.sigma is None else np.asarray(sol.sigma, dtype=float)
         std = sigma.copy()
@@ -1371,6 +1379,23 @@ class SilhouetteSolver:
                     loose = True
                     spread[j] = max(spread[j], d[j])
                     std[j] = max(std[j], d[j] / math.sqrt(12.0)) if np.isfinite(std[j]) else d[j] / math.sqrt(12.0)
+        # a rival of the cold search whose render explains the mask about as well: the mask
+        # does not decide between them, and the sigma spans both (two equal hypotheses a
+        # distance d apart: d / 2)
+        if sol.rivals and rival_tol > 0:
+            m_sol = self.pixel_misfit(sol.q, obs)
+            # the pixels a noisy outline flips are missed by every pose alike: not the scale
+            excess = max(m_sol - outline_roughness(obs), 0.1 * m_sol)
+            q_sol = canonical_array(np.asarray(sol.q, dtype=float)[None])[0]
+            for qr, _cost, m_r in sol.rivals:
+                if m_r > m_sol + rival_tol * excess:
+                    continue
+                d = np.abs(canonical_array(np.asarray(qr, dtype=float)[None])[0] - q_sol)
+                d[-1] = abs((d[-1] + np.pi) % _TWO_PI - np.pi)
+                for j in np.flatnonzero(d > spread_min):
+                    loose = True
+                    spread[j] = max(spread[j], d[j])
+                    std[j] = max(std[j], 0.5 * d[j])
         status = POOR_FIT if misfit > tol else (UNCERTAIN if loose else OK)
         return FitJudgement(status, std, float(misfit), float(tol), spread)
 
