@@ -188,6 +188,16 @@ def test_round_trip(estimator, q):
     assert res.std is not None and np.all(np.degrees(res.std[:2]) < 3.0)
 
 
+def test_coarser_thinning_option_round_trip(estimator):
+    # thin_radius_px: the skeleton thinned at the largest factor leaving the radius that wide
+    est = SkeletonEstimator(SCENE, thin_radius_px=7.0)
+    assert est.thin_scale == int(est.scales.radius_px // 7.0) > 1
+    q = [0.6, 0.45, 0.1, -0.8]
+    res = _estimate(est, q)
+    assert res.extras["skeleton_px"].shape[0] < _estimate(estimator, q).extras["skeleton_px"].shape[0]
+    assert np.all(flex_errors_deg([q], [res.pose.as_array()])[0] < 3.0)
+
+
 def test_round_trip_reports_curve_extras(estimator):
     res = _estimate(estimator, [0.6, 0.45, 0.1, -2.5])
     assert res.ok

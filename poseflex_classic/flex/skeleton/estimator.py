@@ -78,7 +78,10 @@ class SkeletonEstimator(FlexEstimator):
     Every pixel scale comes from the scene (SPEC section 5; an option left at None is measured
     once at construction by :func:`~poseflex_classic.flex.model.scales.scene_scales`): ``min_piece_px`` [None: (0.75
     radius_px)^2, the area of an arm piece cut off by an occluder that joins the outline],
-    ``max_pixels`` [None: a tenth of the image's pixels, the thinning budget], the tip search
+    ``max_pixels`` [None: a tenth of the image's pixels, the thinning budget], the thinning's
+    down-sampling ``thin_radius_px`` [None, off: the largest integer factor that leaves the
+    projected radius at least this many pixels; 7 cost the default scene's G3 beta median 0.78 ->
+    1.69 deg and two occluded frames, though it was neutral on random scenes 1000-1011], the tip search
     [the image diagonal]; ``grid_shape`` [None: enough points for spacings ``grid_step``
     (0.25, 0.4, 0.25) rad of the first bend, later bends and yaw over the arm's joint limits
     ``bend_limit``, ``yaw_limit``, and 12 rolls], of which only the poses whose backbone lands
@@ -209,6 +212,7 @@ class SkeletonEstimator(FlexEstimator):
         "grid_damaged": 5,
         "n_damaged": 8,
         "compiled_render": True,
+        "thin_radius_px": None,
     }
 
     def __init__(self, scene, **options) -> None:
@@ -241,6 +245,9 @@ class SkeletonEstimator(FlexEstimator):
         self.xtol = float(o["xtol"])
         self.early_cost = float(o["early_cost"])
         self.max_pixels = int(o["max_pixels"]) if o["max_pixels"] is not None else int(0.1 * sc.width * sc.height)
+        # thinning down-sampled by the largest factor that leaves the projected radius this wide
+        thin = o["thin_radius_px"]
+        self.thin_scale = max(1, int(sc.radius_px // float(thin))) if thin else 1
         self.scan_step = float(o["scan_step"])
         self.scan_tol = float(o["scan_tol"])
         self.excess_px = float(o["excess_px"])
@@ -315,7 +322,7 @@ class SkeletonEstimator(FlexEstimator):
         if mask is None:
             return FlexResult.failed(EMPTY_MASK)
         mask, on_border = mask
-        path = skeleton_path(mask, on_border=on_border, max_pixels=self.max_pixels)
+        path = skeleton_path(mask, on_border=on_border, max_pixels=self.max_pixels, min_scale=self.thin_scale)
         stub = path is None or arc_length_px(path.uv_px)[-1] < self.min_length_px
         if stub:
             # a stub of the arm (mostly out of view): no skeleton to speak of, but a pose the
