@@ -66,13 +66,26 @@ def _lighting(image, strength, rng, bright):
     return np.clip(np.round(img * 255), 0, 255).astype(np.uint8)
 
 
+def _look_rng(rng):
+    """A generator for a corruption's look, drawn apart from ``rng``'s own stream (spawned from its
+    seed sequence when it has one), so adding a look leaves the corruption's shapes as they were."""
+    try:
+        return rng.spawn(1)[0]
+    except (AttributeError, TypeError, ValueError):  # a generator without a seed sequence
+        return np.random.default_rng(rng.integers(2**63))
+
+
 def _occlusion(image, mask, strength, rng):
     """Flushing water (a smooth veil) and bubbles, each frame with its own look.
 
-    The veil's tint (white, bluish or pinkish), its opacity and blob size, and the bubbles'
-    fill, rim width and rim brightness are drawn from ``rng``. The observer's mask keeps the arm
-    where it shows through (the occluder's opacity below one half).
+    The veil's tint (white, bluish or pinkish), its brightness (clear water to murky), its
+    opacity and blob size, and the bubbles' fill, rim width, rim shade (bright or dark, the
+    refraction of the light behind them) and a specular glint on some frames are drawn from
+    ``rng`` (the shapes) and a generator of its own (the looks), so the observer's mask is that
+    of the shapes alone: it keeps the arm where it shows through (the occluder's opacity below
+    one half; a glint's speck does not hide it).
     """
+    look = _look_rng(rng)
     H, W = mask.shape
     img = image.astype(np.float32) / 255.0
     alpha = np.zeros((H, W), np.float32)
@@ -84,12 +97,17 @@ def _occlusion(image, mask, strength, rng):
         veil = cv2.resize(g, (W, H), interpolation=cv2.INTER_CUBIC)
         veil = np.clip((veil - 1.2 + 1.5 * strength) * rng.uniform(0.6, 1.0), 0, rng.uniform(0.8, 0.95))
         alpha = np.maximum(alpha, veil)
-        colour[:] = np.clip(np.array([0.85, 0.88, 0.9]) + rng.uniform(-0.06, 0.06, 3), 0, 1)
+        tint = np.array([0.85, 0.88, 0.9]) + rng.uniform(-0.06, 0.06, 3)
+        colour[:] = np.clip(tint * look.uniform(0.65, 1.05), 0, 1)
+    hidden = alpha.copy()  # what hides the arm from an observer (a glint's speck does not)
     # bubbles: some of them on the arm
     ys, xs = np.nonzero(mask)
     n = round(4 + 16 * strength)
     fill, rim_alpha, rim_share = rng.uniform(0.35, 0.65), rng.uniform(0.3, 0.5), rng.uniform(0.1, 0.3)
     tint = np.clip(np.array([0.92, 0.94, 0.97]) + rng.uniform(-0.05, 0.03, 3), 0, 1).astype(np.float32)
+    rim_tint = np.clip(tint * look.uniform(0.55, 1.05), 0, 1).astype(np.float32)
+    glint = look.random() < 0.6  # a specular glint on each bubble, the light from one side
+    glint_dir = look.uniform(0, 2 * np.pi)
     scale = W / 640.0
     for _ in range(n):
         if ys.size and rng.random() < 0.6:
@@ -103,10 +121,17 @@ def _occlusion(image, mask, strength, rng):
         rim = np.zeros((H, W), np.float32)
         cv2.circle(rim, c, rad, 1.0, max(1, round(rad * rim_share)), cv2.LINE_AA)
         a = fill * disc + rim_alpha * rim
-        colour = np.where((a > alpha)[..., None], tint, colour)
+        colour = np.where((a > alpha)[..., None], np.where((rim > disc * 0.5)[..., None], rim_tint, tint), colour)
         alpha = np.maximum(alpha, a)
+        hidden = np.maximum(hidden, a)
+        if glint and rad >= 4:
+            g = np.zeros((H, W), np.float32)
+            gc = (int(c[0] + 0.45 * rad * np.cos(glint_dir)), int(c[1] + 0.45 * rad * np.sin(glint_dir)))
+            cv2.circle(g, gc, max(1, round(0.18 * rad)), 0.9, -1, cv2.LINE_AA)
+            colour = np.where((g > alpha)[..., None], np.float32(1.0), colour)
+            alpha = np.maximum(alpha, g)
     img = (1 - alpha[..., None]) * img + alpha[..., None] * colour
-    seen = mask & (alpha < 0.5)
+    seen = mask & (hidden < 0.5)
     return np.clip(np.round(img * 255), 0, 255).astype(np.uint8), seen
 
 
@@ -116,16 +141,24 @@ def _rotate(a, angle_deg, centre):
 
 
 def _blur(image, mask, strength, rng, centre):
+    """Rotational motion blur; each frame's axis lies up to 4 % of the view off ``centre`` (the
+    scope's axis is not the camera's), and the rotation speeds up or slows down during the
+    exposure (the weights of the rotated copies ramp by up to 3x)."""
+    look = _look_rng(rng)
     span = (1.0 + 7.0 * strength) * rng.uniform(0.8, 1.2) * (1 if rng.random() < 0.5 else -1)
     steps = max(3, int(abs(span) * 3))
+    H, W = mask.shape
+    centre = (centre[0] + look.uniform(-0.04, 0.04) * W, centre[1] + look.uniform(-0.04, 0.04) * H)
+    weights = np.linspace(1.0, look.uniform(1.0, 3.0), steps)
+    weights = (weights if look.random() < 0.5 else weights[::-1]) / weights.sum()
     acc = np.zeros(image.shape, np.float32)
     macc = np.zeros(mask.shape, np.float32)
     m = mask.astype(np.float32)
-    for a in np.linspace(-span / 2, span / 2, steps):
-        acc += _rotate(image.astype(np.float32), a, centre)
-        macc += _rotate(m, a, centre)
-    img = np.clip(np.round(acc / steps), 0, 255).astype(np.uint8)
-    return img, (macc / steps) >= 0.5
+    for wgt, a in zip(weights, np.linspace(-span / 2, span / 2, steps), strict=True):
+        acc += wgt * _rotate(image.astype(np.float32), a, centre)
+        macc += wgt * _rotate(m, a, centre)
+    img = np.clip(np.round(acc), 0, 255).astype(np.uint8)
+    return img, macc >= 0.5
 
 
 def _mask_noise(mask, strength, rng):
