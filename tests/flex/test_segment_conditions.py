@@ -125,7 +125,8 @@ def test_prior_mask_helps_under_water_and_never_overrides_the_image(frames):
 # bright light whose 64-px colour copy split the tissue instead (0.00 -> 1.00); a small arm with
 # too few pixels in that copy for a class (0.00 -> 0.99); the lit middle of an arm entering from
 # a dark vignetted border set aside as water (blur 0.58 -> 0.97, dark 0.87 -> 1.00); bubbles
-# cutting the arm in two (0.82 -> 0.99)
+# cutting the arm in two (0.82 -> 0.99); a veil over the tissue hanging off the arm's side, as
+# grey as the metal but not clearly so (0.84 -> 0.95)
 @pytest.mark.parametrize(
     ("scene_seed", "corrupt", "seed", "n", "index", "floor"),
     [
@@ -134,6 +135,7 @@ def test_prior_mask_helps_under_water_and_never_overrides_the_image(frames):
         (6, "blur:0.5", 704, 4, 0, 0.9),
         (2, "dark:0.5", 302, 4, 1, 0.95),
         (5, "occlusion:0.5", 603, 4, 3, 0.92),
+        (1005, "occlusion:0.5", 603, 4, 1, 0.92),
     ],
 )
 def test_random_scene_frames_that_once_failed(scene_seed, corrupt, seed, n, index, floor):

@@ -28,7 +28,10 @@ One frame goes through five steps, every size taken from the scene and the image
    mostly on clearly metal arm pixels is the arm showing through, and one touching the arm
    whose rim lies mostly on clearly metal pixels of the arm and other big metal pieces joins
    those pieces (a bubble cutting the arm in two); holes are filled. A veil lying mostly on
-   tissue (or on its own fringe) stays out.
+   tissue (or on its own fringe) stays out. A piece of the arm farther than half the thinnest
+   radius from its clearly metal pixels that hangs off it (a veil over the tissue beside the
+   arm, as grey as the metal but not clearly so) is cut; one joining two big pieces of the arm
+   (the arm under the veil) stays.
 
 Rotational blur: the score is linear in the colours, so a blurred edge crosses the boundary
 threshold where the arm covers about half the pixel, as the blurred mask does, if the metal
@@ -62,6 +65,7 @@ _CLASS_CAP = 0.5  # ... but never more than this share of the way
 _CORE_SHARE = 0.5  # clearly metal: within this share of the labelling threshold's way from the metal
 _MIX_PERCENTILE = 90.0  # a blend of metal and tissue is no brighter than this percentile of either
 _MIX_MARGIN = 1.1  # ... times
+_CORE_REACH = 0.5  # arm pixels this many thinnest radii from clearly metal ones may hang off it
 _PRIOR_BRIGHT = 1.25  # away from a predicted mask, grey pixels brighter than this times the metal's level are out
 
 
@@ -538,6 +542,8 @@ def _segment_work(blurred, model, entry, root_uv, prior, far, sigma, band, light
     arm = keep[labels]
     if aside.any():
         arm = _shown_through(arm, aside, strong, labels, stats[:, cv2.CC_STAT_AREA] >= 0.25 * min_area)
+    if prior is None:
+        arm = _trim_hanging(arm, strong, aside, max(2.0 * sigma, _CORE_REACH * far), entry, root_uv, min_area)
     grow = int(np.ceil(2 * sigma))
     arm |= cv2.dilate(arm.view(np.uint8), np.ones((2 * grow + 1,) * 2, np.uint8)).view(bool) & edge_metal
     mid = None
@@ -553,6 +559,33 @@ def _segment_work(blurred, model, entry, root_uv, prior, far, sigma, band, light
         near_arm = cv2.dilate(out, reach).view(bool)
         doubt.append((out.view(bool) & ~strong) | (aside & near_arm & ~out.view(bool)))
     return out.view(bool), mid
+
+
+def _trim_hanging(arm, strong, aside, reach, entry, root_uv, min_area):
+    """``arm`` without the metal-coloured pieces farther than ``reach`` from its clearly metal
+    pixels that hang off it (a veil over the tissue beside the arm); such a piece joining two
+    big pieces of the arm is the arm under a veil, and stays. Set-aside pixels taken into the
+    arm (bubbles on it) are never cut."""
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * round(reach) + 1,) * 2)
+    zone = cv2.dilate((arm & strong).view(np.uint8), disc).view(bool)
+    trimmed = arm & (zone | aside)
+    cut = arm & ~trimmed
+    if not trimmed.any() or not cut.any():
+        return arm
+    n2, lab2, st2, _ = cv2.connectedComponentsWithStats(trimmed.view(np.uint8), connectivity=8)
+    n3, lab3 = cv2.connectedComponents(cut.view(np.uint8), connectivity=8)
+    grown = cv2.dilate(lab3.astype(np.float32), np.ones((3, 3), np.uint8)).astype(np.int64)
+    ring = (grown > 0) & trimmed
+    pairs = np.unique(grown[ring] * n2 + lab2[ring])  # (cut piece, arm piece) side by side
+    pc, pl = np.divmod(pairs, n2)
+    big = st2[:, cv2.CC_STAT_AREA] >= 0.25 * min_area
+    sel = big[pl] & (pl > 0)
+    bridge = np.bincount(pc[sel], minlength=n3) >= 2
+    bridge[0] = False
+    kept = trimmed | bridge[lab3]
+    n2, lab2, st2, _ = cv2.connectedComponentsWithStats(kept.view(np.uint8), connectivity=8)
+    best = _pick_component(lab2, st2, n2, entry, root_uv, min_area, None)
+    return lab2 == best if best > 0 else arm
 
 
 def _half_contrast(score, grey, arm, ok, radius):
