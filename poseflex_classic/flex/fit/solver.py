@@ -458,6 +458,7 @@ class SilhouetteSolver:
         self._buffers = []
         self._samples_of = []
         self._compared = None  # (q, cost, misfit) of the solutions a cold search compares
+        self._renders = []  # (pose bytes, coarse render) of the last poses rendered
         self._evaluate = self._make_evaluator(self.model.silhouette)
         self._evaluate_batch = self._make_batch_evaluator()
         H, W = self.scene.camera.shape
@@ -1198,7 +1199,9 @@ class SilhouetteSolver:
         margin = self.render_margin * boundary_pixels(obs)
         m_pick = self.pixel_misfit(pick.q, obs) if pick.misfit is None else pick.misfit
         pick = dataclasses.replace(pick, misfit=m_pick)
-        if m_pick <= margin:
+        if m_pick <= 2.0 * margin:
+            # a right pose's render misses about a quarter of the outline's pixels (its edge
+            # sampled at 2x): no candidate can then beat this one by the margin
             return pick
         distinct = []
         for c in sorted(others, key=lambda r: r.cost):
@@ -1211,6 +1214,18 @@ class SilhouetteSolver:
             return dataclasses.replace(distinct[k], misfit=scores[k])
         return pick
 
+    def _coverage(self, q):
+        """The coarse render of pose ``q`` (:func:`~poseflex_classic.flex.sim.render.render_coverage_box`
+        at 2x sampling, 24-point rims, 0.5 mm discs); the last few are kept (a frame's pick is
+        compared and judged several times)."""
+        key = np.asarray(q, dtype=float).tobytes()
+        for k, out in self._renders:
+            if k == key:
+                return out
+        out = render_coverage_box(self.scene, q, supersample=2, n_rim=24, step_mm=0.5)
+        self._renders = [(key, out), *self._renders[:5]]
+        return out
+
     def pixel_misfit(self, q, obs) -> float:
         """Pixels where the mask rendered at ``q`` and the observed mask ``obs`` disagree.
 
@@ -1221,7 +1236,7 @@ class SilhouetteSolver:
         outside it.
         """
         obs = np.asarray(obs, dtype=bool)
-        small, (v0, v1, u0, u1) = render_coverage_box(self.scene, q, supersample=2, n_rim=24, step_mm=0.5)
+        small, (v0, v1, u0, u1) = self._coverage(q)
         if small is None:
             return float(np.count_nonzero(obs))
         inside = np.ascontiguousarray(obs[v0:v1, u0:u1]).view(np.uint8)
@@ -1235,7 +1250,7 @@ class SilhouetteSolver:
         obs = np.asarray(obs, dtype=bool)
         p = self.pad_px
         far = np.abs(sdf[p : p + obs.shape[0], p : p + obs.shape[1]]) > band_px
-        small, (v0, v1, u0, u1) = render_coverage_box(self.scene, q, supersample=2, n_rim=24, step_mm=0.5)
+        small, (v0, v1, u0, u1) = self._coverage(q)
         if small is None:
             return float(np.count_nonzero(obs & far))
         diff = (small >= 128) != obs[v0:v1, u0:u1]
