@@ -222,8 +222,13 @@ def parameter_error(cal, truth) -> tuple[float, dict]:
 
 def renders(lines: list[str], seeds: int, mc: int) -> None:
     lines += [
-        "== 3. Held-out exact renders (render_board_view: 2x2 supersampling, blur 0.7 px, noise "
+        "== 3. Held-out exact renders (render_board_view: 3x3 supersampling, blur 0.7 px, noise "
         "2 gray levels; detector in the loop) ==",
+        "(3x3, the renderer's default, since 2026-12-24: at 2x2 the rendered corners carried a deterministic "
+        "aliasing error of 0.08 px rms that no noise model sees - the same corners without sensor noise "
+        "correlate 0.99 with it, seed 2401 had 53 % of the grid within 3 sigma; at 3x3 it is 0.05 px and "
+        "2401 has 100 %, but the error is still the render's, not noise, and mid-800 seed 2102 then has 56 %; "
+        "a camera integrates over the whole pixel)",
         "displacement from the truth over the central 90 % (80x60 grid): camera frame held fixed "
         "[rotation fitted, as mrcal's projection_diff]",
         "",
@@ -240,7 +245,7 @@ def renders(lines: list[str], seeds: int, mc: int) -> None:
         poses = random_board_poses(cam, board, n, rng=seed, tilt=0.6, **opts)
         t0 = time.perf_counter()
         dets = [
-            calib.detect_board(render_board_view(cam, board, T, supersample=2, rng=seed + i), board, source=f"r{i}")
+            calib.detect_board(render_board_view(cam, board, T, supersample=3, rng=seed + i), board, source=f"r{i}")
             for i, T in enumerate(poses)
         ]
         t_render = time.perf_counter() - t0
