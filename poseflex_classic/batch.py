@@ -530,7 +530,7 @@ class _Methods:
     the tasks here need anyway). With a Dask client it comes from the workers: each is sent a
     task that imports the methods' code, the set-up its first task needs anyway, while the
     client reads the inputs' frame lists; the client imports none of it (a fit's code took
-    the client ~0.3 s of CPU, all of it before the first task left, the workers idle).
+    the client 0.24-0.28 s of CPU, all of it before the first task left, the workers idle).
     """
 
     def __init__(self, jobs: Sequence[Job], client=None) -> None:
