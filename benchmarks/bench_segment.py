@@ -10,9 +10,12 @@ strength 0.5, with the renderer's varied looks. The IoU is against the exact mas
 the blurred mask; under water and bubbles the whole arm, which shows through them); "with the
 scene" is :func:`segment_image` given the scene, "image only" is ``segment_arm(image)``, what an
 estimator's one input check calls today. Settings were chosen on the default scene's poses with
-seeds 0-60 and random scenes 0-9; report on other seeds (scene seeds from 2000, frame seeds
-from 500; the issue-18 figures: ``--n 6 --scenes 5 --scene-seed 3000`` and ``--scenes 8
---scene-seed 4000``). Speed is CPU time (``time.process_time``) per 640x480 frame of the default scene with
+seeds 0-60 and random scenes 0-9, later (the local half-contrast boundary, the cut of pieces
+hanging off the arm) on random scenes 1000-1019; report on other seeds (scene seeds from 2000,
+frame seeds from 500; the issue-18 figures: ``--n 6 --scenes 5 --scene-seed 3000``, ``--scenes 8
+--scene-seed 4000`` and ``--n 12 --scenes 12 --scene-seed 9200``; scenes 9100-9111 and 9300 on
+are kept for others). Since b1b2704 the water and blur conditions have wider looks (murky water,
+dark bubble rims, glints; an off-centre, uneven rotation): figures before and after differ. Speed is CPU time (``time.process_time``) per 640x480 frame of the default scene with
 OpenCV on one thread. Not run by the tests.
 """
 
