@@ -136,3 +136,30 @@ def test_the_fit_s_cold_pick_takes_a_track_out_of_a_wrong_basin_that_fits_the_ma
         err[every] = flex_errors_deg(np.repeat(right[None], 13, 0), np.array([r.pose.as_array() for r in res]))
     assert np.all(err[0][3:, 1] > 10.0)  # without the pick: locked on the straight bend for good
     assert np.all(err[10][10:].max(axis=1) < 3.0)  # the pick at frame 10 re-initialised it
+
+
+def test_pick_floor_skips_a_pick_that_cannot_take_over_and_keeps_the_one_that_can(monkeypatch):
+    from poseflex_classic.flex.sim.random_scene import random_scene
+
+    scene = random_scene(1006, name="random-scene-1006")
+    right = np.radians([33.7, -12.5, -8.7, 91.9])
+    wrong = np.radians([32.8, 0.0, -8.5, 91.9])
+    calls = {}
+    for start in ("wrong", "right"):
+        shown = [wrong if (start == "wrong" and i < 3) else right for i in range(13)]
+        frames = [FlexFrame(f"{i}", mask=render_mask(scene, q)) for i, q in enumerate(shown)]
+        for floor in (False, True):
+            trk = TrackingEstimator(scene, pick_floor=floor)
+            n = [0]
+            pick = trk._fit_pick
+            monkeypatch.setattr(
+                trk, "_fit_pick", lambda frame, n=n, pick=pick: (n.__setitem__(0, n[0] + 1), pick(frame))[1]
+            )
+            res = list(trk.estimate_sequence(frames))
+            calls[start, floor] = n[0]
+            err = flex_errors_deg(np.repeat(right[None], 13, 0), np.array([r.pose.as_array() for r in res]))
+            assert np.all(err[10:].max(axis=1) < 3.0), (start, floor)
+    # the first frame's cold search always asks; at frame 10 the right track misfits at the
+    # sequence's least (0.13 px): a pick would need half that, so it is skipped
+    assert calls["right", False] == 2 and calls["right", True] == 1, calls
+    assert calls["wrong", True] == 2, calls  # the wrong basin (0.54 px) still gets its pick

@@ -137,6 +137,13 @@ class TrackingEstimator(FlexEstimator):
         is below ``pick_ratio`` times the track's warm fit's. Chosen on random scenes 2000-2003
         (sequence seed 500, 150 frames, with ``vel_damp=0.5``): fit-good frames off by > 5 deg
         27 -> 11 of 279 (longest run 10 -> 6); ``vel_damp`` alone 20, the pick alone 17.
+    pick_floor : bool
+        Skip the pick (until a later frame) where it cannot take over: where ``pick_ratio`` times
+        the track's misfit is at most the least misfit of any fit since the reset. Off by default
+        (see the issue-19 notes for its figures).
+    reacquire_pick : bool
+        At a re-acquisition (the cold search beside a running track) lead with the fit's own cold
+        pick (its dearest part); False: the tracker's own grid and short runs only.
     cold_starts, cold_finish : int
         Grid starts refined briefly, and distinct basins refined fully, by the cold search.
     gn_sigma_scale : float or array_like
@@ -215,6 +222,8 @@ class TrackingEstimator(FlexEstimator):
         vel_damp: float = 0.5,
         pick_every: int = 10,
         pick_ratio: float = 0.5,
+        pick_floor: bool = False,
+        reacquire_pick: bool = True,
         fit=None,
         fit_options: dict | None = None,
     ) -> None:
@@ -228,6 +237,9 @@ class TrackingEstimator(FlexEstimator):
         self.sigma_scale = float(sigma_scale)
         self.pick_every = int(pick_every)
         self.pick_ratio = float(pick_ratio)
+        self.pick_floor = bool(pick_floor)
+        self.reacquire_pick = bool(reacquire_pick)
+        self._floor = np.inf  # the least misfit of any fit scored since the reset
         self.sigma_floor = np.radians(_per_param(sigma_floor_deg, self.d, "sigma_floor_deg"))
         self.cold_after = int(cold_after)
         self.unresolved_sigma = np.radians(float(unresolved_sigma_deg))
@@ -297,6 +309,7 @@ class TrackingEstimator(FlexEstimator):
         self._disagree = self._unfit = 0
         self._cold_wait = self.cold_after
         self._usable = False
+        self._floor = np.inf
         self.segmenter.reset()
 
     # ------------------------------------------------------------------ measurement
@@ -413,6 +426,8 @@ class TrackingEstimator(FlexEstimator):
         if m.z is None or self._obs is None:
             return m
         mf = self.misfit(m.z)
+        if mf < self._floor:  # NaN: no
+            self._floor = mf
         R = m.R
         if np.isfinite(mf) and mf > self.good_misfit_px:
             R = R * (mf / self.good_misfit_px) ** 2
@@ -447,7 +462,7 @@ class TrackingEstimator(FlexEstimator):
         with np.errstate(invalid="ignore", divide="ignore"):
             finished = solver.refine_distinct(solver.short_runs(starts, sdf), sdf, n=self.cold_finish)
         out = sorted((self._scored(self._solution(f)) for f in finished), key=lambda m: m.score)
-        lead = self._fit_pick(frame)
+        lead = self._fit_pick(frame) if full or self.reacquire_pick else None
         if lead is not None:  # the fit's own pick first, the other basins after it
             out = [lead] + [m for m in out if m.z is None or not poses_close(m.z, lead.z, 0.05)]
         return out or [Measurement(None, None, reason=solver_failed("no solution"))]
@@ -537,7 +552,12 @@ class TrackingEstimator(FlexEstimator):
                     if m is not None:
                         bank.spawn(m)
                         step = bank._prune()
-                elif direct and self.pick_every and bank.k - self._last_check >= self.pick_every:
+                elif (
+                    direct
+                    and self.pick_every
+                    and bank.k - self._last_check >= self.pick_every
+                    and not self._unbeatable(b, ms)
+                ):
                     self._last_check = bank.k
                     # the mask agrees, but with scores clipped at good_misfit a wrong basin that also
                     # fits ties with the right one: the fit's own cold pick takes over the best track
@@ -556,6 +576,15 @@ class TrackingEstimator(FlexEstimator):
         fr = b.fits[-1] if b is not None else bank.pre_fits[-1]
         # ``is None``, not falsiness: an ``uncertain`` fit is a measurement, though not ``ok``
         return step, (FlexResult.failed(step.reason) if fr is None else fr)
+
+    def _unbeatable(self, b, ms) -> bool:
+        """With ``pick_floor``: no pick can take over, as it would have to explain the mask better
+        than any fit of the sequence so far (``pick_ratio`` times the track's misfit at most the
+        least seen); the pick then waits for a frame where the track misfits more."""
+        if not self.pick_floor:
+            return False
+        mine = next((mi for h, mi in zip(self.bank.hyps, ms, strict=False) if h is b), None)
+        return mine is not None and mine.z is not None and self.pick_ratio * mine.misfit <= self._floor
 
     def _after_cold(self, *, kept: bool) -> None:
         """Counters after a cold search: one that kept the running track waits twice as long for the next."""
