@@ -160,14 +160,19 @@ def test_the_start_table_ranks_as_its_full_scores_with_covers_computed_lazily(es
         np.testing.assert_array_equal(np.array(s.grid_starts(sdf, 6, obs=obs)), np.array(picked))
 
 
+def _solved_at_truth(s):
+    """A G3-like pose of the default scene, its clean mask and the solver's answer from the truth."""
+    q = np.array([0.7, 0.5, 0.2, 0.3])
+    obs = clean_mask(render_mask(SCENE, q))
+    sdf = s.distance_image(obs)
+    return q, obs, sdf, s.solve(q, sdf)
+
+
 def test_a_wrong_pose_the_outline_prefers_loses_to_the_render_of_the_right_one(est):
     # the outline cost can prefer a wrong pose (here made three times cheaper than the right
     # one, beyond select_ratio): the pose whose render explains the mask wins the final pick
     s = est.solver
-    q = np.array([0.7, 0.5, 0.2, 0.3])
-    obs = clean_mask(render_mask(SCENE, q))
-    sdf = s.distance_image(obs)
-    right = s.solve(q, sdf)
+    q, obs, sdf, right = _solved_at_truth(s)
     wrong = dataclasses.replace(s.solve(q + [0.3, -0.9, 0.0, 0.6], sdf, max_iter=2), cost=right.cost / 3.0)
     assert right.cost > s.select_ratio * wrong.cost
     assert s.pixel_misfit(wrong.q, obs) > 2.0 * s.pixel_misfit(right.q, obs) + s.render_margin * boundary_pixels(obs)
@@ -200,10 +205,7 @@ def test_a_table_pose_next_to_the_lens_does_not_cover_the_mask():
 
 def test_a_rival_that_renders_the_mask_as_well_makes_the_row_uncertain(est):
     s = est.solver
-    q = np.array([0.7, 0.5, 0.2, 0.3])
-    obs = clean_mask(render_mask(SCENE, q))
-    sdf = s.distance_image(obs)
-    right = s.solve(q, sdf)
+    q, obs, sdf, right = _solved_at_truth(s)
     m = s.pixel_misfit(right.q, obs)
     assert s.judge(right, obs, sdf).status == "ok"
     other = q + [0.0, -0.5, 0.0, 0.0]
