@@ -173,7 +173,7 @@ def test_a_wrong_pose_the_outline_prefers_loses_to_the_render_of_the_right_one(e
     # one, beyond select_ratio): the pose whose render explains the mask wins the final pick
     s = est.solver
     q, obs, sdf, right = _solved_at_truth(s)
-    wrong = dataclasses.replace(s.solve(q + [0.3, -0.9, 0.0, 0.6], sdf, max_iter=2), cost=right.cost / 3.0)
+    wrong = dataclasses.replace(s.solve(q + np.array([0.3, -0.9, 0.0, 0.6]), sdf, max_iter=2), cost=right.cost / 3.0)
     assert right.cost > s.select_ratio * wrong.cost
     assert s.pixel_misfit(wrong.q, obs) > 2.0 * s.pixel_misfit(right.q, obs) + s.render_margin * boundary_pixels(obs)
     assert poses_close(s._select([wrong, right], obs).q, right.q, 0.02)
@@ -182,7 +182,7 @@ def test_a_wrong_pose_the_outline_prefers_loses_to_the_render_of_the_right_one(e
     old.__dict__.update(s.__dict__, render_margin=0.0)
     assert poses_close(old._select([wrong, right], obs).q, wrong.q, 0.02)
     # a candidate rendering about as well (within the margin) does not overturn the cheaper one
-    near = dataclasses.replace(s.solve(q + [0.0, 0.06, 0.0, 0.0], sdf, max_iter=0), cost=right.cost * 3.0)
+    near = dataclasses.replace(s.solve(q + np.array([0.0, 0.06, 0.0, 0.0]), sdf, max_iter=0), cost=right.cost * 3.0)
     assert poses_close(s._select([right, near], obs).q, right.q, 0.02)
 
 
@@ -208,7 +208,7 @@ def test_a_rival_that_renders_the_mask_as_well_makes_the_row_uncertain(est):
     q, obs, sdf, right = _solved_at_truth(s)
     m = s.pixel_misfit(right.q, obs)
     assert s.judge(right, obs, sdf).status == "ok"
-    other = q + [0.0, -0.5, 0.0, 0.0]
+    other = q + np.array([0.0, -0.5, 0.0, 0.0])
     # a rival the mask tells apart (its render misses twice as much) leaves the row ok
     far = dataclasses.replace(right, rivals=((other, right.cost, 2.0 * m),))
     assert s.judge(far, obs, sdf).status == "ok"

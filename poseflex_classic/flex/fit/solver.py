@@ -1181,7 +1181,7 @@ class SilhouetteSolver:
     def _compare(self, sols, misfits) -> None:
         """Note solutions whose rendered masks were compared (a cold search's rivals)."""
         if getattr(self, "_compared", None) is not None:
-            self._compared.extend((np.array(c.q, dtype=float), float(c.cost), float(m)) for c, m in zip(sols, misfits))
+            self._compared.extend((np.array(c.q, dtype=float), float(c.cost), float(m)) for c, m in zip(sols, misfits, strict=True))
 
     def _render_override(self, pick: FitSolution, cands: list[FitSolution], obs) -> FitSolution:
         """``pick``, or the candidate beyond the cost ratio whose rendered mask explains ``obs``
