@@ -400,7 +400,7 @@ def test_shipped_weights_load_and_predict_rendered_frames():
         res = list(est.estimate_sequence(frames))
         assert all(r.ok and r.markers == 0 for r in res)
         err = np.rad2deg(np.abs(np.array([r.q for r in res]) - q))
-        # docs/cnn_bench.txt: 2.7 / 2.5 / 2.0 deg on 40 frames; a constant guess is off by ~20 here
+        # docs/cnn_bench.txt: 2.3 / 2.4 / 2.0 deg on 40 frames; a constant guess is off by ~20 here
         assert err[:, j].mean() < 8.0, (exp, err)
         assert err.max() < 25.0, (exp, err)
 
