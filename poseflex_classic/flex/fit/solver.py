@@ -39,7 +39,7 @@ import numpy as np
 from ..._cache import cache_dir, cache_key, trusted_file
 from ..base import OK, POOR_FIT, UNCERTAIN, solver_failed
 from ..mask import _mask_box, mask_signed_distance, signed_distance_crop, smooth_distance
-from ..model.arm import PCCPose, canonical_array
+from ..model.arm import PCCPose, canonical_array, wrap_angle
 from ..model.scales import scene_scales
 from ..sim.render import _NEAR_MM, render_coverage_box
 from . import _kernel as _k
@@ -225,6 +225,15 @@ def poses_close(a, b, tol: float = 0.5) -> bool:
 
 
 _close = poses_close
+
+
+def _distinct(sols):
+    """``sols`` by cost, each one within 0.02 (:func:`poses_close`) of a cheaper one left out."""
+    out = []
+    for c in sorted(sols, key=lambda r: r.cost):
+        if not any(_close(c.q, d.q, 0.02) for d in out):
+            out.append(c)
+    return out
 
 
 class SilhouetteSolver:
@@ -1162,17 +1171,13 @@ class SilhouetteSolver:
         """
         c0 = min(c.cost for c in cands)
         ratio = self.select_ratio if ratio is None else ratio
-        near = [c for c in cands if c.cost <= ratio * c0]
-        distinct = []
-        for c in sorted(near, key=lambda r: r.cost):
-            if not any(_close(c.q, d.q, 0.02) for d in distinct):
-                distinct.append(c)
+        distinct = _distinct([c for c in cands if c.cost <= ratio * c0])
         if obs is None:
             return dataclasses.replace(distinct[0], misfit=None)
         if len(distinct) == 1:
-            pick = dataclasses.replace(distinct[0], misfit=distinct[0].misfit)
+            pick = distinct[0]
         else:
-            scores = [self.pixel_misfit(c.q, obs) if c.misfit is None else c.misfit for c in distinct]
+            scores = [self._misfit_of(c, obs) for c in distinct]
             self._compare(distinct, scores)
             k = int(np.argmin(scores))
             pick = dataclasses.replace(distinct[k], misfit=scores[k])
@@ -1197,22 +1202,23 @@ class SilhouetteSolver:
         if not others:
             return pick
         margin = self.render_margin * boundary_pixels(obs)
-        m_pick = self.pixel_misfit(pick.q, obs) if pick.misfit is None else pick.misfit
+        m_pick = self._misfit_of(pick, obs)
         pick = dataclasses.replace(pick, misfit=m_pick)
         if m_pick <= 2.0 * margin:
             # a right pose's render misses about a quarter of the outline's pixels (its edge
             # sampled at 2x): no candidate can then beat this one by the margin
             return pick
-        distinct = []
-        for c in sorted(others, key=lambda r: r.cost):
-            if not any(_close(c.q, d.q, 0.02) for d in distinct):
-                distinct.append(c)
-        scores = [self.pixel_misfit(c.q, obs) if c.misfit is None else c.misfit for c in distinct]
+        distinct = _distinct(others)
+        scores = [self._misfit_of(c, obs) for c in distinct]
         self._compare([pick, *distinct], [m_pick, *scores])
         k = int(np.argmin(scores))
         if scores[k] < m_pick - margin:
             return dataclasses.replace(distinct[k], misfit=scores[k])
         return pick
+
+    def _misfit_of(self, sol: FitSolution, obs) -> float:
+        """``sol``'s :meth:`pixel_misfit` on ``obs``, unless the search already computed it."""
+        return self.pixel_misfit(sol.q, obs) if sol.misfit is None else sol.misfit
 
     def _coverage(self, q):
         """The coarse render of pose ``q`` (:func:`~poseflex_classic.flex.sim.render.render_coverage_box`
@@ -1406,7 +1412,7 @@ class SilhouetteSolver:
                 if m_r > m_sol + rival_tol * excess:
                     continue
                 d = np.abs(canonical_array(np.asarray(qr, dtype=float)[None])[0] - q_sol)
-                d[-1] = abs((d[-1] + np.pi) % _TWO_PI - np.pi)
+                d[-1] = abs(wrap_angle(d[-1]))
                 for j in np.flatnonzero(d > spread_min):
                     loose = True
                     spread[j] = max(spread[j], d[j])
